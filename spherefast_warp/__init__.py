@@ -1,6 +1,7 @@
 """spherefast: FAST corners on the sphere for fisheye and omnidirectional cameras."""
 
 from .camera import CameraModel, EquidistantModel, OCamModel
+from .detector import DEFAULT_RING, SphereFast
 from .errors import (
     CalibrationError,
     CalibrationWarning,
@@ -9,8 +10,15 @@ from .errors import (
     ParameterError,
     SphereFastError,
 )
+from .keypoints import Keypoints
+from .lut import RingLUT, build_lut
 
 __all__ = [
+    "DEFAULT_RING",
+    "Keypoints",
+    "RingLUT",
+    "SphereFast",
+    "build_lut",
     "CalibrationError",
     "CalibrationWarning",
     "CameraModel",

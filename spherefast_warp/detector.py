@@ -1,0 +1,268 @@
+"""The detector API: FAST on the sphere for calibrated wide-angle cameras.
+
+References:
+    E. Rosten and T. Drummond, "Machine learning for high-speed corner detection",
+    ECCV 2006 (FAST); D. Scaramuzza's OCamCalib model; the 2010 ETH ASL report
+    "Corner extraction in Omnidirectional Images" (FAST on a sphere).
+"""
+
+from __future__ import annotations
+
+import os
+import threading
+from concurrent.futures import ThreadPoolExecutor
+from typing import Any
+
+import numpy as np
+import warp as wp
+
+from .camera.base import CameraModel
+from .device import ensure_loaded, resolve_device
+from .errors import ParameterError
+from .images import to_gray_u8
+from .kernels import nms_compact, score_kernel
+from .keypoints import Keypoints
+from .lut import RingLUT, build_lut
+
+#: The default ring, set from the evaluation suite's evidence (README "Results").
+DEFAULT_RING = "circle"
+#: Default apex shift (fraction of the ring radius) for every ring but "planar".
+DEFAULT_APEX_SHIFT = 0.6
+
+
+def _check_threshold(threshold: Any) -> int:
+    if isinstance(threshold, bool) or not isinstance(threshold, (int, np.integer)):
+        raise ParameterError(f"threshold must be an integer in 1..254, got {threshold!r}")
+    if not 1 <= int(threshold) <= 254:
+        raise ParameterError(f"threshold must be in 1..254, got {threshold}")
+    return int(threshold)
+
+
+def _check_n(n: Any) -> int:
+    if isinstance(n, bool) or not isinstance(n, (int, np.integer)) or not 9 <= int(n) <= 16:
+        raise ParameterError(f"n (arc length) must be an integer in 9..16, got {n!r}")
+    return int(n)
+
+
+class _Workspace:
+    """Per-thread device buffers, so concurrent ``detect`` calls never share state."""
+
+    def __init__(self, device: str, size_hw: tuple[int, int], bands: list[tuple[int, int]],
+                 nonmax: bool) -> None:  # fmt: skip
+        h, w = size_hw
+        self.scores = wp.zeros((h, w), dtype=wp.int32, device=device)
+        self.arcs = wp.zeros((h, w), dtype=wp.int32, device=device)
+        rows = max(r1 - r0 for r0, r1 in bands)
+        # With strict 3x3 NMS no two survivors touch, so a band of R rows holds at most
+        # ceil(R/2) * ceil(W/2) of them: the buffers can never overflow.
+        self.cap = ((rows + 1) // 2) * ((w + 1) // 2) if nonmax else rows * w
+        self.count = wp.zeros(len(bands), dtype=wp.int32, device=device)
+        self.out_int = [wp.zeros((self.cap, 3), dtype=wp.int32, device=device) for _ in bands]
+        self.out_xy = [wp.zeros((self.cap, 2), dtype=wp.float32, device=device) for _ in bands]
+        self.image = None if device == "cpu" else wp.zeros((h, w), dtype=wp.uint8, device=device)
+
+
+class SphereFast:
+    """FAST corners with a sampling ring that follows the lens.
+
+    Args:
+        model: the camera model (any :class:`~spherefast_warp.camera.CameraModel`).
+        threshold: FAST intensity threshold t, 1..254.
+        n: contiguous arc length, 9..16 (fast9 .. fast16).
+        ring: ring geometry: "planar" (OpenCV's circle), "circle" (bilinear radius-rc
+            circle), "constant", "linear", "lens" (the 2010 report's sphere rings),
+            "shape" (sphere ring of fixed mean image radius).
+        rc: ring radius at the optical axis, pixels.
+        k: growth coefficient of "linear" / "lens" (None: the mode's default).
+        apex_shift: move each corner towards the middle of its passing arc by this
+            fraction of the ring offset (None: 0 for "planar", else the default 0.6).
+        nonmax: 3x3 non-maximum suppression on the score.
+        max_keypoints: keep at most this many (the best by score).
+        mask: optional ``[H, W]`` mask, non-zero where detection is allowed.
+        device: Warp device ("cpu", "cuda:0", ...); None picks CUDA when present.
+        threads: CPU row bands run in parallel on this many threads (None: all cores).
+
+    Raises:
+        ParameterError: an option out of range.
+        DeviceError: the device does not exist.
+
+    Example:
+        >>> import numpy as np
+        >>> from spherefast_warp import EquidistantModel, SphereFast
+        >>> cam = EquidistantModel.from_fov(190.0, size_hw=(120, 160))
+        >>> img = np.zeros((120, 160), np.uint8); img[40:80, 60:100] = 200
+        >>> kps = SphereFast(cam, threshold=40, ring="planar", device="cpu").detect(img)
+        >>> len(kps) > 0
+        True
+    """
+
+    def __init__(
+        self,
+        model: CameraModel,
+        *,
+        threshold: int = 20,
+        n: int = 9,
+        ring: str = DEFAULT_RING,
+        rc: float = 3.0,
+        k: float | None = None,
+        apex_shift: float | None = None,
+        nonmax: bool = True,
+        max_keypoints: int = 20000,
+        mask: np.ndarray | None = None,
+        device: str | None = None,
+        threads: int | None = None,
+        lut: RingLUT | None = None,
+    ) -> None:
+        if not isinstance(model, CameraModel):
+            raise ParameterError(f"model must be a CameraModel, got {type(model).__name__}")
+        self.threshold = _check_threshold(threshold)
+        self.n = _check_n(n)
+        if isinstance(max_keypoints, bool) or not isinstance(max_keypoints, (int, np.integer)):
+            raise ParameterError(f"max_keypoints must be an integer, got {max_keypoints!r}")
+        if not 1 <= max_keypoints <= 10_000_000:
+            raise ParameterError(f"max_keypoints must be in 1..10000000, got {max_keypoints}")
+        if apex_shift is None:
+            apex_shift = 0.0 if ring == "planar" else DEFAULT_APEX_SHIFT
+        if not (np.isfinite(apex_shift) and 0.0 <= apex_shift <= 1.5):
+            raise ParameterError(f"apex_shift must be in 0..1.5, got {apex_shift}")
+        self.model = model
+        self.apex_shift = float(apex_shift)
+        self.nonmax = bool(nonmax)
+        self.max_keypoints = int(max_keypoints)
+        self.device = resolve_device(device)
+        if lut is None:
+            lut = build_lut(model, ring=ring, rc=rc, k=k, mask=mask)
+        elif lut.size_hw != model.size_hw:
+            raise ParameterError(f"the LUT was built for {lut.size_hw}, model is {model.size_hw}")
+        self.lut = lut
+        h, w = model.size_hw
+        if threads is None:
+            threads = os.cpu_count() or 1
+        nb = 1 if self.device != "cpu" else max(1, min(int(threads), h // 16 or 1))
+        edges = np.linspace(0, h, nb + 1).round().astype(int)
+        self._bands = [(int(a), int(b)) for a, b in zip(edges[:-1], edges[1:]) if b > a]
+        self._pool = ThreadPoolExecutor(len(self._bands)) if len(self._bands) > 1 else None
+        self._lut_dev = wp.array(lut.packed, dtype=wp.int32, device=self.device)
+        self._mask_dev = wp.array(lut.mask, dtype=wp.uint8, device=self.device)
+        self._local = threading.local()
+
+    # ------------------------------------------------------------------------------
+
+    @property
+    def ring(self) -> str:
+        return self.lut.ring
+
+    @property
+    def settings(self) -> dict[str, Any]:
+        """The detector's settings as a JSON-serialisable dict."""
+        return {
+            "ring": self.lut.ring,
+            "threshold": self.threshold,
+            "n": self.n,
+            "rc": self.lut.rc,
+            "k": self.lut.k,
+            "apex_shift": self.apex_shift,
+            "nonmax": self.nonmax,
+            "max_keypoints": self.max_keypoints,
+            "device": self.device,
+            "lut_bytes_per_pixel": self.lut.bytes_per_pixel,
+        }
+
+    def _workspace(self) -> _Workspace:
+        ws = getattr(self._local, "ws", None)
+        if ws is None:
+            ws = _Workspace(self.device, self.model.size_hw, self._bands, self.nonmax)
+            self._local.ws = ws
+        return ws
+
+    def detect(self, image: Any, *, threshold: int | None = None, n: int | None = None
+               ) -> Keypoints:  # fmt: skip
+        """Detect corners in one image.
+
+        Args:
+            image: ``[H, W]`` uint8 gray (or BGR/BGRA, or 0..255 numbers), the
+                calibration's size.
+            threshold: per-call override of the FAST threshold.
+            n: per-call override of the arc length.
+
+        Returns:
+            :class:`~spherefast_warp.keypoints.Keypoints`, best score first.
+
+        Raises:
+            ImageShapeError: wrong size, channels or dtype.
+            ParameterError: threshold or n out of range.
+        """
+        t = self.threshold if threshold is None else _check_threshold(threshold)
+        arc_n = self.n if n is None else _check_n(n)
+        gray = to_gray_u8(image, self.model.size_hw)
+        ws = self._workspace()
+        if self.device == "cpu":
+            img = wp.array(gray, dtype=wp.uint8, device="cpu", copy=False)
+        else:
+            ws.image.assign(gray)
+            img = ws.image
+        ws.count.zero_()
+        kern = score_kernel(arc_n, not self.lut.uniform)
+        ensure_loaded(kern, self.device)
+        ensure_loaded(nms_compact, self.device)
+        per_pixel = 0 if self.lut.uniform else 1
+
+        def run_scores(band: tuple[int, int]) -> None:
+            r0, r1 = band
+            args = [img, self._mask_dev, self._lut_dev, t, r0, ws.scores, ws.arcs]
+            wp.launch(kern, dim=(r1 - r0, gray.shape[1]), inputs=args, device=self.device)
+
+        def run_nms(b: int) -> None:
+            r0, r1 = self._bands[b]
+            wp.launch(nms_compact, dim=(r1 - r0, gray.shape[1]), device=self.device,
+                      inputs=[ws.scores, ws.arcs, self._lut_dev, per_pixel, int(self.nonmax),
+                              self.apex_shift, r0, ws.count[b : b + 1], ws.out_int[b],
+                              ws.out_xy[b]])  # fmt: skip
+
+        if self._pool is None:
+            for band in self._bands:
+                run_scores(band)
+            for b in range(len(self._bands)):
+                run_nms(b)
+        else:
+            list(self._pool.map(run_scores, self._bands))
+            list(self._pool.map(run_nms, range(len(self._bands))))
+        return self._collect(ws, gray.shape)
+
+    def _collect(self, ws: _Workspace, size_hw: tuple[int, int]) -> Keypoints:
+        counts = np.minimum(ws.count.numpy(), ws.cap)
+        ints = [ws.out_int[b].numpy()[: counts[b]] for b in range(len(self._bands))]
+        xys = [ws.out_xy[b].numpy()[: counts[b]] for b in range(len(self._bands))]
+        ints_all = np.concatenate(ints) if ints else np.zeros((0, 3), np.int32)
+        if len(ints_all) == 0:
+            return Keypoints.empty(tuple(size_hw))
+        xy_all = np.concatenate(xys)
+        order = np.lexsort((ints_all[:, 0], ints_all[:, 1], -ints_all[:, 2]))
+        total = len(order)
+        order = order[: self.max_keypoints]
+        ints_all = ints_all[order]
+        xy = xy_all[order].astype(np.float32)
+        h, w = size_hw
+        np.clip(xy[:, 0], 0, w - 1, out=xy[:, 0])
+        np.clip(xy[:, 1], 0, h - 1, out=xy[:, 1])
+        bearings, _ = self.model.unproject(xy.astype(np.float64))
+        return Keypoints(
+            xy=xy,
+            bearings=bearings.astype(np.float32),
+            scores=(ints_all[:, 2] / 256.0 - 1.0).astype(np.float32),
+            pixels=ints_all[:, :2].astype(np.int32),
+            truncated=total > self.max_keypoints,
+            total=total,
+            image_size_hw=(int(h), int(w)),
+        )
+
+    def close(self) -> None:
+        """Release the worker threads (device buffers go with the object)."""
+        if self._pool is not None:
+            self._pool.shutdown(wait=True)
+            self._pool = None
+
+    def __repr__(self) -> str:
+        s = self.settings
+        return (f"SphereFast(ring={s['ring']!r}, threshold={s['threshold']}, n={s['n']}, "
+                f"device={s['device']!r}, {self.model!r})")  # fmt: skip

@@ -1,0 +1,101 @@
+"""A deliberately naive NumPy reference of ring sampling, segment test, score and NMS.
+
+Used only by the tests: the Warp kernels must reproduce it exactly. It follows the
+definitions (module docstrings of spherefast_warp.lut and kernels) literally, with Python
+loops over ring points and arcs and no bit tricks.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from spherefast_warp.lut import RingLUT, unpack_offsets
+
+
+def ring_samples(img: np.ndarray, lut: RingLUT) -> np.ndarray:
+    """``[H, W, 16]`` int64 samples in 1/256 intensity units (0 where masked)."""
+    h, w = img.shape
+    q = unpack_offsets(lut.packed).astype(np.int64)  # [P, 16, 2]
+    if lut.uniform:
+        q = np.broadcast_to(q, (h * w, 16, 2))
+    ys, xs = np.divmod(np.arange(h * w), w)
+    out = np.zeros((h * w, 16), dtype=np.int64)
+    m = lut.mask.ravel() != 0
+    I = img.astype(np.int64)
+    for k in range(16):
+        dx, dy = q[:, k, 0], q[:, k, 1]
+        x0 = xs + np.floor_divide(dx, 256)
+        y0 = ys + np.floor_divide(dy, 256)
+        fx, fy = np.mod(dx, 256), np.mod(dy, 256)
+        x1 = np.minimum(x0 + 1, w - 1)
+        y1 = np.minimum(y0 + 1, h - 1)
+        x0c, y0c = np.clip(x0, 0, w - 1), np.clip(y0, 0, h - 1)
+        x1c, y1c = np.clip(x1, 0, w - 1), np.clip(y1, 0, h - 1)
+        acc = ((256 - fx) * (256 - fy) * I[y0c, x0c] + fx * (256 - fy) * I[y0c, x1c]
+               + (256 - fx) * fy * I[y1c, x0c] + fx * fy * I[y1c, x1c])  # fmt: skip
+        out[:, k] = np.where(m, (acc + 128) // 256, 0)
+    return out.reshape(h, w, 16)
+
+
+def _longest_run(passing: list[bool]) -> int:
+    if all(passing):
+        return -1
+    best_len, best_start = 0, 0
+    for j in range(16):
+        if passing[j] and not passing[(j - 1) % 16]:
+            length = 0
+            while length < 16 and passing[(j + length) % 16]:
+                length += 1
+            if length > best_len:
+                best_len, best_start = length, j
+    return 2 * best_start + best_len - 1
+
+
+def fast_scores(img: np.ndarray, lut: RingLUT, threshold: int, n: int):
+    """Score map (0 = no corner) and arc map (as the kernel defines them)."""
+    h, w = img.shape
+    s = ring_samples(img, lut)
+    d = s - img.astype(np.int64)[:, :, None] * 256
+    t = threshold * 256
+    bright, dark = d > t, d < -t
+    arcs_idx = [[(j + i) % 16 for i in range(n)] for j in range(16)]
+    inside = lut.mask != 0
+    corner = np.zeros((h, w), dtype=bool)
+    for arc in arcs_idx:
+        corner |= inside & (bright[:, :, arc].all(axis=2) | dark[:, :, arc].all(axis=2))
+    best_b = np.max([d[:, :, arc].min(axis=2) for arc in arcs_idx], axis=0)
+    best_d = np.max([(-d[:, :, arc]).min(axis=2) for arc in arcs_idx], axis=0)
+    scores = np.where(corner, np.maximum(best_b, best_d), 0)
+    arcs = np.full((h, w), -2, dtype=np.int64)
+    for y, x in zip(*np.nonzero(corner)):
+        passing = bright[y, x] if best_b[y, x] >= best_d[y, x] else dark[y, x]
+        arcs[y, x] = _longest_run(list(passing))
+    return scores, arcs
+
+
+def detect(img: np.ndarray, lut: RingLUT, threshold: int, n: int, nonmax: bool = True,
+           apex_shift: float = 0.0):  # fmt: skip
+    """Reference keypoints: ``(pixels [N, 2] int, xy [N, 2] float, score_fp [N])``, sorted."""
+    scores, arcs = fast_scores(img, lut, threshold, n)
+    h, w = img.shape
+    keep = []
+    for y, x in zip(*np.nonzero(scores)):
+        s = scores[y, x]
+        if nonmax:
+            nb = scores[max(y - 1, 0) : y + 2, max(x - 1, 0) : x + 2].copy()
+            nb[y - max(y - 1, 0), x - max(x - 1, 0)] = -1
+            if (nb >= s).any():
+                continue
+        keep.append((x, y, s))
+    keep.sort(key=lambda r: (-r[2], r[1], r[0]))
+    q = unpack_offsets(lut.packed) / 256.0
+    pixels = np.array([(x, y) for x, y, _ in keep], dtype=np.int64).reshape(-1, 2)
+    xy = pixels.astype(np.float64)
+    for i, (x, y, _) in enumerate(keep):
+        arc = arcs[y, x]
+        if apex_shift and arc >= 0:
+            ring = q[0] if lut.uniform else q[y * w + x]
+            k0 = (arc // 2) % 16
+            k1 = (k0 + 1) % 16 if arc % 2 else k0
+            xy[i] += apex_shift * 0.5 * (ring[k0] + ring[k1])
+    return pixels, xy, np.array([s for _, _, s in keep], dtype=np.int64)
