@@ -181,8 +181,13 @@ class OCamModel(CameraModel):
         pol, invpol, center, aff, size = parsed
         if any(v != int(v) for v in size):
             raise CalibrationError(f"{source}: image size must be integers, got {size}")
-        return cls(pol, (center[0], center[1]), (aff[0], aff[1], aff[2]),
-                   (int(size[0]), int(size[1])), invpol=invpol)
+        return cls(
+            pol,
+            (center[0], center[1]),
+            (aff[0], aff[1], aff[2]),
+            (int(size[0]), int(size[1])),
+            invpol=invpol,
+        )
 
     @classmethod
     def from_matlab(
@@ -284,8 +289,9 @@ class OCamModel(CameraModel):
     def invpol_error(self, invpol: Any) -> float:
         """Largest error (pixels) of an inverse polynomial over the valid range."""
         theta = self._theta_grid()
-        return float(np.max(np.abs(_polyval(np.asarray(invpol, float), theta)
-                                   - self._solve_rho(theta))))
+        return float(
+            np.max(np.abs(_polyval(np.asarray(invpol, float), theta) - self._solve_rho(theta)))
+        )
 
     def _check_invpol(self, invpol: Any) -> np.ndarray:
         if invpol is None:
