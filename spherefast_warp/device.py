@@ -18,10 +18,17 @@ def init_warp() -> None:
     """Initialise Warp once, quietly."""
     global _initialised
     if not _initialised:
-        wp.config.quiet = True
+        # Warp's INFO lines (banner, per-module compile times) would drown our CLI output;
+        # a user who already chose a log level keeps it. The missing-driver warning on a
+        # CPU-only machine is expected, so init itself runs at ERROR level.
+        if wp.config.log_level == wp.LOG_INFO:
+            wp.config.log_level = wp.LOG_WARNING
+        level = wp.config.log_level
+        wp.config.log_level = max(level, wp.LOG_ERROR)
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")
             wp.init()
+        wp.config.log_level = level
         _initialised = True
 
 

@@ -153,13 +153,13 @@ class OCamModel(CameraModel):
             ("the affine parameters 'c d e'", 3),
             ("the image size 'height width'", 2),
         ]
-        if len(rows) < len(expected):
-            what = expected[len(rows)][0]
-            raise CalibrationError(
-                f"{source}: file ends after {len(rows)} data lines; expected {what} next"
-            )
         parsed: list[list[float]] = []
-        for (lineno, vals), (what, count) in zip(rows, expected):
+        for index, (what, count) in enumerate(expected):
+            if index >= len(rows):
+                raise CalibrationError(
+                    f"{source}: file ends after {len(rows)} data lines; expected {what} next"
+                )
+            lineno, vals = rows[index]
             if count is None:
                 n = vals[0]
                 if n != int(n) or n < 1 or len(vals) != int(n) + 1:
