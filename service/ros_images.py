@@ -1,0 +1,274 @@
+"""Image messages <-> NumPy: ROS 2 ``sensor_msgs`` and Foxglove (protobuf or JSON).
+
+Every decoder returns what the detector takes: ``uint8`` ``[H, W]`` (mono) or
+``[H, W, 3]`` BGR. Conversions:
+
+* ``mono8``/``8UC1`` as is; ``bgr8``/``8UC3`` as is; ``rgb8`` -> BGR; ``bgra8``/``rgba8``
+  drop alpha;
+* ``mono16``/``16UC1`` scaled to 8 bits by ``>> 8`` (the full 16-bit range maps onto
+  0..255, as ``cv_bridge`` does), honouring ``is_bigendian`` (Foxglove's are little-endian);
+* compressed JPEG / PNG / WebP through ``cv2.imdecode`` (16-bit PNG scaled as above).
+
+Everything else (Bayer, YUV, float depth, ``compressedDepth``) raises
+:class:`ImageDecodeError` with a short ``reason`` so that callers can count skips by kind.
+
+References:
+    ``sensor_msgs/msg/Image`` and ``CompressedImage`` (ROS 2 common_interfaces);
+    Foxglove's ``RawImage``/``CompressedImage`` schemas (bytes are base64 in JSON).
+"""
+
+from __future__ import annotations
+
+import base64
+from typing import Any
+
+import cv2
+import numpy as np
+
+#: ROS 2 message definitions as rosbag2 writes them into MCAP schemas (ros2msg).
+_HEADER_DEFS = (
+    "================================================================================\n"
+    "MSG: std_msgs/Header\n"
+    "builtin_interfaces/Time stamp\n"
+    "string frame_id\n"
+    "================================================================================\n"
+    "MSG: builtin_interfaces/Time\n"
+    "int32 sec\n"
+    "uint32 nanosec\n"
+)
+ROS_IMAGE_MSGDEF = (
+    "std_msgs/Header header\nuint32 height\nuint32 width\nstring encoding\n"
+    "uint8 is_bigendian\nuint32 step\nuint8[] data\n" + _HEADER_DEFS
+)
+ROS_COMPRESSED_IMAGE_MSGDEF = "std_msgs/Header header\nstring format\nuint8[] data\n" + _HEADER_DEFS
+
+_CHANNELS = {
+    "mono8": 1, "8uc1": 1, "bgr8": 3, "rgb8": 3, "8uc3": 3, "bgra8": 4, "rgba8": 4,
+    "8uc4": 4, "mono16": 1, "16uc1": 1,
+}  # fmt: skip
+_COMPRESSED = ("jpeg", "jpg", "png", "webp")
+
+
+class ImageDecodeError(ValueError):
+    """An image message could not be turned into an array.
+
+    Attributes:
+        reason: a short, stable key for counting skips (``"unknown-encoding"``,
+            ``"undecodable"``, ``"bad-size"``, ``"unknown-format"``, ``"bad-message"``).
+    """
+
+    def __init__(self, reason: str, message: str) -> None:
+        super().__init__(message)
+        self.reason = reason
+
+
+def raw_to_array(
+    data: bytes | bytearray | memoryview,
+    *,
+    width: int,
+    height: int,
+    encoding: str,
+    step: int = 0,
+    is_bigendian: bool = False,
+) -> np.ndarray:
+    """Decode an uncompressed image buffer (ROS ``Image`` / Foxglove ``RawImage``).
+
+    Args:
+        data: pixel bytes, ``step`` bytes per row (rows may be padded).
+        width: image width, pixels.
+        height: image height, pixels.
+        encoding: ROS/Foxglove encoding name (case-insensitive).
+        step: bytes per row; 0 means tightly packed.
+        is_bigendian: byte order of 16-bit pixels.
+
+    Returns:
+        ``uint8`` ``[H, W]`` or ``[H, W, 3]`` BGR (a copy, independent of ``data``).
+
+    Raises:
+        ImageDecodeError: unknown encoding, zero size or too little data.
+
+    Example:
+        >>> raw_to_array(bytes([1, 2, 3, 4]), width=2, height=2, encoding="mono8").tolist()
+        [[1, 2], [3, 4]]
+    """
+    enc = encoding.strip().lower()
+    channels = _CHANNELS.get(enc)
+    if channels is None:
+        raise ImageDecodeError("unknown-encoding", f"unknown image encoding {encoding!r}")
+    width, height = int(width), int(height)
+    if width <= 0 or height <= 0:
+        raise ImageDecodeError("bad-size", f"image has size {width}x{height}")
+    depth = 2 if enc in ("mono16", "16uc1") else 1
+    row_bytes = width * channels * depth
+    step = int(step) or row_bytes
+    if step < row_bytes or len(data) < step * (height - 1) + row_bytes:
+        raise ImageDecodeError(
+            "bad-size",
+            f"{encoding} {width}x{height} needs {row_bytes} bytes per row, "
+            f"got step {step} and {len(data)} bytes",
+        )
+    buf = np.frombuffer(data, dtype=np.uint8, count=step * (height - 1) + row_bytes)
+    rows = np.lib.stride_tricks.as_strided(buf, shape=(height, row_bytes), strides=(step, 1))
+    if depth == 2:
+        dtype = ">u2" if is_bigendian else "<u2"
+        img16 = np.ascontiguousarray(rows).view(dtype).reshape(height, width)
+        return (img16 >> 8).astype(np.uint8)
+    img = rows.reshape(height, width, channels) if channels > 1 else rows
+    if enc == "rgb8":
+        return np.ascontiguousarray(img[:, :, ::-1])
+    if enc == "rgba8":
+        return np.ascontiguousarray(img[:, :, 2::-1])
+    if channels == 4:
+        return np.ascontiguousarray(img[:, :, :3])
+    return np.array(img, dtype=np.uint8, copy=True)
+
+
+def compressed_to_array(data: bytes | bytearray | memoryview, fmt: str) -> np.ndarray:
+    """Decode a compressed image (ROS ``CompressedImage`` / Foxglove ``CompressedImage``).
+
+    Args:
+        data: the encoded file bytes.
+        fmt: the message's format string: ``"jpeg"``, ``"png"``, ``"webp"``, or ROS's
+            ``"bgr8; jpeg compressed bgr8"`` style; empty means "sniff the bytes".
+
+    Returns:
+        ``uint8`` ``[H, W]`` or ``[H, W, 3]`` BGR.
+
+    Raises:
+        ImageDecodeError: ``unknown-format`` (e.g. ``compressedDepth``, ``h264``) or
+            ``undecodable`` (bytes that OpenCV cannot decode).
+
+    Example:
+        >>> ok, png = cv2.imencode(".png", np.full((2, 3), 7, np.uint8))
+        >>> compressed_to_array(png.tobytes(), "png").shape
+        (2, 3)
+    """
+    low = fmt.strip().lower()
+    if "compresseddepth" in low or (low and not any(k in low for k in _COMPRESSED)):
+        raise ImageDecodeError("unknown-format", f"unsupported compressed format {fmt!r}")
+    arr = np.frombuffer(data, dtype=np.uint8)
+    img = cv2.imdecode(arr, cv2.IMREAD_UNCHANGED) if arr.size else None
+    if img is None:
+        raise ImageDecodeError(
+            "undecodable", f"cannot decode {len(arr)} bytes as {fmt or 'an image'}"
+        )
+    if img.dtype == np.uint16:
+        img = (img >> 8).astype(np.uint8)
+    elif img.dtype != np.uint8:
+        raise ImageDecodeError("unknown-format", f"decoded image has dtype {img.dtype}")
+    if img.ndim == 3 and img.shape[2] == 1:
+        img = img[:, :, 0]
+    elif img.ndim == 3 and img.shape[2] == 4:
+        img = cv2.cvtColor(img, cv2.COLOR_BGRA2BGR)
+    return img
+
+
+# Decoded message objects -> arrays -----------------------------------------------------
+
+
+def ros_stamp_ns(header: Any) -> int:
+    """``std_msgs/Header`` stamp as integer nanoseconds."""
+    return int(header.stamp.sec) * 1_000_000_000 + int(header.stamp.nanosec)
+
+
+def ros_image_to_array(msg: Any) -> np.ndarray:
+    """A decoded ``sensor_msgs/msg/Image`` (e.g. from mcap-ros2-support) as an array.
+
+    Raises:
+        ImageDecodeError: see :func:`raw_to_array`.
+    """
+    return raw_to_array(
+        msg.data,
+        width=msg.width,
+        height=msg.height,
+        encoding=msg.encoding,
+        step=msg.step,
+        is_bigendian=bool(msg.is_bigendian),
+    )
+
+
+def ros_compressed_to_array(msg: Any) -> np.ndarray:
+    """A decoded ``sensor_msgs/msg/CompressedImage`` as an array.
+
+    Raises:
+        ImageDecodeError: see :func:`compressed_to_array`.
+    """
+    return compressed_to_array(msg.data, msg.format)
+
+
+def foxglove_json_to_array(
+    obj: dict[str, Any], schema_name: str
+) -> tuple[np.ndarray, int, str, tuple[str, bytes] | None]:
+    """A Foxglove ``RawImage`` or ``CompressedImage`` in JSON encoding (bytes as base64).
+
+    Args:
+        obj: the parsed JSON object.
+        schema_name: ``"foxglove.RawImage"`` or ``"foxglove.CompressedImage"``.
+
+    Returns:
+        ``(image, stamp_ns, frame_id, compressed)``; ``compressed`` is ``(format, bytes)``
+        for a ``CompressedImage``, else None.
+
+    Raises:
+        ImageDecodeError: ``bad-message`` for missing/ill-typed fields, or the errors of
+            :func:`raw_to_array` / :func:`compressed_to_array`.
+    """
+    try:
+        data = base64.b64decode(obj.get("data", ""), validate=True)
+        ts = obj.get("timestamp") or {}
+        stamp_ns = int(ts.get("sec", 0)) * 1_000_000_000 + int(ts.get("nsec", 0))
+        frame_id = str(obj.get("frame_id", ""))
+        compressed = None
+        if schema_name.endswith("RawImage"):
+            image = raw_to_array(
+                data,
+                width=int(obj["width"]),
+                height=int(obj["height"]),
+                encoding=str(obj["encoding"]),
+                step=int(obj.get("step", 0)),
+            )
+        else:
+            compressed = (str(obj.get("format", "")), data)
+            image = compressed_to_array(data, compressed[0])
+    except ImageDecodeError:
+        raise
+    except (KeyError, TypeError, ValueError, AttributeError) as exc:
+        raise ImageDecodeError("bad-message", f"malformed {schema_name} JSON: {exc}") from exc
+    return image, stamp_ns, frame_id, compressed
+
+
+# Arrays -> ROS 2 message dicts (for mcap_ros2.writer.Writer.write_message) -------------
+
+
+def _ros_header(stamp_ns: int, frame_id: str) -> dict[str, Any]:
+    sec, nsec = divmod(int(stamp_ns), 1_000_000_000)
+    return {"stamp": {"sec": sec, "nanosec": nsec}, "frame_id": frame_id}
+
+
+def array_to_ros_image(image: np.ndarray, *, stamp_ns: int, frame_id: str) -> dict[str, Any]:
+    """A ``sensor_msgs/msg/Image`` dict: ``mono8`` for 2-D, ``bgr8`` for 3-channel uint8."""
+    img = np.ascontiguousarray(image)
+    if img.dtype != np.uint8 or not (img.ndim == 2 or (img.ndim == 3 and img.shape[2] == 3)):
+        raise ValueError(f"expected uint8 HxW or HxWx3, got {img.dtype} {img.shape}")
+    h, w = img.shape[:2]
+    return {
+        "header": _ros_header(stamp_ns, frame_id),
+        "height": h,
+        "width": w,
+        "encoding": "mono8" if img.ndim == 2 else "bgr8",
+        "is_bigendian": 0,
+        "step": img.strides[0],
+        "data": img.tobytes(),
+    }
+
+
+def array_to_ros_compressed(
+    image: np.ndarray, *, stamp_ns: int, frame_id: str, fmt: str = "jpeg", quality: int = 90
+) -> dict[str, Any]:
+    """A ``sensor_msgs/msg/CompressedImage`` dict holding a JPEG or PNG of ``image``."""
+    ext = ".jpg" if fmt == "jpeg" else f".{fmt}"
+    params = [cv2.IMWRITE_JPEG_QUALITY, int(quality)] if fmt == "jpeg" else []
+    ok, buf = cv2.imencode(ext, image, params)
+    if not ok:
+        raise ValueError(f"OpenCV could not encode a {image.shape} image as {fmt}")
+    return {"header": _ros_header(stamp_ns, frame_id), "format": fmt, "data": buf.tobytes()}

@@ -1,0 +1,250 @@
+"""The ``process`` command: round trips, outputs read back with mcap's reader, bad input."""
+
+from __future__ import annotations
+
+import hashlib
+import io
+from pathlib import Path
+
+import numpy as np
+import pytest
+from foxglove_schemas_protobuf.ImageAnnotations_pb2 import ImageAnnotations
+from mcap.reader import make_reader
+from test_mcap_fixtures import (
+    KINDS,
+    PERIOD,
+    SIZE_HW,
+    T0,
+    frames,
+    small_model,
+    write_calib,
+    write_foxglove_json,
+    write_kind,
+    write_ros2,
+)
+
+from service.cli import main
+from service.codec import decode_keypoints
+from service.process import (
+    EXIT_DAMAGED,
+    EXIT_INTERRUPTED,
+    EXIT_NOTHING,
+    EXIT_OK,
+    EXIT_USAGE,
+    ProcessError,
+    ProcessOptions,
+    parse_calib,
+    run_process,
+)
+from service.progress import Progress
+from spherefast_warp import SphereFast
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+@pytest.fixture
+def calib(tmp_path: Path) -> Path:
+    return write_calib(tmp_path / "calib_results.txt")
+
+
+def _read_output(path: Path) -> tuple[dict[str, list], dict[str, list[dict]]]:
+    """Messages by topic ``(log_time, data)`` and metadata by name, via the seeking reader."""
+    by_topic: dict[str, list] = {}
+    with open(path, "rb") as fh:
+        reader = make_reader(fh)
+        for _, channel, msg in reader.iter_messages():
+            by_topic.setdefault(channel.topic, []).append((msg.log_time, msg.data))
+        meta: dict[str, list[dict]] = {}
+        for m in reader.iter_metadata():
+            meta.setdefault(m.name, []).append(dict(m.metadata))
+    return by_topic, meta
+
+
+def _opts(src: Path, out: Path, calib_path: Path, **kw) -> ProcessOptions:
+    return ProcessOptions(input=str(src), output=str(out), calib={None: str(calib_path)},
+                          device="cpu", **kw)  # fmt: skip
+
+
+@pytest.mark.parametrize("kind", KINDS)
+def test_round_trip_matches_in_process_detect(tmp_path: Path, calib: Path, kind: str) -> None:
+    imgs = frames(3)
+    src = write_kind(kind, tmp_path / "in.mcap", imgs)
+    out = tmp_path / "out.mcap"
+    summary = run_process(_opts(src, out, calib), log=None)
+    assert summary.exit_code == EXIT_OK and summary.frames == 3
+    topic = "/cam/image_raw" if kind.startswith("ros2") else "/cam/image"
+    msgs, meta = _read_output(out)
+    assert sorted(msgs) == [f"{topic}/annotations", f"{topic}/keypoints"]
+    assert [t for t, _ in msgs[f"{topic}/keypoints"]] == [T0 + i * PERIOD for i in range(3)]
+    det = SphereFast(small_model(), device="cpu")
+    for i, ((_, kp_data), (_, ann_data)) in enumerate(
+        zip(msgs[f"{topic}/keypoints"], msgs[f"{topic}/annotations"], strict=True)
+    ):
+        ref = det.detect(imgs[i])
+        got = decode_keypoints(kp_data)
+        assert len(ref) > 0
+        np.testing.assert_array_equal(got.xy, ref.xy)
+        np.testing.assert_array_equal(got.bearings, ref.bearings)
+        np.testing.assert_array_equal(got.scores, ref.scores)
+        assert (got.sequence, got.stamp_ns, got.frame_id) == (i, T0 + i * PERIOD + 7, "cam")
+        ann = ImageAnnotations.FromString(ann_data)
+        pts = np.array([(p.x, p.y) for p in ann.points[0].points])
+        np.testing.assert_allclose(pts, ref.xy + 0.5, atol=1e-5)  # Foxglove: corner origin
+        assert ann.points[0].timestamp.ToNanoseconds() == T0 + i * PERIOD + 7
+    assert meta["spherefast.detector"][0]["threshold"] == "20"
+    assert meta["spherefast.calibration"][0]["calib_results.txt"] == calib.read_text()
+    assert not (tmp_path / "out.mcap.partial").exists()
+
+
+def test_copy_input_keeps_input_channels_byte_for_byte(tmp_path: Path, calib: Path) -> None:
+    src = write_ros2(tmp_path / "in.mcap", frames(2))
+    out = tmp_path / "out.mcap"
+    run_process(_opts(src, out, calib, copy_input=True), log=None)
+    got, _ = _read_output(out)
+    ref, _ = _read_output(src)
+    assert got["/cam/image_raw"] == ref["/cam/image_raw"]
+    assert len(got["/cam/image_raw/keypoints"]) == 2
+
+
+def test_bad_frames_are_counted_not_fatal(tmp_path: Path, calib: Path) -> None:
+    big = np.zeros((SIZE_HW[0] + 2, SIZE_HW[1]), np.uint8)
+    src = write_foxglove_json(tmp_path / "in.mcap", [frames(1)[0], big], extra=[
+        b'{"width": 2, "height": 1, "encoding": "yuv422", "data": "AAAA"}',
+        b"{broken json",
+    ])  # fmt: skip
+    summary = run_process(_opts(src, tmp_path / "o.mcap", calib), log=None)
+    assert summary.frames == 1
+    assert dict(summary.skipped) == {"size-mismatch": 1, "unknown-encoding": 1, "bad-message": 1}
+    assert summary.exit_code == EXIT_OK
+    assert "skipped 3 messages (bad-message: 1, size-mismatch: 1, unknown-encoding: 1)" in (
+        summary.lines())  # fmt: skip
+
+
+def test_undecodable_png_and_nothing_processed(tmp_path: Path, calib: Path) -> None:
+    src = write_foxglove_json(tmp_path / "in.mcap", [], compressed=True,
+                              extra=[b'{"format": "png", "data": "iVBORw0KGgo="}'])  # fmt: skip
+    summary = run_process(_opts(src, tmp_path / "o.mcap", calib), log=None)
+    assert dict(summary.skipped) == {"undecodable": 1}
+    assert summary.exit_code == EXIT_NOTHING
+
+
+@pytest.mark.parametrize("damage", ["truncate", "corrupt"])
+def test_damaged_input_gives_valid_output_and_nonzero_exit(tmp_path: Path, calib: Path,
+                                                           damage: str) -> None:  # fmt: skip
+    src = write_ros2(tmp_path / "in.mcap", frames(6), chunk_size=1024)
+    data = bytearray(src.read_bytes())
+    if damage == "truncate":
+        data = data[: len(data) // 2]
+    else:
+        data[len(data) // 2] ^= 0xFF
+    bad = tmp_path / "bad.mcap"
+    bad.write_bytes(bytes(data))
+    digest = hashlib.sha256(bad.read_bytes()).hexdigest()
+    out = tmp_path / "out.mcap"
+    log = io.StringIO()
+    summary = run_process(_opts(bad, out, calib), log=log)
+    assert summary.exit_code == EXIT_DAMAGED
+    assert 0 < summary.frames < 6
+    msgs, meta = _read_output(out)  # the seeking reader: a finished, indexed file
+    assert len(msgs["/cam/image_raw/keypoints"]) == summary.frames
+    run = meta["spherefast.run"][0]
+    assert (run["input_complete"], run["damaged_chunks"]) == (
+        ("false", "0") if damage == "truncate" else ("true", "1"))  # fmt: skip
+    assert "messages recovered" in log.getvalue()
+    assert hashlib.sha256(bad.read_bytes()).hexdigest() == digest
+
+
+def test_interrupt_finalises_the_output(tmp_path: Path, calib: Path) -> None:
+    src = write_ros2(tmp_path / "in.mcap", frames(6))
+    det = SphereFast(small_model(), device="cpu")
+    calls = []
+
+    class Interrupting:
+        model = det.model
+        settings = det.settings
+
+        def detect(self, image: np.ndarray):
+            calls.append(1)
+            if len(calls) == 4:
+                raise KeyboardInterrupt  # what Ctrl-C raises in the main thread
+            return det.detect(image)
+
+    out = tmp_path / "out.mcap"
+    summary = run_process(_opts(src, out, calib), log=None,
+                          detector_factory=lambda topic: Interrupting())  # fmt: skip
+    assert summary.exit_code == EXIT_INTERRUPTED and summary.interrupted
+    msgs, meta = _read_output(out)
+    assert len(msgs["/cam/image_raw/keypoints"]) == 3
+    assert meta["spherefast.run"][0]["interrupted"] == "true"
+
+
+def test_calibration_per_topic(tmp_path: Path) -> None:
+    a = write_ros2(tmp_path / "a.mcap", frames(2), topic="/left/image_raw")
+    cal = write_calib(tmp_path / "left.txt")
+    opts = ProcessOptions(input=str(a), output=str(tmp_path / "o.mcap"), device="cpu",
+                          calib={"/right/image_raw": str(cal)})  # fmt: skip
+    summary = run_process(opts, log=None)
+    assert dict(summary.skipped) == {"no-calibration": 2}
+    opts.calib = {"/left/image_raw": str(cal)}
+    assert run_process(opts, log=None).per_topic == {"/left/image_raw": 2}
+
+
+def test_parse_calib(tmp_path: Path) -> None:
+    f = write_calib(tmp_path / "c.txt")
+    assert parse_calib([str(f), "/x=y.txt"]) == {None: str(f), "/x": "y.txt"}
+    with pytest.raises(ProcessError, match="given twice for /x"):
+        parse_calib(["/x=a", "/x=b"])
+
+
+def _cli(*argv: str) -> int:
+    return main(["process", *argv])
+
+
+def test_cli_errors_and_quiet(tmp_path: Path, calib: Path, capsys) -> None:
+    src = write_ros2(tmp_path / "in.mcap", frames(2))
+    out = tmp_path / "out.mcap"
+    assert _cli(str(src), "-o", str(out), "--calib", str(calib), "--quiet", "--device", "cpu",
+                "--overlay", str(tmp_path / "o.png")) == EXIT_OK  # fmt: skip
+    assert capsys.readouterr().err == "" and (tmp_path / "o.png").stat().st_size > 0
+    cases = [
+        ((str(src), "-o", str(src), "--calib", str(calib)), "would overwrite the input"),
+        ((str(calib), "-o", str(out), "--calib", str(calib)), "is not an MCAP file"),
+        ((str(src), "-o", str(out), "--calib", str(tmp_path / "no.txt")), "cannot read"),
+        ((str(src), "-o", str(out), "--calib", str(calib), "--topic", "/nope"),
+         "topic(s) /nope not in"),
+        ((str(src), "-o", str(tmp_path / "no" / "o.mcap"), "--calib", str(calib)),
+         "cannot create"),
+    ]  # fmt: skip
+    for argv, message in cases:
+        assert _cli(*argv, "--device", "cpu") == EXIT_USAGE
+        assert message in capsys.readouterr().err
+
+
+def test_progress_bar_on_a_terminal() -> None:
+    class Tty(io.StringIO):
+        def isatty(self) -> bool:
+            return True
+
+    out = Tty()
+    bar = Progress(10, out, enabled=True)
+    bar.update(5, force=True)
+    bar.close(10)
+    text = out.getvalue()
+    assert "5/10 frames" in text and "ETA" in text and "10/10 frames" in text
+    assert text.endswith("\n")
+    silent = io.StringIO()
+    Progress(10, silent, enabled=False).update(3, force=True)
+    assert silent.getvalue() == ""
+
+
+@pytest.mark.parametrize("name", ["fisheye_foxglove", "fisheye_ros2"])
+def test_bundled_recordings(tmp_path: Path, name: str) -> None:
+    rec = REPO / "recordings" / f"{name}.mcap"
+    if not rec.exists():
+        pytest.skip("recordings/ not generated (tools/make_recordings.py)")
+    out = tmp_path / "out.mcap"
+    opts = ProcessOptions(input=str(rec), output=str(out), device="cpu",
+                          calib={None: str(REPO / "recordings" / f"{name}_calib.txt")})  # fmt: skip
+    summary = run_process(opts, log=None)
+    assert summary.exit_code == EXIT_OK and summary.frames in (30, 60)
+    assert summary.keypoints / summary.frames > 50

@@ -1,0 +1,149 @@
+"""``replay``: topic -> camera names, frame payloads per input kind, timing, real Zenoh."""
+
+from __future__ import annotations
+
+import queue
+import socket
+from pathlib import Path
+
+import numpy as np
+import pytest
+import zenoh
+from mcap_ros2.writer import Writer as Ros2Writer
+from test_mcap_fixtures import KINDS, PERIOD, T0, frames, write_kind, write_ros2
+
+from service.codec import decode_frame, split_frame
+from service.mcap_input import McapImageReader
+from service.replay import ReplayError, camera_name, frame_payload, run_replay
+from service.ros_images import ROS_IMAGE_MSGDEF, array_to_ros_image
+
+
+@pytest.mark.parametrize(("topic", "name"), [
+    ("/front/image_raw", "front"),
+    ("/rear/image_raw/compressed", "rear"),
+    ("/rig/left/image/compressed", "rig_left"),
+    ("camera", "camera"),
+    ("/image_raw", "camera"),
+    ("/a b/c:d/image", "a_b_c_d"),
+])  # fmt: skip
+def test_camera_name(topic: str, name: str) -> None:
+    assert camera_name(topic) == name
+
+
+@pytest.mark.parametrize("kind", KINDS)
+def test_frame_payload_decodes_to_the_recorded_image(tmp_path: Path, kind: str) -> None:
+    imgs = frames(2)
+    src = write_kind(kind, tmp_path / "in.mcap", imgs)
+    for i, msg in enumerate(McapImageReader(src)):
+        payload = frame_payload(msg, sequence=10 + i)
+        frame = decode_frame(payload)
+        np.testing.assert_array_equal(frame.image, imgs[i])
+        assert (frame.sequence, frame.stamp_ns, frame.frame_id) == (10 + i, msg.stamp_ns, "cam")
+        schema, _, body = split_frame(payload)
+        if kind.endswith("pb"):  # Foxglove protobuf travels byte for byte
+            assert body == msg.record.data
+        if "png" in kind:  # compressed stays compressed, never re-encoded
+            assert schema == "foxglove.CompressedImage"
+
+
+class _Publisher:
+    def __init__(self, sent: list, clock: list) -> None:
+        self.sent, self.clock = sent, clock
+        self.matching_status = type("S", (), {"matching": True})()
+
+    def put(self, payload: bytes) -> None:
+        self.sent.append((self.clock[0], payload))
+
+    def undeclare(self) -> None:
+        pass
+
+
+class _Session:
+    def __init__(self, clock: list) -> None:
+        self.sent: list = []
+        self.keys: list[str] = []
+        self.clock = clock
+
+    def declare_publisher(self, key: str) -> _Publisher:
+        self.keys.append(key)
+        return _Publisher(self.sent, self.clock)
+
+
+@pytest.mark.parametrize("rate", [1.0, 2.5, None])
+def test_original_timing_scaled_by_rate(tmp_path: Path, rate: float | None) -> None:
+    src = write_ros2(tmp_path / "in.mcap", frames(4))
+    clock = [100.0]
+
+    def sleep(dt: float) -> None:
+        clock[0] += dt
+
+    session = _Session(clock)
+    summary = run_replay(str(src), session, rate=rate, clock=lambda: clock[0], sleep=sleep,
+                         log=None)  # fmt: skip
+    assert session.keys == ["spherefast/cam/image"]
+    assert summary.published == {"cam": 4} and summary.complete
+    times = np.array([t for t, _ in session.sent]) - 100.0
+    expected = np.arange(4) * PERIOD / 1e9 / rate if rate else np.zeros(4)
+    np.testing.assert_allclose(times, expected, atol=1e-9)
+    assert [decode_frame(p).sequence for _, p in session.sent] == [0, 1, 2, 3]
+
+
+def test_replay_errors(tmp_path: Path) -> None:
+    src = write_ros2(tmp_path / "a.mcap", frames(1))
+    with pytest.raises(ReplayError, match="--rate must be positive"):
+        run_replay(str(src), _Session([0.0]), rate=0.0, log=None)
+    bad = tmp_path / "x.txt"
+    bad.write_text("not mcap")
+    with pytest.raises(ReplayError, match="is not an MCAP file"):
+        run_replay(str(bad), _Session([0.0]), log=None)
+    two = tmp_path / "two.mcap"
+    with open(two, "wb") as fh:
+        w = Ros2Writer(fh)
+        schema = w.register_msgdef("sensor_msgs/msg/Image", ROS_IMAGE_MSGDEF)
+        for topic in ("/cam/image_raw", "/cam/image"):
+            msg = array_to_ros_image(frames(1)[0], stamp_ns=T0, frame_id="cam")
+            w.write_message(topic, schema, msg, log_time=T0)
+        w.finish()
+    with pytest.raises(ReplayError, match="both map to camera 'cam'"):
+        run_replay(str(two), _Session([0.0]), rate=None, log=None)
+    summary = run_replay(str(two), _Session([0.0]), rate=None, log=None,
+                         cameras={"/cam/image": "other"})  # fmt: skip
+    assert summary.published == {"cam": 1, "other": 1}
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def _config(listen: str | None = None, connect: str | None = None) -> zenoh.Config:
+    conf = zenoh.Config()
+    conf.insert_json5("mode", '"peer"')
+    conf.insert_json5("scouting/multicast/enabled", "false")
+    if listen:
+        conf.insert_json5("listen/endpoints", f'["{listen}"]')
+    if connect:
+        conf.insert_json5("connect/endpoints", f'["{connect}"]')
+    return conf
+
+
+def test_replay_over_zenoh_loopback(tmp_path: Path) -> None:
+    imgs = frames(3)
+    src = write_kind("fg-png-pb", tmp_path / "in.mcap", imgs)
+    endpoint = f"tcp/127.0.0.1:{_free_port()}"
+    got: queue.Queue = queue.Queue()
+    with zenoh.open(_config(listen=endpoint)) as service_side:
+        sub = service_side.declare_subscriber("spherefast/*/image",
+                                              lambda s: got.put((str(s.key_expr),
+                                                                 s.payload.to_bytes())))  # fmt: skip
+        with zenoh.open(_config(connect=endpoint)) as replayer:
+            summary = run_replay(str(src), replayer, rate=None, wait_s=10.0, log=None)
+        received = [got.get(timeout=10.0) for _ in range(3)]
+        sub.undeclare()
+    assert summary.published == {"cam": 3}
+    assert {k for k, _ in received} == {"spherefast/cam/image"}
+    for i, (_, payload) in enumerate(received):
+        frame = decode_frame(payload)
+        np.testing.assert_array_equal(frame.image, imgs[i])
+        assert frame.stamp_ns == T0 + i * PERIOD + 7
