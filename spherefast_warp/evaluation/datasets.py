@@ -14,6 +14,7 @@ ground truth. The toolbox's MATLAB values are 1-based; everything here is 0-base
 from __future__ import annotations
 
 import json
+import os
 from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
@@ -30,8 +31,10 @@ _CALIBRATION = "CalibData_ALL2"
 
 
 def shared_datasets_dir() -> Path | None:
-    """``<repo>/../shared/datasets`` if it exists, else None."""
-    path = Path(__file__).resolve().parents[2].parent / "shared" / "datasets"
+    """The real third-party data sets: ``$SPHEREFAST_DATASETS`` if set, else
+    ``<repo>/../shared/datasets``; None if the folder does not exist."""
+    env = os.environ.get("SPHEREFAST_DATASETS")
+    path = Path(env) if env else Path(__file__).resolve().parents[2].parent / "shared" / "datasets"
     return path if path.is_dir() else None
 
 
