@@ -1,0 +1,205 @@
+"""``spherefast-service``: the command line of the detection service.
+
+Subcommands live in :data:`COMMANDS`: a name maps to ``(help, add_arguments, run)``.
+Adding one is a line here and two small functions in its own module.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import signal
+import sys
+import threading
+from collections.abc import Callable, Sequence
+from typing import Any
+
+log = logging.getLogger("spherefast.service")
+
+
+def _key_value(text: str) -> tuple[str, str]:
+    name, sep, value = text.partition("=")
+    if not sep or not name or not value:
+        raise argparse.ArgumentTypeError(f"expected NAME=VALUE, got {text!r}")
+    return name, value
+
+
+def _json5_value(text: str) -> tuple[str, Any]:
+    import json
+
+    name, value = _key_value(text)
+    try:
+        return name, json.loads(value)
+    except ValueError:
+        return name, value  # a bare string
+
+
+def _on_off(text: str) -> bool:
+    if text not in ("on", "off"):
+        raise argparse.ArgumentTypeError("expected on or off")
+    return text == "on"
+
+
+def add_serve_arguments(p: argparse.ArgumentParser) -> None:
+    """Flags of ``serve``: every config-file field, and the minimum scripts rely on."""
+    p.add_argument("--config", metavar="FILE", help="service TOML file")
+    p.add_argument(
+        "--camera",
+        metavar="NAME=CALIB_FILE",
+        type=_key_value,
+        action="append",
+        default=[],
+        help="serve a camera (repeatable)",
+    )
+    z = p.add_argument_group("zenoh")
+    z.add_argument("--mode", choices=("peer", "client", "router"))
+    z.add_argument(
+        "--listen",
+        metavar="ENDPOINT",
+        action="append",
+        help="listen endpoint (repeatable; default tcp/127.0.0.1:7447)",
+    )
+    z.add_argument("--connect", metavar="ENDPOINT", action="append", help="repeatable")
+    z.add_argument("--zenoh-config", metavar="FILE", help="Zenoh JSON5 config, used unchanged")
+    z.add_argument(
+        "--zenoh-option",
+        metavar="KEY=JSON",
+        type=_json5_value,
+        action="append",
+        default=[],
+        help="set any Zenoh config key, e.g. transport/auth/usrpwd/user",
+    )
+    z.add_argument("--multicast-scouting", type=_on_off, metavar="on|off")
+    d = p.add_argument_group("detector (applies to every camera)")
+    d.add_argument("--device", help="Warp device, e.g. cpu or cuda:0 (default: CUDA if any)")
+    d.add_argument("--ring")
+    d.add_argument("--threshold", type=int)
+    d.add_argument("--n", type=int)
+    d.add_argument("--max-keypoints", type=int)
+    d.add_argument("--rc", type=float)
+    d.add_argument("--k", type=float)
+    d.add_argument("--mask", metavar="FILE")
+    s = p.add_argument_group("service")
+    s.add_argument("--record", metavar="FILE", help="write keypoints to this MCAP file")
+    s.add_argument(
+        "--record-frames", action="store_true", default=None, help="also record the frames"
+    )
+    s.add_argument("--stream-queue", type=int, help="newest stream frames kept per camera")
+    s.add_argument("--request-queue", type=int, help="waiting requests per camera before busy")
+    s.add_argument("--max-pixels", type=int)
+    s.add_argument("--instance", help="name of this instance (default: Zenoh session id)")
+
+
+def config_from_args(args: argparse.Namespace) -> Any:
+    """The validated :class:`~service.config.ServiceConfig` for ``serve``'s flags.
+
+    Raises:
+        ConfigError: invalid file or flags.
+    """
+    from .config import load_config
+
+    overrides = {
+        "device": args.device,
+        "record": args.record,
+        "record_frames": args.record_frames,
+        "stream_queue": args.stream_queue,
+        "request_queue": args.request_queue,
+        "max_pixels": args.max_pixels,
+        "instance": args.instance,
+        "zenoh.mode": args.mode,
+        "zenoh.listen": args.listen,
+        "zenoh.connect": args.connect,
+        "zenoh.config_file": args.zenoh_config,
+        "zenoh.multicast_scouting": args.multicast_scouting,
+        "zenoh.options": dict(args.zenoh_option) or None,
+    }
+    for name in ("ring", "threshold", "n", "max_keypoints", "rc", "k", "mask"):
+        overrides[f"detector.{name}"] = getattr(args, name)
+    return load_config(args.config, cameras=args.camera, overrides=overrides)
+
+
+def run_serve(args: argparse.Namespace) -> int:
+    """Serve until SIGINT or SIGTERM; the recording is finalised on the way out."""
+    from .config import ConfigError
+    from .node import DetectionService
+
+    try:
+        config = config_from_args(args)
+    except ConfigError as exc:
+        log.error("%s", exc)
+        return 2
+    stop = threading.Event()
+
+    def on_signal(signum: int, _frame: Any) -> None:
+        log.info("received %s, stopping", signal.Signals(signum).name)
+        stop.set()
+
+    previous = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
+    try:
+        with DetectionService(config):
+            print("ready", flush=True)  # scripts wait for this line
+            while not stop.wait(1.0):
+                pass
+    except Exception as exc:
+        log.error("service failed: %s: %s", type(exc).__name__, exc)
+        return 1
+    finally:
+        for s, handler in previous.items():
+            signal.signal(s, handler)
+    return 0
+
+
+def _add_bench(p: argparse.ArgumentParser) -> None:
+    from .bench import add_arguments
+
+    add_arguments(p)
+
+
+def _run_bench(args: argparse.Namespace) -> int:
+    from .bench import run
+
+    return run(args)
+
+
+def _lazy(name: str) -> tuple[Callable[[Any], None], Callable[[Any], int]]:
+    """``add_<name>_arguments`` and ``<name>_main`` of ``service.<name>``, imported on use."""
+    import importlib
+
+    def mod() -> Any:
+        return importlib.import_module(f"service.{name}")
+
+    return (lambda p: mod().__dict__[f"add_{name}_arguments"](p),
+            lambda args: mod().__dict__[f"{name}_main"](args))  # fmt: skip
+
+
+#: name -> (help, add_arguments(parser), run(args) -> exit code)
+COMMANDS: dict[
+    str, tuple[str, Callable[[argparse.ArgumentParser], None], Callable[[argparse.Namespace], int]]
+] = {
+    "serve": ("run the detection service", add_serve_arguments, run_serve),
+    "bench": ("latency and throughput against in-process detect", _add_bench, _run_bench),
+    "process": ("detect corners in an MCAP recording", *_lazy("process")),
+    "replay": ("publish an MCAP recording's frames to the service", *_lazy("replay")),
+}
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Entry point of ``spherefast-service``."""
+    parser = argparse.ArgumentParser(prog="spherefast-service", description=__doc__.splitlines()[0])
+    parser.add_argument("--log-level", default="INFO", help="DEBUG, INFO, WARNING, ERROR")
+    sub = parser.add_subparsers(dest="command", required=True)
+    argv = list(sys.argv[1:] if argv is None else argv)
+    chosen = next((a for a in argv if a in COMMANDS), None)
+    for name, (help_text, add_arguments, _) in COMMANDS.items():
+        sub_parser = sub.add_parser(name, help=help_text, description=help_text)
+        if name == chosen:  # only the command that runs imports its module (and its deps)
+            add_arguments(sub_parser)
+    args = parser.parse_args(argv)
+    logging.basicConfig(
+        level=args.log_level.upper(), format="%(asctime)s %(levelname)s %(name)s: %(message)s"
+    )
+    return COMMANDS[args.command][2](args)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,58 @@
+"""Wire codecs of the detection service: pure ``bytes <-> arrays`` functions, no I/O.
+
+Three payloads travel on the Zenoh key expressions (the byte layouts are documented in
+``docs/readme/service.md``):
+
+* **frames**: a 16-byte envelope (magic ``SFFR``, version, kind, sequence number) followed
+  by a Foxglove ``foxglove.RawImage`` or ``foxglove.CompressedImage`` protobuf message,
+  byte for byte the message an MCAP recording holds;
+* **keypoints**: ``SFKP``, a little-endian binary header, the frame id, the detector
+  settings as JSON, then ``N x 6`` float32 ``(x, y, bx, by, bz, score)``;
+* **error replies**: a small JSON object ``{"code": ..., "message": ...}``.
+
+Every decoder validates its input before it allocates for it and raises
+:class:`CodecError` with a machine-readable :class:`ErrorCode`.
+"""
+
+from .errors import CodecError, ErrorCode, decode_error, encode_error
+from .frames import (
+    COMPRESSED_SCHEMA,
+    DEFAULT_MAX_PIXELS,
+    RAW_SCHEMA,
+    Frame,
+    compressed_size_wh,
+    decode_frame,
+    encode_compressed_frame,
+    encode_raw_frame,
+    split_frame,
+    wrap_frame_message,
+)
+from .keypoints import (
+    KEYPOINT_FIELDS,
+    TIMING_FIELDS,
+    KeypointsMessage,
+    decode_keypoints,
+    encode_keypoints,
+)
+
+__all__ = [
+    "COMPRESSED_SCHEMA",
+    "DEFAULT_MAX_PIXELS",
+    "KEYPOINT_FIELDS",
+    "RAW_SCHEMA",
+    "TIMING_FIELDS",
+    "CodecError",
+    "ErrorCode",
+    "Frame",
+    "KeypointsMessage",
+    "compressed_size_wh",
+    "decode_error",
+    "decode_frame",
+    "decode_keypoints",
+    "encode_compressed_frame",
+    "encode_error",
+    "encode_keypoints",
+    "encode_raw_frame",
+    "split_frame",
+    "wrap_frame_message",
+]

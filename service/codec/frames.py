@@ -1,0 +1,301 @@
+"""Frame codec: an ``SFFR`` envelope around a Foxglove RawImage/CompressedImage protobuf.
+
+Envelope (16 bytes, little-endian): magic ``SFFR``, version u16, kind u8 (1 = raw,
+2 = compressed), reserved u8, sequence u64; then the protobuf message, byte for byte what an
+MCAP recording of the frame holds. Decoding validates sizes before it allocates.
+"""
+
+from __future__ import annotations
+
+import struct
+from dataclasses import dataclass, field
+
+import cv2
+import numpy as np
+from foxglove_schemas_protobuf.CompressedImage_pb2 import CompressedImage
+from foxglove_schemas_protobuf.RawImage_pb2 import RawImage
+from google.protobuf.message import DecodeError
+
+from .errors import CodecError, ErrorCode
+
+# Pixel cap for a decoded frame (a 8192 x 8192 image): a PNG of a few KB can claim
+# gigapixels, so compressed headers are checked against it before anything is decoded.
+DEFAULT_MAX_PIXELS = 1 << 26
+
+FRAME_MAGIC = b"SFFR"
+FRAME_VERSION = 1
+_FRAME_HEADER = struct.Struct("<4sHBBQ")  # magic, version, kind, reserved, sequence
+RAW_SCHEMA = "foxglove.RawImage"
+COMPRESSED_SCHEMA = "foxglove.CompressedImage"
+_KIND_TO_SCHEMA = {1: RAW_SCHEMA, 2: COMPRESSED_SCHEMA}
+_SCHEMA_TO_KIND = {v: k for k, v in _KIND_TO_SCHEMA.items()}
+
+# Raw encodings -> (channels, bytes per channel); rgb8 is swapped to the detector's BGR.
+_RAW_ENCODINGS = {
+    "mono8": (1, 1),
+    "8UC1": (1, 1),
+    "bgr8": (3, 1),
+    "rgb8": (3, 1),
+    "8UC3": (3, 1),
+    "mono16": (1, 2),
+    "16UC1": (1, 2),
+}
+_COMPRESSED_FORMATS = {"png": "png", "jpeg": "jpeg", "jpg": "jpeg"}
+_JPEG_SOF = {0xC0, 0xC1, 0xC2, 0xC3, 0xC5, 0xC6, 0xC7, 0xC9, 0xCA, 0xCB, 0xCD, 0xCE, 0xCF}
+
+
+@dataclass(frozen=True, eq=False)
+class Frame:
+    """A decoded camera frame.
+
+    Attributes:
+        image: uint8 ``[H, W]`` (mono) or ``[H, W, 3]`` (BGR), C-contiguous.
+        frame_id: the Foxglove ``frame_id`` (coordinate frame of the camera).
+        sequence: the sender's frame counter, echoed in the keypoints.
+        stamp_ns: capture time, nanoseconds since the Unix epoch.
+        schema: ``"foxglove.RawImage"`` or ``"foxglove.CompressedImage"``.
+        encoding: the wire encoding (``"mono8"``, ``"rgb8"``, ``"png"``, ...).
+        message: the protobuf bytes exactly as received (what a recording stores).
+    """
+
+    image: np.ndarray = field(repr=False)
+    frame_id: str = ""
+    sequence: int = 0
+    stamp_ns: int = 0
+    schema: str = RAW_SCHEMA
+    encoding: str = "mono8"
+    message: bytes = field(default=b"", repr=False)
+
+
+def wrap_frame_message(schema: str, message: bytes, *, sequence: int = 0) -> bytes:
+    """Put the envelope in front of serialised Foxglove image bytes (e.g. from an MCAP file).
+
+    Raises:
+        CodecError: ``unsupported_encoding`` for a schema other than the two image types,
+            ``bad_frame`` for a sequence number outside u64.
+    """
+    kind = _SCHEMA_TO_KIND.get(schema)
+    if kind is None:
+        raise CodecError(ErrorCode.UNSUPPORTED_ENCODING, f"schema {schema!r} is not an image")
+    if not 0 <= sequence < 1 << 64:
+        raise CodecError(ErrorCode.BAD_FRAME, f"sequence {sequence} does not fit in u64")
+    return _FRAME_HEADER.pack(FRAME_MAGIC, FRAME_VERSION, kind, 0, sequence) + bytes(message)
+
+
+def split_frame(payload: bytes) -> tuple[str, int, bytes]:
+    """Read the envelope: ``(schema, sequence, protobuf message bytes)``, nothing decoded.
+
+    Raises:
+        CodecError: ``bad_frame`` for a short payload, wrong magic or unknown kind.
+    """
+    if len(payload) < _FRAME_HEADER.size:
+        raise CodecError(ErrorCode.BAD_FRAME, f"frame payload is {len(payload)} bytes, too short")
+    magic, version, kind, _, sequence = _FRAME_HEADER.unpack_from(payload)
+    if magic != FRAME_MAGIC:
+        raise CodecError(ErrorCode.BAD_FRAME, f"frame magic is {magic!r}, expected {FRAME_MAGIC!r}")
+    if version != FRAME_VERSION:
+        raise CodecError(
+            ErrorCode.BAD_FRAME, f"frame version is {version}, this build reads {FRAME_VERSION}"
+        )
+    if kind not in _KIND_TO_SCHEMA:
+        raise CodecError(
+            ErrorCode.BAD_FRAME, f"frame kind {kind} is neither raw (1) nor compressed (2)"
+        )
+    return _KIND_TO_SCHEMA[kind], sequence, bytes(payload[_FRAME_HEADER.size :])
+
+
+def encode_raw_frame(
+    image: np.ndarray,
+    *,
+    frame_id: str = "",
+    sequence: int = 0,
+    stamp_ns: int = 0,
+    encoding: str | None = None,
+) -> bytes:
+    """Serialise an image as an enveloped ``foxglove.RawImage``.
+
+    Args:
+        image: uint8 ``[H, W]`` (mono8), uint8 ``[H, W, 3]`` (BGR, or RGB with
+            ``encoding="rgb8"``) or uint16 ``[H, W]`` (mono16, little-endian).
+        frame_id, sequence, stamp_ns: metadata echoed in the keypoints.
+        encoding: override of the encoding inferred from the shape and dtype.
+
+    Raises:
+        CodecError: ``unsupported_encoding`` for other shapes or dtypes.
+
+    Example:
+        >>> payload = encode_raw_frame(np.zeros((2, 3), np.uint8), sequence=7)
+        >>> decode_frame(payload).sequence, decode_frame(payload).image.shape
+        (7, (2, 3))
+    """
+    image = np.asarray(image)
+    inferred = {(2, "uint8"): "mono8", (3, "uint8"): "bgr8", (2, "uint16"): "mono16"}
+    enc = encoding or inferred.get((image.ndim, image.dtype.name))
+    if enc not in _RAW_ENCODINGS or (image.ndim == 3 and image.shape[2] != 3):
+        raise CodecError(
+            ErrorCode.UNSUPPORTED_ENCODING,
+            f"cannot send a {image.dtype} image of shape {image.shape} as {enc or 'raw'}",
+        )
+    data = np.ascontiguousarray(image, dtype="<u2" if _RAW_ENCODINGS[enc][1] == 2 else np.uint8)
+    msg = RawImage(frame_id=frame_id, width=image.shape[1], height=image.shape[0], encoding=enc)
+    msg.step = data.strides[0]
+    msg.data = data.tobytes()
+    msg.timestamp.FromNanoseconds(int(stamp_ns))
+    return wrap_frame_message(RAW_SCHEMA, msg.SerializeToString(), sequence=sequence)
+
+
+def encode_compressed_frame(
+    image: np.ndarray,
+    format: str = "png",
+    *,
+    frame_id: str = "",
+    sequence: int = 0,
+    stamp_ns: int = 0,
+    quality: int = 95,
+) -> bytes:
+    """Serialise an image (uint8 mono or BGR) as an enveloped ``foxglove.CompressedImage``.
+
+    Raises:
+        CodecError: ``unsupported_encoding`` for a format other than png/jpeg, or an
+            image OpenCV cannot encode.
+    """
+    fmt = _COMPRESSED_FORMATS.get(format.lower())
+    if fmt is None:
+        raise CodecError(ErrorCode.UNSUPPORTED_ENCODING, f"format {format!r} is not png or jpeg")
+    params = [cv2.IMWRITE_JPEG_QUALITY, int(quality)] if fmt == "jpeg" else []
+    ok, buf = cv2.imencode("." + fmt, np.asarray(image), params)
+    if not ok:
+        raise CodecError(
+            ErrorCode.UNSUPPORTED_ENCODING, f"OpenCV cannot encode this image as {fmt}"
+        )
+    msg = CompressedImage(frame_id=frame_id, format=fmt, data=buf.tobytes())
+    msg.timestamp.FromNanoseconds(int(stamp_ns))
+    return wrap_frame_message(COMPRESSED_SCHEMA, msg.SerializeToString(), sequence=sequence)
+
+
+def decode_frame(payload: bytes, *, max_pixels: int = DEFAULT_MAX_PIXELS) -> Frame:
+    """Decode an enveloped Foxglove image into a detector-ready uint8 image.
+
+    mono16 is scaled to 8 bits (``v >> 8``), rgb8 swapped to BGR, an alpha channel dropped.
+
+    Args:
+        payload: envelope + protobuf bytes, as published on ``spherefast/<camera>/image``.
+        max_pixels: largest ``width * height`` accepted, checked before decoding.
+
+    Raises:
+        CodecError: ``bad_frame`` (malformed), ``unsupported_encoding`` or ``too_large``.
+    """
+    schema, sequence, message = split_frame(payload)
+    try:
+        msg = (
+            RawImage.FromString(message)
+            if schema == RAW_SCHEMA
+            else CompressedImage.FromString(message)
+        )
+    except DecodeError as exc:
+        raise CodecError(ErrorCode.BAD_FRAME, f"{schema} protobuf does not parse: {exc}") from exc
+    if schema == RAW_SCHEMA:
+        image, encoding = _decode_raw(msg, max_pixels), msg.encoding
+    else:
+        image, encoding = _decode_compressed(msg, max_pixels)
+    return Frame(
+        image=image,
+        frame_id=msg.frame_id,
+        sequence=sequence,
+        stamp_ns=msg.timestamp.ToNanoseconds(),
+        schema=schema,
+        encoding=encoding,
+        message=message,
+    )
+
+
+def _check_pixels(width: int, height: int, max_pixels: int) -> None:
+    if width <= 0 or height <= 0:
+        raise CodecError(ErrorCode.BAD_FRAME, f"image size {width}x{height} is empty")
+    if width * height > max_pixels:
+        raise CodecError(
+            ErrorCode.TOO_LARGE, f"image is {width}x{height}, more than {max_pixels} pixels"
+        )
+
+
+def _decode_raw(msg: RawImage, max_pixels: int) -> np.ndarray:
+    if msg.encoding not in _RAW_ENCODINGS:
+        raise CodecError(
+            ErrorCode.UNSUPPORTED_ENCODING,
+            f"raw encoding {msg.encoding!r} is not one of {sorted(_RAW_ENCODINGS)}",
+        )
+    w, h, step = msg.width, msg.height, msg.step
+    _check_pixels(w, h, max_pixels)
+    channels, depth = _RAW_ENCODINGS[msg.encoding]
+    row = w * channels * depth
+    if step < row:
+        raise CodecError(
+            ErrorCode.BAD_FRAME,
+            f"step {step} is less than a {msg.encoding} row of {w} px ({row} bytes)",
+        )
+    if len(msg.data) != step * h:
+        raise CodecError(
+            ErrorCode.BAD_FRAME,
+            f"data is {len(msg.data)} bytes but step x height is {step} x {h} = {step * h}",
+        )
+    rows = np.frombuffer(msg.data, np.uint8).reshape(h, step)[:, :row]
+    if depth == 2:
+        return (np.ascontiguousarray(rows).view("<u2") >> 8).astype(np.uint8)
+    image = rows.reshape(h, w, channels) if channels == 3 else rows
+    if msg.encoding == "rgb8":
+        image = image[..., ::-1]
+    return np.ascontiguousarray(image)
+
+
+def compressed_size_wh(data: bytes, fmt: str) -> tuple[int, int]:
+    """Width and height from a PNG or JPEG header, without decoding the pixels.
+
+    Raises:
+        CodecError: ``bad_frame`` if the header is missing, truncated or of the other format.
+    """
+    if fmt == "png":
+        if data[:8] != b"\x89PNG\r\n\x1a\n" or data[12:16] != b"IHDR" or len(data) < 24:
+            raise CodecError(ErrorCode.BAD_FRAME, "format is png but the data has no PNG header")
+        return struct.unpack(">II", data[16:24])
+    if data[:2] != b"\xff\xd8":
+        raise CodecError(ErrorCode.BAD_FRAME, "format is jpeg but the data has no JPEG header")
+    i = 2
+    while i + 4 <= len(data):
+        if data[i] != 0xFF:
+            raise CodecError(ErrorCode.BAD_FRAME, f"JPEG marker expected at byte {i}")
+        marker = data[i + 1]
+        if marker == 0xFF:  # fill byte
+            i += 1
+            continue
+        if marker in _JPEG_SOF and i + 9 <= len(data):
+            height, width = struct.unpack(">HH", data[i + 5 : i + 9])
+            return width, height
+        if marker == 0xDA:
+            break
+        if 0xD0 <= marker <= 0xD8 or marker == 0x01:
+            i += 2
+            continue
+        i += 2 + struct.unpack(">H", data[i + 2 : i + 4])[0]
+    raise CodecError(ErrorCode.BAD_FRAME, "JPEG data has no frame header (SOF) before its scan")
+
+
+def _decode_compressed(msg: CompressedImage, max_pixels: int) -> tuple[np.ndarray, str]:
+    fmt = _COMPRESSED_FORMATS.get(msg.format.lower())
+    if fmt is None:
+        raise CodecError(
+            ErrorCode.UNSUPPORTED_ENCODING, f"compressed format {msg.format!r} is not png or jpeg"
+        )
+    width, height = compressed_size_wh(msg.data, fmt)
+    _check_pixels(width, height, max_pixels)
+    image = cv2.imdecode(np.frombuffer(msg.data, np.uint8), cv2.IMREAD_UNCHANGED)
+    if image is None or image.shape[:2] != (height, width):
+        raise CodecError(ErrorCode.BAD_FRAME, f"{fmt} data of {width}x{height} does not decode")
+    if image.dtype == np.uint16:
+        image = (image >> 8).astype(np.uint8)
+    if image.dtype != np.uint8:
+        raise CodecError(ErrorCode.UNSUPPORTED_ENCODING, f"{fmt} pixels are {image.dtype}")
+    if image.ndim == 3 and image.shape[2] == 4:
+        image = cv2.cvtColor(image, cv2.COLOR_BGRA2BGR)
+    elif image.ndim == 3 and image.shape[2] == 1:
+        image = image[..., 0]
+    return np.ascontiguousarray(image), fmt

@@ -1,0 +1,376 @@
+"""Service configuration: a TOML file, overridden by command-line flags, validated up front.
+
+Example ``service.toml``::
+
+    device = "cuda:0"            # omit: CUDA when present, else CPU
+    record = "out.mcap"          # optional; record_frames = true adds the images
+
+    [zenoh]
+    mode = "peer"                # peer | client | router
+    listen = ["tcp/127.0.0.1:7447"]
+    connect = []
+    config_file = "zenoh.json5"  # optional, passed to Zenoh unchanged (TLS, auth, ACL)
+    multicast_scouting = false
+    options = { "transport/shared_memory/enabled" = true }   # any Zenoh key, JSON value
+
+    [detector]                   # defaults for every camera
+    threshold = 20
+    n = 9
+
+    [[cameras]]
+    id = "front"
+    calibration = "front_calib.txt"   # OCamCalib text, or JSON of a model's params()
+    ring = "lens"
+    threshold = 25
+    max_keypoints = 5000
+    mask = "front_mask.png"           # non-zero where detection is allowed
+
+Relative paths are resolved against the TOML file's folder. Precedence: command-line
+flags > the camera's table > ``[detector]`` > built-in defaults.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import re
+from collections.abc import Iterable, Mapping
+from dataclasses import dataclass, field, fields, replace
+from pathlib import Path
+from typing import Any
+
+import cv2
+import numpy as np
+import tomllib
+import zenoh
+
+from spherefast_warp.camera import CameraModel, from_params, load
+from spherefast_warp.errors import CalibrationError
+
+DEFAULT_LISTEN = "tcp/127.0.0.1:7447"
+_CAMERA_ID = re.compile(r"^[A-Za-z0-9_][A-Za-z0-9_.-]{0,63}$")
+_MODES = ("peer", "client", "router")
+
+
+class ConfigError(ValueError):
+    """A configuration file or flag is missing, malformed or inconsistent."""
+
+
+@dataclass(frozen=True)
+class CameraConfig:
+    """One camera the service detects on.
+
+    Attributes:
+        id: the camera's name, a single Zenoh key chunk (``spherefast/<id>/...``).
+        calibration: OCamCalib ``calib_results.txt`` or a ``.json`` of ``model.params()``.
+        ring, threshold, n, max_keypoints, rc, k: detector options (None: its default).
+        mask: optional image file, non-zero where detection is allowed.
+    """
+
+    id: str
+    calibration: Path
+    ring: str | None = None
+    threshold: int | None = None
+    n: int | None = None
+    max_keypoints: int | None = None
+    rc: float | None = None
+    k: float | None = None
+    mask: Path | None = None
+
+    def detector_options(self) -> dict[str, Any]:
+        """Keyword arguments for ``SphereFast`` (without model, mask and device)."""
+        names = ("ring", "threshold", "n", "max_keypoints", "rc", "k")
+        return {n: getattr(self, n) for n in names if getattr(self, n) is not None}
+
+
+_DETECTOR_KEYS = ("ring", "threshold", "n", "max_keypoints", "rc", "k", "mask")
+
+
+@dataclass(frozen=True)
+class ZenohSettings:
+    """How to open the Zenoh session; None fields leave Zenoh's (or the file's) value.
+
+    Attributes:
+        mode: "peer", "client" or "router".
+        listen, connect: endpoints such as ``tcp/127.0.0.1:7447``.
+        config_file: a Zenoh JSON5 configuration, loaded first and passed through unchanged.
+        multicast_scouting: turn UDP multicast discovery on or off.
+        options: extra ``key/path -> JSON value`` insertions (``Config.insert_json5``).
+    """
+
+    mode: str | None = None
+    listen: tuple[str, ...] | None = None
+    connect: tuple[str, ...] | None = None
+    config_file: Path | None = None
+    multicast_scouting: bool | None = None
+    options: tuple[tuple[str, Any], ...] = ()
+
+    def to_zenoh(
+        self, *, default_mode: str = "peer", default_listen: Iterable[str] = ()
+    ) -> zenoh.Config:
+        """Build the ``zenoh.Config``. Defaults apply only when no config file is given.
+
+        Raises:
+            ConfigError: the file does not load or a value is rejected by Zenoh.
+        """
+        try:
+            if self.config_file is not None:
+                conf = zenoh.Config.from_file(str(self.config_file))
+                mode, listen = self.mode, self.listen
+            else:
+                conf = zenoh.Config()
+                mode = self.mode or default_mode
+                listen = self.listen
+                if listen is None and mode != "client":  # a client never listens
+                    listen = tuple(default_listen)
+            if mode is not None:
+                conf.insert_json5("mode", json.dumps(mode))
+            if listen:
+                conf.insert_json5("listen/endpoints", json.dumps(list(listen)))
+            if self.connect:
+                conf.insert_json5("connect/endpoints", json.dumps(list(self.connect)))
+            if self.multicast_scouting is not None:
+                conf.insert_json5("scouting/multicast/enabled", json.dumps(self.multicast_scouting))
+            for key, value in self.options:
+                conf.insert_json5(key, json.dumps(value))
+        except zenoh.ZError as exc:
+            raise ConfigError(f"invalid Zenoh configuration: {exc}") from exc
+        return conf
+
+
+@dataclass(frozen=True)
+class ServiceConfig:
+    """Everything ``spherefast-service serve`` needs.
+
+    Attributes:
+        cameras: at least one camera, unique ids.
+        device: Warp device for every detector (None: CUDA when present).
+        zenoh: session settings (default: a peer listening on ``tcp/127.0.0.1:7447``).
+        record, record_frames: MCAP output of every processed frame.
+        stream_queue: frames kept per camera on the stream path (older ones are dropped).
+        request_queue: queries in flight per camera before new ones get ``busy``.
+        max_pixels: largest frame accepted (checked before decoding).
+        instance: name of this service instance (default: the Zenoh session id).
+    """
+
+    cameras: tuple[CameraConfig, ...]
+    device: str | None = None
+    zenoh: ZenohSettings = field(default_factory=ZenohSettings)
+    record: Path | None = None
+    record_frames: bool = False
+    stream_queue: int = 2
+    request_queue: int = 16
+    max_pixels: int = 1 << 26
+    instance: str | None = None
+
+
+def _typed(value: Any, kind: type | tuple[type, ...], where: str) -> Any:
+    ok = isinstance(value, kind) and not (isinstance(value, bool) and kind in (int, float))
+    if not ok:
+        names = kind.__name__ if isinstance(kind, type) else " or ".join(k.__name__ for k in kind)
+        raise ConfigError(f"{where} must be {names}, got {value!r}")
+    return value
+
+
+def _check_keys(table: Mapping[str, Any], allowed: Iterable[str], where: str) -> None:
+    unknown = sorted(set(table) - set(allowed))
+    if unknown:
+        raise ConfigError(f"unknown key(s) {unknown} in {where}; allowed: {sorted(allowed)}")
+
+
+def _path(value: Any, base: Path, where: str) -> Path:
+    p = Path(_typed(value, (str, os.PathLike), where))
+    return p if p.is_absolute() else base / p
+
+
+def _endpoints(value: Any, where: str) -> tuple[str, ...]:
+    items = [value] if isinstance(value, str) else _typed(value, (list, tuple), where)
+    return tuple(_typed(v, str, f"{where}[]") for v in items)
+
+
+def _camera(table: Mapping[str, Any], defaults: Mapping[str, Any], base: Path) -> CameraConfig:
+    where = f"camera {table.get('id', '?')!r}"
+    _check_keys(table, ("id", "calibration", *_DETECTOR_KEYS), where)
+    cam_id = _typed(table.get("id"), str, f"{where}: id")
+    if not _CAMERA_ID.match(cam_id):
+        raise ConfigError(f"camera id {cam_id!r} must match {_CAMERA_ID.pattern} (a key chunk)")
+    if "calibration" not in table:
+        raise ConfigError(f"{where} has no calibration file")
+    merged = {**defaults, **{k: v for k, v in table.items() if k in _DETECTOR_KEYS}}
+    opts: dict[str, Any] = {}
+    for key, kind in (
+        ("ring", str),
+        ("threshold", int),
+        ("n", int),
+        ("max_keypoints", int),
+        ("rc", (int, float)),
+        ("k", (int, float)),
+    ):
+        if merged.get(key) is not None:
+            opts[key] = _typed(merged[key], kind, f"{where}: {key}")
+    mask = merged.get("mask")
+    return CameraConfig(
+        id=cam_id,
+        calibration=_path(table["calibration"], base, f"{where}: calibration"),
+        mask=None if mask is None else _path(mask, base, f"{where}: mask"),
+        **opts,
+    )
+
+
+def load_config(
+    path: str | os.PathLike[str] | None = None,
+    *,
+    cameras: Iterable[tuple[str, str]] = (),
+    overrides: Mapping[str, Any] | None = None,
+) -> ServiceConfig:
+    """Read ``path`` (TOML), apply command-line values, validate.
+
+    Args:
+        path: the TOML file, or None for flags only.
+        cameras: ``(id, calibration file)`` pairs from ``--camera``; an existing id gets
+            the new calibration, a new id is added.
+        overrides: flag values by dotted key (``"device"``, ``"zenoh.listen"``,
+            ``"detector.threshold"``, ...); None values are ignored.
+
+    Raises:
+        ConfigError: unreadable TOML, an unknown key, a wrong type or value, no camera,
+            a duplicate camera id or a missing file.
+    """
+    data: dict[str, Any] = {}
+    base = Path.cwd()
+    if path is not None:
+        try:
+            with open(path, "rb") as fh:
+                data = tomllib.load(fh)
+        except (OSError, tomllib.TOMLDecodeError) as exc:
+            raise ConfigError(f"cannot read config {path}: {exc}") from exc
+        base = Path(path).resolve().parent
+    top = {f.name for f in fields(ServiceConfig)} | {"detector"}
+    _check_keys(data, top, str(path or "config"))
+    zt = dict(_typed(data.get("zenoh", {}), dict, "[zenoh]"))
+    dt = dict(_typed(data.get("detector", {}), dict, "[detector]"))
+    _check_keys(zt, [f.name for f in fields(ZenohSettings)], "[zenoh]")
+    _check_keys(dt, _DETECTOR_KEYS, "[detector]")
+    cams = [dict(_typed(c, dict, "[[cameras]]")) for c in data.get("cameras", [])]
+    for key, value in (overrides or {}).items():
+        if value is None:
+            continue
+        section, _, name = key.rpartition(".")
+        target = {"": data, "zenoh": zt, "detector": dt}.get(section)
+        if target is None:
+            raise ConfigError(f"unknown override {key!r}")
+        if name == "options" and isinstance(value, dict):
+            value = {**_typed(target.get("options", {}), dict, "zenoh.options"), **value}
+        target[name] = value
+    for cam_id, calib in cameras:
+        found = [c for c in cams if c.get("id") == cam_id]
+        if found:
+            found[0]["calibration"] = calib
+        else:
+            cams.append({"id": cam_id, "calibration": str(Path(calib).resolve())})
+    # Flags beat camera tables: re-apply command-line detector values over each camera.
+    flag_det = {
+        k.split(".", 1)[1]: v
+        for k, v in (overrides or {}).items()
+        if k.startswith("detector.") and v is not None
+    }
+    cams = [{**c, **flag_det} for c in cams]
+    return _validate(data, zt, dt, cams, base)
+
+
+def _validate(
+    data: dict[str, Any],
+    zt: dict[str, Any],
+    dt: dict[str, Any],
+    cams: list[dict[str, Any]],
+    base: Path,
+) -> ServiceConfig:
+    cameras = tuple(_camera(c, dt, base) for c in cams)
+    if not cameras:
+        raise ConfigError("no camera configured: add [[cameras]] or --camera NAME=CALIB_FILE")
+    ids = [c.id for c in cameras]
+    dupes = sorted({i for i in ids if ids.count(i) > 1})
+    if dupes:
+        raise ConfigError(f"camera id(s) {dupes} appear more than once")
+    for cam in cameras:
+        for p in (cam.calibration, cam.mask):
+            if p is not None and not p.is_file():
+                raise ConfigError(f"camera {cam.id!r}: file {p} does not exist")
+    mode = zt.get("mode")
+    if mode is not None and mode not in _MODES:
+        raise ConfigError(f"zenoh mode must be one of {_MODES}, got {mode!r}")
+    options = _typed(zt.get("options", {}), dict, "zenoh.options")
+    zenoh_settings = ZenohSettings(
+        mode=mode,
+        listen=None if zt.get("listen") is None else _endpoints(zt["listen"], "zenoh.listen"),
+        connect=None if zt.get("connect") is None else _endpoints(zt["connect"], "zenoh.connect"),
+        config_file=None
+        if zt.get("config_file") is None
+        else _path(zt["config_file"], base, "zenoh.config_file"),
+        multicast_scouting=None
+        if zt.get("multicast_scouting") is None
+        else _typed(zt["multicast_scouting"], bool, "zenoh.multicast_scouting"),
+        options=tuple((str(k), v) for k, v in options.items()),
+    )
+    if zenoh_settings.config_file is not None and not zenoh_settings.config_file.is_file():
+        raise ConfigError(f"zenoh config file {zenoh_settings.config_file} does not exist")
+    cfg = ServiceConfig(cameras=cameras, zenoh=zenoh_settings)
+    updates: dict[str, Any] = {}
+    if data.get("device") is not None:
+        updates["device"] = _typed(data["device"], str, "device")
+    if data.get("record") is not None:
+        updates["record"] = _path(data["record"], base, "record")
+    if data.get("record_frames") is not None:
+        updates["record_frames"] = _typed(data["record_frames"], bool, "record_frames")
+    if data.get("instance") is not None:
+        inst = _typed(data["instance"], str, "instance")
+        if not _CAMERA_ID.match(inst):
+            raise ConfigError(f"instance {inst!r} must match {_CAMERA_ID.pattern}")
+        updates["instance"] = inst
+    for key in ("stream_queue", "request_queue", "max_pixels"):
+        if data.get(key) is not None:
+            value = _typed(data[key], int, key)
+            if value < 1:
+                raise ConfigError(f"{key} must be at least 1, got {value}")
+            updates[key] = value
+    return replace(cfg, **updates)
+
+
+def load_camera_model(path: str | os.PathLike[str]) -> CameraModel:
+    """Read a calibration file into a camera model.
+
+    A ``.json`` holding a model's ``params()`` (``type``, ``size_hw``, ...) is rebuilt with
+    ``from_params``; anything else goes to ``spherefast_warp.camera.load`` (OCamCalib,
+    OpenCV, ROS, Kalibr, Basalt).
+
+    Raises:
+        CalibrationError: unreadable or malformed file, or an unknown model type.
+    """
+    path = Path(path)
+    if path.suffix.lower() == ".json":
+        try:
+            data = json.loads(path.read_text(encoding="utf-8"))
+        except (OSError, ValueError) as exc:
+            raise CalibrationError(f"cannot read calibration {path}: {exc}") from exc
+        if isinstance(data, dict) and "type" in data and "size_hw" in data:
+            try:
+                return from_params(data)
+            except (TypeError, ValueError) as exc:
+                raise CalibrationError(f"{path}: {exc}") from exc
+    return load(path)
+
+
+def load_mask(path: str | os.PathLike[str], size_hw: tuple[int, int]) -> np.ndarray:
+    """Read a mask image as uint8 ``[H, W]`` (1 where detection is allowed).
+
+    Raises:
+        ConfigError: unreadable, or not the camera's size.
+    """
+    img = cv2.imread(str(path), cv2.IMREAD_GRAYSCALE)
+    if img is None:
+        raise ConfigError(f"cannot read mask image {path}")
+    if img.shape != tuple(size_hw):
+        raise ConfigError(
+            f"mask {path} is {img.shape[1]}x{img.shape[0]}, camera is {size_hw[1]}x{size_hw[0]}"
+        )
+    return (img > 0).astype(np.uint8)

@@ -1,0 +1,106 @@
+"""The per-camera pipeline on its own (a fake detector and sink, no Zenoh)."""
+
+from __future__ import annotations
+
+import queue
+import threading
+from types import SimpleNamespace
+
+import numpy as np
+
+from service.codec import ErrorCode, decode_keypoints, encode_raw_frame
+from service.pipeline import CameraPipeline, Job
+
+SIZE_HW = (8, 10)
+
+
+class FakeDetector:
+    """Returns one keypoint at (sequence-dependent) pixel; waits on ``gate``."""
+
+    def __init__(self) -> None:
+        self.model = SimpleNamespace(size_hw=SIZE_HW)
+        self.settings = {"threshold": 20, "n": 9}
+        self.gate = threading.Event()
+        self.gate.set()
+        self.entered: queue.Queue = queue.Queue()
+
+    def detect(self, image, threshold=None, n=None):
+        self.entered.put(1)
+        self.gate.wait(10)
+        value = float(image[0, 0])
+        return SimpleNamespace(
+            xy=np.array([[value, 0.0]], np.float32),
+            bearings=np.array([[0.0, 0.0, 1.0]], np.float32),
+            scores=np.array([threshold or 20], np.float32),
+            truncated=False,
+            image_size_hw=SIZE_HW,
+        )
+
+
+class QueueSink:
+    def __init__(self) -> None:
+        self.out: queue.Queue = queue.Queue()
+
+    def deliver(self, camera, job, payload):
+        self.out.put(("ok", job.token, decode_keypoints(payload)))
+
+    def fail(self, camera, job, code, message):
+        self.out.put(("err", job.token, code))
+
+
+def frame(value: int, seq: int) -> bytes:
+    return encode_raw_frame(np.full(SIZE_HW, value, np.uint8), sequence=seq)
+
+
+def test_close_answers_everything_queued_then_refuses():
+    det, sink = FakeDetector(), QueueSink()
+    pipe = CameraPipeline("cam", det, sink, request_queue=8)
+    det.gate.clear()
+    for i in range(5):
+        assert pipe.submit_request(Job("request", frame(i, i), token=i)) is None
+    det.entered.get(timeout=10)
+    closer = threading.Thread(target=pipe.close)
+    closer.start()
+    det.gate.set()
+    closer.join(10)
+    results = [sink.out.get(timeout=5) for _ in range(5)]
+    assert [(kind, tok, k.sequence) for kind, tok, k in results] == [("ok", i, i) for i in range(5)]
+    assert pipe.submit_request(Job("request", frame(0, 0), token=9)) is ErrorCode.SHUTTING_DOWN
+    assert pipe.stats()["processed"] == 5 and pipe.stats()["requests_in_flight"] == 0
+
+
+def test_overrides_and_errors_release_their_slot():
+    det, sink = FakeDetector(), QueueSink()
+    pipe = CameraPipeline("cam", det, sink, request_queue=1)
+    try:
+        pipe.submit_request(Job("request", frame(7, 1), token="a", params={"threshold": "33"}))
+        kind, _, kps = sink.out.get(timeout=10)
+        assert (kind, kps.settings["threshold"], float(kps.scores[0])) == ("ok", 33, 33.0)
+        pipe.submit_request(Job("request", b"junk", token="b"))
+        assert sink.out.get(timeout=10) == ("err", "b", ErrorCode.BAD_FRAME)
+        big = encode_raw_frame(np.zeros((9, 10), np.uint8))
+        pipe.submit_request(Job("request", big, token="c"))
+        assert sink.out.get(timeout=10) == ("err", "c", ErrorCode.SIZE_MISMATCH)
+        assert pipe.submit_request(Job("request", frame(1, 2), token="d")) is None  # slot free
+        assert sink.out.get(timeout=10)[0] == "ok"
+        stats = pipe.stats()
+        assert (stats["errors.bad_frame"], stats["errors.size_mismatch"]) == (1, 1)
+    finally:
+        pipe.close()
+
+
+def test_requests_and_stream_alternate_when_both_wait():
+    det, sink = FakeDetector(), QueueSink()
+    pipe = CameraPipeline("cam", det, sink, stream_queue=4, request_queue=8)
+    det.gate.clear()
+    pipe.submit_request(Job("request", frame(0, 0), token="r0"))
+    det.entered.get(timeout=10)  # r0 holds the detector
+    for i in (1, 2, 3):
+        pipe.submit_request(Job("request", frame(0, i), token=f"r{i}"))
+        pipe.submit_stream(Job("stream", frame(0, 10 + i), token=f"s{i}"))
+    det.gate.set()
+    order = [sink.out.get(timeout=10)[1] for _ in range(7)]
+    pipe.close()
+    # After r0: the hand-over already holds r1; then the paths take turns.
+    assert order[0] == "r0" and sorted(order) == sorted(["r0", "r1", "r2", "r3", "s1", "s2", "s3"])
+    assert order.index("s1") < order.index("r3")

@@ -1,0 +1,281 @@
+"""Request/reply path of the service over real Zenoh sessions on loopback.
+
+Each error code gets its own test, and each test checks that the service still answers
+a good request afterwards.
+"""
+
+from __future__ import annotations
+
+import queue
+import threading
+
+import numpy as np
+import pytest
+from service_testing import (
+    SIZE_HW,
+    DetectionService,
+    GatedFactory,
+    assert_same_keypoints,
+    client,
+    free_port,
+    noise_image,
+    service_config,
+    write_calibrations,
+)
+
+from service.client import (
+    BadFrameError,
+    BadRequestError,
+    BusyError,
+    DetectTimeoutError,
+    InternalError,
+    ServiceError,
+    SizeMismatchError,
+    TooLargeError,
+    UnknownCameraError,
+    UnsupportedEncodingError,
+)
+from service.codec import RAW_SCHEMA, wrap_frame_message
+from service.config import load_camera_model
+from spherefast_warp import SphereFast
+
+REAR_HW = (256, 288)
+
+
+@pytest.fixture(scope="module")
+def calibs(tmp_path_factory):
+    return write_calibrations(tmp_path_factory.mktemp("calib"))
+
+
+@pytest.fixture(scope="module")
+def running(calibs):
+    """One service (cameras front and rear, CPU, 4 requests in flight) and a client."""
+    port = free_port()
+    factory = GatedFactory()
+    cfg = service_config(calibs, port, request_queue=4, max_pixels=200_000)
+    with DetectionService(cfg, detector_factory=factory) as svc, client(port) as c:
+        yield svc, c, factory
+
+
+@pytest.fixture(scope="module")
+def references(calibs):
+    """In-process detectors with the service's defaults, on the same device."""
+    return {cam: SphereFast(load_camera_model(path), device="cpu") for cam, path in calibs.items()}
+
+
+def answers_good_request(c, references) -> None:
+    img = noise_image(SIZE_HW, 99)
+    assert_same_keypoints(c.detect("front", img, timeout=10), references["front"].detect(img))
+
+
+def test_concurrent_clients_get_in_process_results(running, references):
+    svc, _, _ = running
+    port = int(svc.config.zenoh.listen[0].rsplit(":", 1)[1])
+    images = {
+        "front": [noise_image(SIZE_HW, s) for s in range(4)],
+        "rear": [noise_image(REAR_HW, 10 + s) for s in range(4)],
+    }
+    expected = {cam: [references[cam].detect(im) for im in ims] for cam, ims in images.items()}
+    results: queue.Queue = queue.Queue()
+
+    def worker(w: int) -> None:
+        # Each thread keeps one request in flight: 4 at most per camera, request_queue=4.
+        with client(port) as c:
+            for i in range(50):
+                cam = ("front", "rear")[(w + i) % 2]
+                k = (w * 7 + i) % 4
+                try:
+                    got = c.detect(cam, images[cam][k], sequence=w * 1000 + i, timeout=30)
+                except ServiceError as exc:  # recorded, so the assertion below names it
+                    got = exc
+                results.put((w, i, cam, k, got))
+
+    threads = [threading.Thread(target=worker, args=(w,)) for w in range(4)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join(120)
+    answers = [results.get_nowait() for _ in range(results.qsize())]
+    assert len(answers) == 200
+    for w, i, cam, k, got in answers:
+        assert not isinstance(got, Exception), got
+        assert got.sequence == w * 1000 + i
+        assert_same_keypoints(got, expected[cam][k])
+
+
+def test_per_request_overrides(running, references):
+    _, c, _ = running
+    img = noise_image(SIZE_HW, 3)
+    got = c.detect("front", img, threshold=40, n=12, timeout=10)
+    assert_same_keypoints(got, references["front"].detect(img, threshold=40, n=12))
+    assert (got.settings["threshold"], got.settings["n"]) == (40, 12)
+
+
+def test_reply_echoes_frame_metadata_and_timing(running):
+    _, c, _ = running
+    got = c.detect(
+        "rear",
+        noise_image(REAR_HW, 1),
+        sequence=12345,
+        stamp_ns=1_700_000_000_123_456_789,
+        frame_id="rear_optical",
+        format="png",
+        timeout=10,
+    )
+    assert (got.sequence, got.stamp_ns, got.frame_id) == (
+        12345,
+        1_700_000_000_123_456_789,
+        "rear_optical",
+    )
+    assert got.timing["total_s"] >= got.timing["detect_s"] > 0
+
+
+def test_info_and_cameras(running):
+    svc, c, _ = running
+    info = c.info("front")
+    assert (info["camera"], info["instance"], info["image_size_hw"]) == (
+        "front",
+        svc.instance,
+        [240, 320],
+    )
+    assert info["model"]["type"] == "ocamcalib"
+    assert info["detector"]["threshold"] == 20 and info["detector"]["device"] == "cpu"
+    assert info["stats"]["requests"] >= info["stats"].get("processed", 0)
+    assert c.services() == [svc.instance]
+    assert sorted(c.cameras()) == ["front", "rear"]
+
+
+def test_bad_frame(running, references):
+    _, c, _ = running
+    with pytest.raises(BadFrameError, match="too short"):
+        c.detect("front", b"garbage", timeout=10)
+    with pytest.raises(BadFrameError, match="magic"):
+        c.detect("front", b"NOPE" + bytes(40), timeout=10)
+    answers_good_request(c, references)
+
+
+def test_query_without_payload_is_a_bad_frame(running, references):
+    _, c, _ = running
+    replies = list(c._session.get("spherefast/front/detect", timeout=10))
+    assert [r.err.payload.to_bytes() for r in replies if r.err] == [
+        b'{"code": "bad_frame", "message": "the query carries no frame payload"}'
+    ]
+    answers_good_request(c, references)
+
+
+def test_unsupported_encoding(running, references):
+    from foxglove_schemas_protobuf.RawImage_pb2 import RawImage
+
+    _, c, _ = running
+    msg = RawImage(width=320, height=240, encoding="yuv422", step=640, data=bytes(640 * 240))
+    with pytest.raises(UnsupportedEncodingError, match="yuv422"):
+        c.detect("front", wrap_frame_message(RAW_SCHEMA, msg.SerializeToString()), timeout=10)
+    answers_good_request(c, references)
+
+
+def test_too_large(running, references):
+    _, c, _ = running
+    with pytest.raises(TooLargeError, match="more than 200000 pixels"):
+        c.detect("front", np.zeros((500, 500), np.uint8), timeout=10)
+    answers_good_request(c, references)
+
+
+def test_size_mismatch(running, references):
+    _, c, _ = running
+    with pytest.raises(
+        SizeMismatchError, match="frame is 288x256 but camera 'front' is calibrated for 320x240"
+    ):
+        c.detect("front", noise_image(REAR_HW, 0), timeout=10)
+    answers_good_request(c, references)
+
+
+def test_unknown_camera(running, references):
+    _, c, _ = running
+    with pytest.raises(UnknownCameraError, match="no camera 'side'"):
+        c.detect("side", noise_image(SIZE_HW, 0), timeout=10)
+    with pytest.raises(UnknownCameraError, match="no camera 'side'"):
+        c.info("side")
+    answers_good_request(c, references)
+
+
+@pytest.mark.parametrize(
+    ("kwargs", "match"),
+    [({"threshold": 999}, "threshold must be in 1..254"), ({"n": 3}, "9..16")],
+)
+def test_bad_request_values(running, references, kwargs, match):
+    _, c, _ = running
+    with pytest.raises(BadRequestError, match=match):
+        c.detect("front", noise_image(SIZE_HW, 0), timeout=10, **kwargs)
+    answers_good_request(c, references)
+
+
+@pytest.mark.parametrize(
+    ("selector", "match"),
+    [("threshold=abc", "'abc' is not an integer"), ("colour=red", "unknown parameter 'colour'")],
+)
+def test_bad_request_parameters(running, references, selector, match):
+    import zenoh
+
+    from service.client import error_from_reply
+    from service.codec import encode_raw_frame
+
+    _, c, _ = running
+    sel = zenoh.Selector("spherefast/front/detect", selector)
+    replies = list(
+        c._session.get(sel, payload=encode_raw_frame(noise_image(SIZE_HW, 0)), timeout=10)
+    )
+    with pytest.raises(BadRequestError, match=match):
+        raise error_from_reply(replies[0].err.payload.to_bytes())
+    answers_good_request(c, references)
+
+
+def test_busy_when_the_request_queue_is_full(running, references):
+    svc, c, factory = running
+    det = factory.detectors["front"]
+    img = noise_image(SIZE_HW, 5)
+    det.gate.clear()
+    outcomes: queue.Queue = queue.Queue()
+
+    def ask(i: int) -> None:
+        try:
+            outcomes.put(c.detect("front", img, sequence=i, timeout=20))
+        except ServiceError as exc:
+            outcomes.put(exc)
+
+    try:
+        first = threading.Thread(target=ask, args=(0,))
+        first.start()
+        det.entered.get(timeout=10)  # request 0 is held: 3 more fit in request_queue=4
+        threads = [threading.Thread(target=ask, args=(i,)) for i in range(1, 7)]
+        for t in threads:
+            t.start()
+        busy = outcomes.get(timeout=10)  # refusals come back while the detector is held
+        assert isinstance(busy, BusyError), busy
+    finally:
+        det.gate.set()
+    for t in [first, *threads]:
+        t.join(30)
+    rest = [busy] + [outcomes.get_nowait() for _ in range(outcomes.qsize())]
+    ok = [r for r in rest if not isinstance(r, Exception)]
+    refused = [r for r in rest if isinstance(r, Exception)]
+    assert len(rest) == 7 and all(isinstance(r, BusyError) for r in refused), refused
+    assert len(ok) == 4 and len(refused) == 3 and 0 in [r.sequence for r in ok]
+    assert svc.pipelines["front"].stats()["busy"] == 3
+    answers_good_request(c, references)
+
+
+def test_detector_fault_is_an_internal_error(running, references):
+    _, c, factory = running
+    factory.detectors["front"].fail_with = RuntimeError("GPU fell off the bus")
+    with pytest.raises(InternalError, match="GPU fell off the bus"):
+        c.detect("front", noise_image(SIZE_HW, 0), timeout=10)
+    answers_good_request(c, references)
+
+
+def test_timeout_when_no_service_answers():
+    with client(free_port()) as c:
+        with pytest.raises(DetectTimeoutError, match="no service answered spherefast/front/detect"):
+            c.detect("front", noise_image(SIZE_HW, 0), timeout=0.3)
+        with pytest.raises(DetectTimeoutError):
+            c.info("front", timeout=0.3)
+        assert c.cameras(timeout=0.3) == {}

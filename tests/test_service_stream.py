@@ -1,0 +1,180 @@
+"""Stream path, recording, restart and scale-out, over real Zenoh sessions on loopback."""
+
+from __future__ import annotations
+
+import queue
+import threading
+
+import pytest
+from mcap.reader import make_reader
+from mcap_protobuf.decoder import DecoderFactory
+from service_testing import (
+    SIZE_HW,
+    DetectionService,
+    GatedFactory,
+    assert_same_keypoints,
+    client,
+    endpoint,
+    free_port,
+    noise_image,
+    router_session,
+    service_config,
+    wait_for,
+    write_calibrations,
+)
+
+from service.client import DetectorClient, UnknownCameraError
+from service.codec import decode_keypoints
+from service.config import load_camera_model, load_config
+from spherefast_warp import SphereFast
+
+
+@pytest.fixture(scope="module")
+def calibs(tmp_path_factory):
+    return write_calibrations(tmp_path_factory.mktemp("calib"))
+
+
+@pytest.fixture(scope="module")
+def reference(calibs):
+    return SphereFast(load_camera_model(calibs["front"]), device="cpu")
+
+
+def test_published_frames_come_back_as_keypoints(calibs, reference, tmp_path):
+    port = free_port()
+    record = tmp_path / "out.mcap"
+    cfg = service_config({"front": calibs["front"]}, port, record=str(record))
+    results: queue.Queue = queue.Queue()
+    images = [noise_image(SIZE_HW, s) for s in range(5)]
+    with DetectionService(cfg) as svc, client(port) as c:
+        with c.subscribe("front", results.put):
+            # Zenoh routes the subscription asynchronously: publish until the first result.
+            first = None
+            while first is None:
+                c.publish("front", images[0], sequence=100, stamp_ns=5_000)
+                try:
+                    first = results.get(timeout=0.5)
+                except queue.Empty:
+                    continue
+            assert (first.sequence, first.stamp_ns) == (100, 5_000)
+            for i, img in enumerate(images[1:], start=101):
+                c.publish("front", img, sequence=i, stamp_ns=5_000 + i)  # one at a time: no drops
+                got = results.get(timeout=10)
+                assert (got.sequence, got.stamp_ns) == (i, 5_000 + i)
+                assert_same_keypoints(got, reference.detect(img))
+        # A request is recorded too.
+        c.detect("front", images[0], sequence=999, timeout=10)
+    processed = svc.pipelines["front"].stats()["processed"]  # final once the service closed
+    with open(record, "rb") as fh:
+        reader = make_reader(fh, decoder_factories=[DecoderFactory()])
+        by_topic: dict[str, list] = {}
+        for _, channel, message in reader.iter_messages():
+            by_topic.setdefault(channel.topic, []).append(message)
+    assert len(by_topic["front/keypoints"]) == processed
+    assert len(by_topic["front/annotations"]) == processed
+    seqs = [decode_keypoints(m.data).sequence for m in by_topic["front/keypoints"]]
+    assert seqs[-5:] == [101, 102, 103, 104, 999]
+
+
+def test_stream_keeps_the_newest_frames_and_counts_drops(calibs):
+    port = free_port()
+    factory = GatedFactory()
+    cfg = service_config({"front": calibs["front"]}, port, stream_queue=2)
+    img = noise_image(SIZE_HW, 1)
+    results: queue.Queue = queue.Queue()
+    with DetectionService(cfg, detector_factory=factory) as svc, client(port) as c:
+        det = factory.detectors["front"]
+        pipe = svc.pipelines["front"]
+        with c.subscribe("front", results.put):
+            c.publish("front", img, sequence=0)
+            wait_for(lambda: pipe.stats().get("processed"), what="the first frame")
+            results.get(timeout=10)
+            det.entered.get(timeout=10)  # frame 0's entry
+            det.gate.clear()
+            c.publish("front", img, sequence=1)
+            det.entered.get(timeout=10)  # frame 1 now holds the detector
+            for seq in range(2, 12):
+                c.publish("front", img, sequence=seq)
+            wait_for(lambda: pipe.stats()["stream_frames"] == 12, what="frames 2..11 to arrive")
+            det.gate.set()
+            got = [results.get(timeout=10).sequence]
+            while got[-1] != 11:
+                got.append(results.get(timeout=10).sequence)
+        stats = c.info("front")["stats"]
+    # Frame 1 holds the detector, at most 2 more wait in the prepare -> detect hand-over
+    # and the ring keeps the newest 2: at least 6 of frames 2..11 are dropped, and counted.
+    assert got == sorted(got) and got[0] == 1 and 10 in got
+    assert len(got) <= 5 and stats["stream_dropped"] == 12 - 1 - len(got) >= 6
+    assert stats["processed"] == 1 + len(got)
+
+
+def test_restart_loses_nothing_answered_and_clients_recover(calibs, reference):
+    port = free_port()
+    cfg = service_config({"front": calibs["front"]}, port)
+    images = [noise_image(SIZE_HW, s) for s in range(3)]
+    expected = [reference.detect(im) for im in images]
+    answers: queue.Queue = queue.Queue()
+
+    def worker(w: int) -> None:
+        with client(port) as c:
+            for i in range(20):
+                try:
+                    answers.put((i % 3, c.detect("front", images[i % 3], timeout=30)))
+                except Exception as exc:  # recorded, so the assertion below names it
+                    answers.put((i % 3, exc))
+
+    svc = DetectionService(cfg).start()
+    threads = [threading.Thread(target=worker, args=(w,)) for w in range(2)]
+    for t in threads:
+        t.start()
+    seen = [answers.get(timeout=30) for _ in range(5)]
+    svc.close()  # what is queued is answered; new requests find no queryable and retry
+    svc = DetectionService(cfg).start()
+    try:
+        for t in threads:
+            t.join(90)
+    finally:
+        svc.close()
+    seen += [answers.get_nowait() for _ in range(answers.qsize())]
+    assert len(seen) == 40
+    for k, got in seen:
+        assert not isinstance(got, Exception), got
+        assert_same_keypoints(got, expected[k])
+
+
+def test_two_instances_behind_a_router(calibs, reference):
+    router_port = free_port()
+    router = router_session(router_port)
+    try:
+        base = {
+            "zenoh.mode": "client",
+            "zenoh.listen": [],
+            "zenoh.connect": [endpoint(router_port)],
+            "zenoh.multicast_scouting": False,
+            "device": "cpu",
+        }
+        cfg_a = load_config(
+            cameras=[("front", str(calibs["front"]))], overrides={**base, "instance": "gpu0"}
+        )
+        cfg_b = load_config(
+            cameras=[("rear", str(calibs["rear"]))], overrides={**base, "instance": "gpu1"}
+        )
+        with DetectionService(cfg_a), DetectionService(cfg_b):
+            with DetectorClient(endpoint(router_port), mode="client") as c:
+                wait_for(lambda: c.services() == ["gpu0", "gpu1"], what="both liveliness tokens")
+                cams = c.cameras()
+                assert {k: v["instance"] for k, v in cams.items()} == {
+                    "front": "gpu0",
+                    "rear": "gpu1",
+                }
+                img = noise_image(SIZE_HW, 4)
+                assert_same_keypoints(c.detect("front", img, timeout=10), reference.detect(img))
+                rear = c.detect("rear", noise_image((256, 288), 4), timeout=10)
+                assert rear.image_size_hw == (256, 288)
+                with pytest.raises(UnknownCameraError, match="no camera 'side'"):
+                    c.detect("side", img, timeout=10)
+            with DetectorClient(endpoint(router_port), mode="client") as c:
+                assert c.services() == ["gpu0", "gpu1"]
+        with DetectorClient(endpoint(router_port), mode="client") as c:
+            wait_for(lambda: c.services() == [], what="the tokens to go")
+    finally:
+        router.close()
