@@ -41,7 +41,10 @@ from typing import Any
 
 import cv2
 import numpy as np
-import tomllib
+try:  # Python >= 3.11
+    import tomllib
+except ModuleNotFoundError:  # pragma: no cover - Python 3.10
+    import tomli as tomllib
 import zenoh
 
 from spherefast_warp.camera import CameraModel, from_params, load

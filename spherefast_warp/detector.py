@@ -20,7 +20,7 @@ from .camera.base import CameraModel
 from .device import ensure_loaded, resolve_device
 from .errors import ParameterError
 from .images import to_gray_u8
-from .kernels import nms_compact, score_kernel
+from .kernels import nms_kernel, score_kernel
 from .keypoints import Keypoints
 from .lut import RingLUT, build_lut
 
@@ -45,10 +45,14 @@ def _check_n(n: Any) -> int:
 
 
 class _Workspace:
-    """Per-thread device buffers, so concurrent ``detect`` calls never share state."""
+    """Per-thread device buffers, so concurrent ``detect`` calls never share state.
+
+    Everything a detection touches is allocated here once; on CUDA that includes pinned
+    host staging buffers, a stream and one captured CUDA graph per (threshold, n).
+    """
 
     def __init__(self, device: str, size_hw: tuple[int, int], bands: list[tuple[int, int]],
-                 nonmax: bool) -> None:  # fmt: skip
+                 nonmax: bool, prefetch: int) -> None:  # fmt: skip
         h, w = size_hw
         self.scores = wp.zeros((h, w), dtype=wp.int32, device=device)
         self.arcs = wp.zeros((h, w), dtype=wp.int32, device=device)
@@ -59,7 +63,17 @@ class _Workspace:
         self.count = wp.zeros(len(bands), dtype=wp.int32, device=device)
         self.out_int = [wp.zeros((self.cap, 3), dtype=wp.int32, device=device) for _ in bands]
         self.out_xy = [wp.zeros((self.cap, 2), dtype=wp.float32, device=device) for _ in bands]
-        self.image = None if device == "cpu" else wp.zeros((h, w), dtype=wp.uint8, device=device)
+        self.cuda = device != "cpu"
+        if self.cuda:
+            self.image = wp.zeros((h, w), dtype=wp.uint8, device=device)
+            self.stream = wp.Stream(device)
+            self.prefetch = min(prefetch, self.cap)
+            pin = {"device": "cpu", "pinned": True}
+            self.host_image = wp.zeros((h, w), dtype=wp.uint8, **pin)
+            self.host_count = wp.zeros(1, dtype=wp.int32, **pin)
+            self.host_int = wp.zeros((self.cap, 3), dtype=wp.int32, **pin)
+            self.host_xy = wp.zeros((self.cap, 2), dtype=wp.float32, **pin)
+            self.graphs: dict[tuple[int, int], Any] = {}
 
 
 class SphereFast:
@@ -142,8 +156,14 @@ class SphereFast:
         edges = np.linspace(0, h, nb + 1).round().astype(int)
         self._bands = [(int(a), int(b)) for a, b in zip(edges[:-1], edges[1:]) if b > a]
         self._pool = ThreadPoolExecutor(len(self._bands)) if len(self._bands) > 1 else None
-        self._lut_dev = wp.array(lut.packed, dtype=wp.int32, device=self.device)
-        self._mask_dev = wp.array(lut.mask, dtype=wp.uint8, device=self.device)
+        dev = self.device
+        self._lut_dev = wp.array(lut.packed, dtype=wp.int32, device=dev)
+        self._mask_dev = wp.array(lut.mask, dtype=wp.uint8, device=dev)
+        radial = lut.radial if lut.layout == "radial" else None
+        table = radial.kernel_table() if radial is not None else np.zeros((2, 6), np.float32)
+        frame = radial.frame() if radial is not None else np.zeros(12, np.float32)
+        self._table_dev = wp.array(table, dtype=wp.float32, device=dev)
+        self._frame_dev = wp.array(frame, dtype=wp.float32, device=dev)
         self._local = threading.local()
 
     # ------------------------------------------------------------------------------
@@ -171,9 +191,58 @@ class SphereFast:
     def _workspace(self) -> _Workspace:
         ws = getattr(self._local, "ws", None)
         if ws is None:
-            ws = _Workspace(self.device, self.model.size_hw, self._bands, self.nonmax)
+            ws = _Workspace(self.device, self.model.size_hw, self._bands, self.nonmax,
+                            prefetch=max(4096, min(self.max_keypoints, 65536)))  # fmt: skip
             self._local.ws = ws
         return ws
+
+    def _kernels(self, n: int) -> tuple[wp.Kernel, wp.Kernel]:
+        score, nms = score_kernel(n, self.lut.layout), nms_kernel(self.lut.layout)
+        ensure_loaded(score, self.device)
+        ensure_loaded(nms, self.device)
+        return score, nms
+
+    def _launch_band(self, ws: _Workspace, img: wp.array, t: int, n: int, b: int,
+                     stream: Any = None) -> None:  # fmt: skip
+        """Score and suppress band ``b`` (its rows plus a 1-row halo of scores).
+
+        The halo rows are scored by both neighbouring bands, with identical values, so a
+        band's NMS never waits for another band: one launch pair per band and call.
+        """
+        score, nms = self._kernels(n)
+        h, w = self.model.size_hw
+        r0, r1 = self._bands[b]
+        s0, s1 = max(r0 - 1, 0), min(r1 + 1, h)
+        span, cols = (w, 1) if self.device == "cpu" else (1, w)
+        dev = self.device
+        common = [self._lut_dev, self._table_dev, self._frame_dev]
+        wp.launch(
+            score,
+            dim=(s1 - s0, cols),
+            device=dev,
+            stream=stream,
+            inputs=[img, self._mask_dev, *common, t, s0, span, ws.scores, ws.arcs],
+        )
+        wp.launch(nms, dim=(r1 - r0, cols), device=dev, stream=stream,
+                  inputs=[ws.scores, ws.arcs, *common, int(self.nonmax), self.apex_shift,
+                          r0, span, ws.count[b : b + 1], ws.out_int[b], ws.out_xy[b]])  # fmt: skip
+
+    def _graph(self, ws: _Workspace, t: int, n: int) -> Any:
+        """The captured CUDA graph of one detection: upload, zero, score, NMS, download."""
+        graph = ws.graphs.get((t, n))
+        if graph is None:
+            self._kernels(n)
+            with wp.ScopedDevice(self.device), wp.ScopedStream(ws.stream):
+                with wp.ScopedCapture(device=self.device, stream=ws.stream) as cap:
+                    st = ws.stream
+                    wp.copy(ws.image, ws.host_image, stream=st)
+                    ws.count.zero_()
+                    self._launch_band(ws, ws.image, t, n, 0, stream=st)
+                    wp.copy(ws.host_count, ws.count, stream=st)
+                    wp.copy(ws.host_int, ws.out_int[0], count=ws.prefetch * 3, stream=st)
+                    wp.copy(ws.host_xy, ws.out_xy[0], count=ws.prefetch * 2, stream=st)
+            graph = ws.graphs[(t, n)] = cap.graph
+        return graph
 
     def detect(self, image: Any, *, threshold: int | None = None, n: int | None = None
                ) -> Keypoints:  # fmt: skip
@@ -196,47 +265,90 @@ class SphereFast:
         arc_n = self.n if n is None else _check_n(n)
         gray = to_gray_u8(image, self.model.size_hw)
         ws = self._workspace()
-        if self.device == "cpu":
-            img = wp.array(gray, dtype=wp.uint8, device="cpu", copy=False)
-        else:
-            ws.image.assign(gray)
-            img = ws.image
-        ws.count.zero_()
-        kern = score_kernel(arc_n, not self.lut.uniform)
-        ensure_loaded(kern, self.device)
-        ensure_loaded(nms_compact, self.device)
-        per_pixel = 0 if self.lut.uniform else 1
-
-        def run_scores(band: tuple[int, int]) -> None:
-            r0, r1 = band
-            args = [img, self._mask_dev, self._lut_dev, t, r0, ws.scores, ws.arcs]
-            wp.launch(kern, dim=(r1 - r0, gray.shape[1]), inputs=args, device=self.device)
-
-        def run_nms(b: int) -> None:
-            r0, r1 = self._bands[b]
-            wp.launch(nms_compact, dim=(r1 - r0, gray.shape[1]), device=self.device,
-                      inputs=[ws.scores, ws.arcs, self._lut_dev, per_pixel, int(self.nonmax),
-                              self.apex_shift, r0, ws.count[b : b + 1], ws.out_int[b],
-                              ws.out_xy[b]])  # fmt: skip
-
-        if self._pool is None:
-            for band in self._bands:
-                run_scores(band)
-            for b in range(len(self._bands)):
-                run_nms(b)
-        else:
-            list(self._pool.map(run_scores, self._bands))
-            list(self._pool.map(run_nms, range(len(self._bands))))
-        return self._collect(ws, gray.shape)
-
-    def _collect(self, ws: _Workspace, size_hw: tuple[int, int]) -> Keypoints:
+        if ws.cuda:
+            self._submit_cuda(ws, gray, t, arc_n)
+            return self._finish_cuda(ws)
+        self._run_cpu(ws, gray, t, arc_n)
         counts = np.minimum(ws.count.numpy(), ws.cap)
         ints = [ws.out_int[b].numpy()[: counts[b]] for b in range(len(self._bands))]
         xys = [ws.out_xy[b].numpy()[: counts[b]] for b in range(len(self._bands))]
-        ints_all = np.concatenate(ints) if ints else np.zeros((0, 3), np.int32)
+        return self._collect(np.concatenate(ints), np.concatenate(xys))
+
+    def _run_cpu(self, ws: _Workspace, gray: np.ndarray, t: int, n: int) -> None:
+        """The kernels of one CPU detection: row bands in parallel on the thread pool."""
+        img = wp.array(gray, dtype=wp.uint8, device="cpu", copy=False)
+        ws.count.zero_()
+        self._kernels(n)
+        if self._pool is None:
+            for b in range(len(self._bands)):
+                self._launch_band(ws, img, t, n, b)
+        else:
+            list(self._pool.map(lambda b: self._launch_band(ws, img, t, n, b),
+                                range(len(self._bands))))  # fmt: skip
+
+    def detect_batch(self, frames: Any, *, threshold: int | None = None, n: int | None = None
+                     ) -> list[Keypoints]:  # fmt: skip
+        """Detect corners in many frames (offline throughput); results in frame order.
+
+        On CUDA, frames go round-robin through several workspaces on their own streams,
+        so one frame's upload overlaps another's kernels and download. On the CPU the
+        row bands already use every core, so frames run one after another.
+
+        Args:
+            frames: an iterable of images (each as for :meth:`detect`) or an
+                ``[F, H, W]`` array.
+
+        Raises:
+            ImageShapeError, ParameterError: as :meth:`detect`.
+        """
+        t = self.threshold if threshold is None else _check_threshold(threshold)
+        arc_n = self.n if n is None else _check_n(n)
+        if self.device == "cpu":
+            return [self.detect(f, threshold=t, n=arc_n) for f in frames]
+        pool = getattr(self._local, "batch_ws", None)
+        if pool is None:
+            pool = self._local.batch_ws = [self._workspace()] + [
+                _Workspace(self.device, self.model.size_hw, self._bands, self.nonmax,
+                           prefetch=max(4096, min(self.max_keypoints, 65536)))
+                for _ in range(2)
+            ]  # fmt: skip
+        out: list[Keypoints] = []
+        pending: list[_Workspace | None] = [None] * len(pool)
+        i = 0
+        for i, frame in enumerate(frames):
+            slot = i % len(pool)
+            if pending[slot] is not None:
+                out.append(self._finish_cuda(pool[slot]))
+            gray = to_gray_u8(frame, self.model.size_hw)
+            self._submit_cuda(pool[slot], gray, t, arc_n)
+            pending[slot] = pool[slot]
+        count = len(out) + sum(p is not None for p in pending)
+        for j in range(len(out), count):
+            slot = j % len(pool)
+            out.append(self._finish_cuda(pool[slot]))
+            pending[slot] = None
+        return out
+
+    def _submit_cuda(self, ws: _Workspace, gray: np.ndarray, t: int, n: int) -> None:
+        graph = self._graph(ws, t, n)
+        wp.synchronize_stream(ws.stream)  # the staging buffer may still be uploading
+        np.copyto(ws.host_image.numpy(), gray)
+        wp.capture_launch(graph, stream=ws.stream)
+
+    def _finish_cuda(self, ws: _Workspace) -> Keypoints:
+        wp.synchronize_stream(ws.stream)
+        count = min(int(ws.host_count.numpy()[0]), ws.cap)
+        if count > ws.prefetch:
+            wp.copy(ws.host_int, ws.out_int[0], count=count * 3, stream=ws.stream)
+            wp.copy(ws.host_xy, ws.out_xy[0], count=count * 2, stream=ws.stream)
+            wp.synchronize_stream(ws.stream)
+        # copies: the pinned buffers are reused by the next frame
+        return self._collect(ws.host_int.numpy()[:count].copy(), ws.host_xy.numpy()[:count].copy())
+
+    def _collect(self, ints_all: np.ndarray, xy_all: np.ndarray) -> Keypoints:
+        size_hw = self.model.size_hw
         if len(ints_all) == 0:
             return Keypoints.empty(tuple(size_hw))
-        xy_all = np.concatenate(xys)
         order = np.lexsort((ints_all[:, 0], ints_all[:, 1], -ints_all[:, 2]))
         total = len(order)
         order = order[: self.max_keypoints]

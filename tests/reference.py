@@ -10,12 +10,39 @@ from __future__ import annotations
 import numpy as np
 
 from spherefast_warp.lut import RingLUT, unpack_offsets
+from spherefast_warp.rings import RING_ANGLES
+
+
+def _signed16(v: np.ndarray) -> np.ndarray:
+    v = v.astype(np.int64) & 0xFFFF
+    return np.where(v >= 0x8000, v - 0x10000, v)
+
+
+def ring_offsets(lut: RingLUT) -> np.ndarray:
+    """``[P, 16, 2]`` int64 fixed-point ring offsets of any stored layout (P = 1 if uniform).
+
+    For the "affine" layout (3 words per pixel: t, m0 = (m00, m10), m1 = (m01, m11), int16
+    halves in 1/256 px), point k is ``t + floor((m0 * C_k + m1 * S_k + 8192) / 16384)`` with
+    ``C_k = round(16384 cos a_k)``, ``S_k = round(16384 sin a_k)`` (spherefast_warp.lut).
+    """
+    if lut.layout != "affine":
+        return unpack_offsets(lut.packed).astype(np.int64)
+    words = lut.packed.astype(np.int64)
+    lo = [_signed16(words[:, i]) for i in range(3)]
+    hi = [_signed16(words[:, i] >> 16) for i in range(3)]
+    out = np.zeros((len(words), 16, 2), dtype=np.int64)
+    for k in range(16):
+        c = int(round(16384 * np.cos(RING_ANGLES[k])))
+        s = int(round(16384 * np.sin(RING_ANGLES[k])))
+        out[:, k, 0] = lo[0] + np.floor_divide(lo[1] * c + lo[2] * s + 8192, 16384)
+        out[:, k, 1] = hi[0] + np.floor_divide(hi[1] * c + hi[2] * s + 8192, 16384)
+    return out
 
 
 def ring_samples(img: np.ndarray, lut: RingLUT) -> np.ndarray:
     """``[H, W, 16]`` int64 samples in 1/256 intensity units (0 where masked)."""
     h, w = img.shape
-    q = unpack_offsets(lut.packed).astype(np.int64)  # [P, 16, 2]
+    q = ring_offsets(lut)  # [P, 16, 2]
     if lut.uniform:
         q = np.broadcast_to(q, (h * w, 16, 2))
     ys, xs = np.divmod(np.arange(h * w), w)
@@ -88,7 +115,7 @@ def detect(img: np.ndarray, lut: RingLUT, threshold: int, n: int, nonmax: bool =
                 continue
         keep.append((x, y, s))
     keep.sort(key=lambda r: (-r[2], r[1], r[0]))
-    q = unpack_offsets(lut.packed) / 256.0
+    q = ring_offsets(lut) / 256.0
     pixels = np.array([(x, y) for x, y, _ in keep], dtype=np.int64).reshape(-1, 2)
     xy = pixels.astype(np.float64)
     for i, (x, y, _) in enumerate(keep):

@@ -194,5 +194,5 @@ def test_lut_of_another_size_is_rejected(lens):
 
 def test_lut_memory_is_reported(lens):
     det = SphereFast(lens, ring="constant", device="cpu")
-    assert det.settings["lut_bytes_per_pixel"] == 64.0
+    assert det.settings["lut_bytes_per_pixel"] == 12.0  # affine layout: 6 x int16 per pixel
     assert SphereFast(lens, ring="circle", device="cpu").lut.nbytes == 64

@@ -4,68 +4,102 @@ Suppression is OpenCV's: a corner survives when its score is strictly greater th
 8 neighbours' (non-corners count as 0), so equal-score plateaus vanish as in OpenCV.
 Survivors are appended through an atomic counter; the buffer holds every possible
 survivor (with NMS no two are adjacent), and ordering is made deterministic on the host.
+Like the score kernel, a thread scans ``span`` pixels of a row.
 """
 
 from __future__ import annotations
 
+import functools
+
 import warp as wp
 
-from .sampling import ring_offset
+from .sampling import radial_words
+from .segment_test import LAYOUTS, longest_run, ring_point
 
 
-@wp.kernel(enable_backward=False)
-def nms_compact(
-    scores: wp.array2d(dtype=wp.int32),
-    arcs: wp.array2d(dtype=wp.int32),
-    lut: wp.array2d(dtype=wp.int32),
-    per_pixel: int,
-    nonmax: int,
-    apex_shift: float,
-    row0: int,
-    count: wp.array(dtype=wp.int32),
-    out_int: wp.array2d(dtype=wp.int32),
-    out_xy: wp.array2d(dtype=wp.float32),
-):
+@functools.cache
+def nms_kernel(layout: str) -> wp.Kernel:
     """Keep local maxima; write (x, y, score_fp) and the apex-shifted position (x, y).
 
     The apex shift moves a corner from its pixel towards the ring point in the middle of
     its passing arc by ``apex_shift`` times that point's offset: FAST fires beside a
     corner's apex, on the side opposite the arc.
     """
-    i, x = wp.tid()
-    y = row0 + i
-    s = scores[y, x]
-    if s <= 0:
-        return
-    h = scores.shape[0]
-    w = scores.shape[1]
-    if nonmax != 0:
-        for dy in range(-1, 2):
-            for dx in range(-1, 2):
-                yy = y + dy
-                xx = x + dx
-                if (dx != 0 or dy != 0) and yy >= 0 and yy < h and xx >= 0 and xx < w:
-                    if scores[yy, xx] >= s:
-                        return
-    slot = wp.atomic_add(count, 0, 1)
-    if slot >= out_int.shape[0]:
-        return
-    out_int[slot, 0] = x
-    out_int[slot, 1] = y
-    out_int[slot, 2] = s
-    fx = float(x)
-    fy = float(y)
-    arc = arcs[y, x]
-    if apex_shift != 0.0 and arc >= 0:
-        p = 0
-        if per_pixel != 0:
-            p = y * w + x
-        k0 = (arc >> 1) & 15
-        k1 = k0
-        if (arc & 1) == 1:
-            k1 = (k0 + 1) & 15
-        off = 0.5 * (ring_offset(lut[p, k0]) + ring_offset(lut[p, k1]))
-        fx = fx + apex_shift * off[0]
-        fy = fy + apex_shift * off[1]
-    out_xy[slot, 0] = fx
-    out_xy[slot, 1] = fy
+    mode = LAYOUTS[layout]
+
+    @wp.kernel(enable_backward=False, module="unique")
+    def nms_compact(
+        scores: wp.array2d(dtype=wp.int32),
+        arcs: wp.array2d(dtype=wp.int32),
+        lut: wp.array2d(dtype=wp.int32),
+        table: wp.array2d(dtype=wp.float32),
+        frame: wp.array(dtype=wp.float32),
+        nonmax: int,
+        apex_shift: float,
+        row0: int,
+        span: int,
+        count: wp.array(dtype=wp.int32),
+        out_int: wp.array2d(dtype=wp.int32),
+        out_xy: wp.array2d(dtype=wp.float32),
+    ):
+        i, j = wp.tid()
+        y = row0 + i
+        h = scores.shape[0]
+        w = scores.shape[1]
+        xa = j * span
+        xb = wp.min(xa + span, w)
+        for x in range(xa, xb):
+            s = scores[y, x]
+            if s <= 0:
+                continue
+            keep = True
+            if nonmax != 0:
+                for dy in range(-1, 2):
+                    for dx in range(-1, 2):
+                        yy = y + dy
+                        xx = x + dx
+                        if (dx != 0 or dy != 0) and yy >= 0 and yy < h and xx >= 0 and xx < w:
+                            if scores[yy, xx] >= s:
+                                keep = False
+            if not keep:
+                continue
+            slot = wp.atomic_add(count, 0, 1)
+            if slot >= out_int.shape[0]:
+                continue
+            out_int[slot, 0] = x
+            out_int[slot, 1] = y
+            out_int[slot, 2] = s
+            fx = float(x)
+            fy = float(y)
+            arc = wp.int32(-1)
+            if apex_shift != 0.0:
+                arc = longest_run(arcs[y, x])
+            if arc >= 0:
+                p = wp.int32(0)
+                t = wp.int32(0)
+                m0 = wp.int32(0)
+                m1 = wp.int32(0)
+                if wp.static(mode == 1):
+                    p = y * w + x
+                if wp.static(mode == 2):
+                    p = y * w + x
+                    t = lut[p, 0]
+                    m0 = lut[p, 1]
+                    m1 = lut[p, 2]
+                if wp.static(mode == 3):
+                    words = radial_words(table, frame, x, y)
+                    t = words[0]
+                    m0 = words[1]
+                    m1 = words[2]
+                k0 = (arc >> 1) & 15
+                k1 = k0
+                if (arc & 1) == 1:
+                    k1 = (k0 + 1) & 15
+                a = ring_point(mode, lut, p, t, m0, m1, k0)
+                b = ring_point(mode, lut, p, t, m0, m1, k1)
+                fx = fx + apex_shift * (0.5 * float(a[0] + b[0]) / 256.0)
+                fy = fy + apex_shift * (0.5 * float(a[1] + b[1]) / 256.0)
+            out_xy[slot, 0] = fx
+            out_xy[slot, 1] = fy
+
+    return nms_compact

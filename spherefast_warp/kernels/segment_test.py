@@ -1,12 +1,17 @@
 """The FAST segment test and score on a 16-point ring (Rosten & Drummond 2006).
 
-One kernel source serves every ring mode on CPU and CUDA. A pixel is a corner when ``n``
+One kernel source serves every ring layout on CPU and CUDA. A pixel is a corner when ``n``
 contiguous ring samples (of 16, circularly) are all brighter than ``centre + t`` or all
 darker than ``centre - t``. Its score is OpenCV's: the largest threshold at which it is
 still a corner, computed here in 1/256 intensity units as ``max over arcs of n of the
 min |s - c|`` (the pixel is a corner at ``t`` iff ``score > 256 t``).
-Variants (arc length n, per-pixel vs uniform ring) are compile-time constants of a small
-kernel factory.
+
+Speed (the 2010 report left it open): as in Rosten's FAST, the compass points are tested
+first. Every arc of ``n >= 9`` contains point 0 or 8, and at least ``n // 4`` of the
+points 0, 4, 8, 12, so most pixels are rejected after 2 or 4 samples. A thread scans
+``span`` pixels of one row: ``span = width`` on the CPU (one call per row: Warp's
+per-thread overhead would otherwise dominate), ``span = 1`` on CUDA.
+Variants (arc length n, ring layout) are compile-time constants of small kernel factories.
 """
 
 from __future__ import annotations
@@ -15,98 +20,155 @@ import functools
 
 import warp as wp
 
-from .sampling import ring_sample
-
-vec16i = wp.types.vector(length=16, dtype=wp.int32)
+from .sampling import affine_point, hi16, lo16, radial_words, ring_sample, vec16i
 
 _BIG = 1 << 30
 
+#: Ring layouts (see :mod:`spherefast_warp.lut`), as compile-time kernel constants.
+LAYOUTS = {"uniform": 0, "exact": 1, "affine": 2, "radial": 3}
+
+
+@wp.func
+def ring_point(
+    layout: int, lut: wp.array2d(dtype=wp.int32), p: int, t: int, m0: int, m1: int, k: int
+) -> wp.vec2i:
+    """Fixed-point offset of ring point ``k`` (``layout`` is a literal: folded away)."""
+    if layout < 2:
+        q = lut[p, k]
+        return wp.vec2i(lo16(q), hi16(q))
+    return affine_point(t, m0, m1, k)
+
 
 @functools.cache
-def score_kernel(n: int, per_pixel: bool) -> wp.Kernel:
-    """The segment-test kernel for arc length ``n`` (9..16).
+def score_kernel(n: int, layout: str) -> wp.Kernel:
+    """The segment-test kernel for arc length ``n`` (9..16) and ring ``layout``.
 
-    Launch dims ``(rows, width)``; row ``i`` of the launch is image row ``row0 + i``.
-    Writes ``scores[y, x]`` (0 = not a corner) and ``arcs[y, x]``: ``2 * start + len - 1``
-    of the longest passing run of the winning polarity (-1 when all 16 pass), from which
-    the detector derives the direction of the corner's apex.
+    Launch dims ``(rows, ceil(width / span))``; thread ``(i, j)`` scans pixels
+    ``j * span .. (j + 1) * span - 1`` of image row ``row0 + i``. Writes ``scores[y, x]``
+    (0 = not a corner) and, for corners, ``arcs[y, x]``: the 16-bit mask of passing points of
+    the winning polarity (the NMS kernel turns it into the apex direction, for survivors
+    only).
     """
-    compass_needed = n // 4  # every arc of n >= 9 contains at least n // 4 of points 0, 4, 8, 12
+    need = n // 4
+    mode = LAYOUTS[layout]
 
     @wp.kernel(enable_backward=False, module="unique")
     def fast_score(
         img: wp.array2d(dtype=wp.uint8),
         mask: wp.array2d(dtype=wp.uint8),
         lut: wp.array2d(dtype=wp.int32),
+        table: wp.array2d(dtype=wp.float32),
+        frame: wp.array(dtype=wp.float32),
         threshold: int,
         row0: int,
+        span: int,
         scores: wp.array2d(dtype=wp.int32),
         arcs: wp.array2d(dtype=wp.int32),
     ):
-        i, x = wp.tid()
+        i, j = wp.tid()
         y = row0 + i
-        h = img.shape[0]
         w = img.shape[1]
-        if mask[y, x] == wp.uint8(0):
-            scores[y, x] = 0
-            return
-        p = 0
-        if wp.static(per_pixel):
-            p = y * w + x
-        c = int(img[y, x]) * 256
-        hi = c + threshold * 256
-        lo = c - threshold * 256
-        nb = 0
-        nd = 0
-        for q in range(4):
-            s = ring_sample(img, x, y, lut[p, q * 4], w, h)
-            if s > hi:
-                nb += 1
-            if s < lo:
-                nd += 1
-        if nb < compass_needed and nd < compass_needed:
-            scores[y, x] = 0
-            return
-        d = vec16i()
-        bm = 0
-        dm = 0
-        for k in range(16):
-            s = ring_sample(img, x, y, lut[p, k], w, h)
-            d[k] = s - c
-            if s > hi:
-                bm = bm | (1 << k)
-            if s < lo:
-                dm = dm | (1 << k)
-        # Runs of n set bits on the circle: double the mask (bits 16..30 suffice) and AND
-        # it with its shifts; bit j survives iff bits j..j+n-1 are all set.
-        b2 = bm | ((bm & 0x7FFF) << 16)
-        d2 = dm | ((dm & 0x7FFF) << 16)
-        ab = b2
-        ad = d2
-        for k in range(1, n):
-            ab = ab & (b2 >> k)
-            ad = ad & (d2 >> k)
-        if (ab & 0xFFFF) == 0 and (ad & 0xFFFF) == 0:
-            scores[y, x] = 0
-            return
-        best_b = -_BIG
-        best_d = -_BIG
-        for j in range(16):
-            mn_b = _BIG
-            mn_d = _BIG
-            for k in range(n):
-                v = d[(j + k) & 15]
-                mn_b = wp.min(mn_b, v)
-                mn_d = wp.min(mn_d, -v)
-            best_b = wp.max(best_b, mn_b)
-            best_d = wp.max(best_d, mn_d)
-        m = dm
-        if best_b >= best_d:
-            m = bm
-        scores[y, x] = wp.max(best_b, best_d)
-        arcs[y, x] = longest_run(m)
+        xa = j * span
+        xb = wp.min(xa + span, w)
+        tt = threshold * 256
+        for x in range(xa, xb):
+            if mask[y, x] == wp.uint8(0):
+                scores[y, x] = 0
+                continue
+            p = wp.int32(0)
+            t = wp.int32(0)
+            m0 = wp.int32(0)
+            m1 = wp.int32(0)
+            if wp.static(mode == 1):
+                p = y * w + x
+            if wp.static(mode == 2):
+                p = y * w + x
+                t = lut[p, 0]
+                m0 = lut[p, 1]
+                m1 = lut[p, 2]
+            if wp.static(mode == 3):
+                words = radial_words(table, frame, x, y)
+                t = words[0]
+                m0 = words[1]
+                m1 = words[2]
+            c = int(img[y, x]) * 256
+            hi = c + tt
+            lo = c - tt
+            q = ring_point(mode, lut, p, t, m0, m1, 0)
+            s0 = ring_sample(img, x, y, q[0], q[1])
+            q = ring_point(mode, lut, p, t, m0, m1, 8)
+            s8 = ring_sample(img, x, y, q[0], q[1])
+            if not (s0 > hi or s8 > hi or s0 < lo or s8 < lo):
+                scores[y, x] = 0
+                continue
+            q = ring_point(mode, lut, p, t, m0, m1, 4)
+            s4 = ring_sample(img, x, y, q[0], q[1])
+            q = ring_point(mode, lut, p, t, m0, m1, 12)
+            s12 = ring_sample(img, x, y, q[0], q[1])
+            nb = int(s0 > hi) + int(s4 > hi) + int(s8 > hi) + int(s12 > hi)
+            nd = int(s0 < lo) + int(s4 < lo) + int(s8 < lo) + int(s12 < lo)
+            if nb < need and nd < need:
+                scores[y, x] = 0
+                continue
+            d = vec16i()
+            bm = wp.int32(0)
+            dm = wp.int32(0)
+            for k in range(16):
+                q = ring_point(mode, lut, p, t, m0, m1, k)
+                s = ring_sample(img, x, y, q[0], q[1])
+                d[k] = s - c
+                if s > hi:
+                    bm = bm | (1 << k)
+                if s < lo:
+                    dm = dm | (1 << k)
+            if not (has_run(bm, n) or has_run(dm, n)):
+                scores[y, x] = 0
+                continue
+            # max over the 16 arcs of the arc's min (bright) / max (dark): window minima by
+            # doubling (widths 2, 4, 8, then 8 + (n - 8)), 64 compares instead of 16 n.
+            lo2 = vec16i()
+            hi2 = vec16i()
+            for a in range(16):
+                lo2[a] = wp.min(d[a], d[(a + 1) & 15])
+                hi2[a] = wp.max(d[a], d[(a + 1) & 15])
+            lo4 = vec16i()
+            hi4 = vec16i()
+            for a in range(16):
+                lo4[a] = wp.min(lo2[a], lo2[(a + 2) & 15])
+                hi4[a] = wp.max(hi2[a], hi2[(a + 2) & 15])
+            lo8 = vec16i()
+            hi8 = vec16i()
+            for a in range(16):
+                lo8[a] = wp.min(lo4[a], lo4[(a + 4) & 15])
+                hi8[a] = wp.max(hi4[a], hi4[(a + 4) & 15])
+            best_b = -_BIG
+            best_d = -_BIG
+            for a in range(16):
+                best_b = wp.max(best_b, wp.min(lo8[a], lo8[(a + n - 8) & 15]))
+                best_d = wp.max(best_d, -wp.max(hi8[a], hi8[(a + n - 8) & 15]))
+            m = dm
+            if best_b >= best_d:
+                m = bm
+            scores[y, x] = wp.max(best_b, best_d)
+            arcs[y, x] = m
 
     return fast_score
+
+
+@wp.func
+def has_run(m: int, n: int) -> bool:
+    """True when the 16-bit mask ``m`` has ``n`` (9..16) circularly contiguous set bits.
+
+    Double the mask (bits 16..30 suffice) and AND it with its shifts: after shifts by
+    1, 2 and 4, bit j is set iff bits j..j+7 are; one more shift by ``n - 8`` extends
+    that to j..j+n-1. Four ANDs instead of n - 1.
+    """
+    r = m | ((m & 0x7FFF) << 16)
+    r = r & (r >> 1)
+    r = r & (r >> 2)
+    r = r & (r >> 4)
+    r = r & (r >> (n - 8))
+    return (r & 0xFFFF) != 0
 
 
 @wp.func
