@@ -41,6 +41,7 @@ from typing import Any
 
 import cv2
 import numpy as np
+
 try:  # Python >= 3.11
     import tomllib
 except ModuleNotFoundError:  # pragma: no cover - Python 3.10
