@@ -23,11 +23,26 @@ from .images import to_gray_u8
 from .kernels import nms_kernel, score_kernel
 from .keypoints import Keypoints
 from .lut import RingLUT, build_lut
+from .suppression import merge_mask
 
-#: The default ring, set from the evaluation suite's evidence (README "Results").
-DEFAULT_RING = "circle"
-#: Default apex shift (fraction of the ring radius) for every ring but "planar".
-DEFAULT_APEX_SHIFT = 0.6
+#: The default ring, set from the evaluation suite's evidence (README "Results"):
+#: "auto" picks per arc length the ring and radius that measured best.
+DEFAULT_RING = "auto"
+#: ``ring="auto"``: (ring, rc) for n < 12 and for n >= 12. fast9 gains most from the
+#: lens-shaped ring of fixed size; fast12 from a wider interpolated circle (it fires on
+#: the acute corners that the lens's distortion makes, which the sphere ring undoes).
+AUTO_RINGS = {"short": ("shape", 3.0), "long": ("circle", 3.75)}
+
+
+def auto_ring(n: int) -> tuple[str, float]:
+    """The (ring, rc) that ``ring="auto"`` picks for arc length ``n``."""
+    return AUTO_RINGS["short" if n < 12 else "long"]
+
+
+#: Default apex shift (fraction of the ring offset) for every ring but "planar".
+DEFAULT_APEX_SHIFT = 0.7
+#: Default merge radius in ring radii (rc) for every ring but "planar".
+DEFAULT_MERGE = 1.3
 
 
 def _check_threshold(threshold: Any) -> int:
@@ -83,13 +98,16 @@ class SphereFast:
         model: the camera model (any :class:`~spherefast_warp.camera.CameraModel`).
         threshold: FAST intensity threshold t, 1..254.
         n: contiguous arc length, 9..16 (fast9 .. fast16).
-        ring: ring geometry: "planar" (OpenCV's circle), "circle" (bilinear radius-rc
-            circle), "constant", "linear", "lens" (the 2010 report's sphere rings),
-            "shape" (sphere ring of fixed mean image radius).
-        rc: ring radius at the optical axis, pixels.
+        ring: ring geometry: "auto" (the default: "shape" for n < 12, "circle" with
+            rc = 3.75 for n >= 12, as measured best), "planar" (OpenCV's circle),
+            "circle" (bilinear radius-rc circle), "constant", "linear", "lens" (the 2010
+            report's sphere rings), "shape" (sphere ring of fixed mean image radius).
+        rc: ring radius at the optical axis, pixels (None: 3, or the "auto" choice).
         k: growth coefficient of "linear" / "lens" (None: the mode's default).
         apex_shift: move each corner towards the middle of its passing arc by this
-            fraction of the ring offset (None: 0 for "planar", else the default 0.6).
+            fraction of the ring offset (None: 0 for "planar", else 0.7).
+        merge: after the apex shift, drop a corner when a better one lies within
+            ``merge * rc`` pixels (None: 0 for "planar", else 1.3); 0 disables it.
         nonmax: 3x3 non-maximum suppression on the score.
         max_keypoints: keep at most this many (the best by score).
         mask: optional ``[H, W]`` mask, non-zero where detection is allowed.
@@ -117,9 +135,10 @@ class SphereFast:
         threshold: int = 20,
         n: int = 9,
         ring: str = DEFAULT_RING,
-        rc: float = 3.0,
+        rc: float | None = None,
         k: float | None = None,
         apex_shift: float | None = None,
+        merge: float | None = None,
         nonmax: bool = True,
         max_keypoints: int = 20000,
         mask: np.ndarray | None = None,
@@ -135,10 +154,24 @@ class SphereFast:
             raise ParameterError(f"max_keypoints must be an integer, got {max_keypoints!r}")
         if not 1 <= max_keypoints <= 10_000_000:
             raise ParameterError(f"max_keypoints must be in 1..10000000, got {max_keypoints}")
+        self.ring_requested = ring if lut is None else lut.ring
+        if lut is not None:
+            ring = lut.ring
+        elif ring == "auto":
+            ring, rc_auto = auto_ring(self.n)
+            rc = rc_auto if rc is None else rc
+        if rc is None:
+            rc = 3.0
+        classic = ring == "planar"
         if apex_shift is None:
-            apex_shift = 0.0 if ring == "planar" else DEFAULT_APEX_SHIFT
+            apex_shift = 0.0 if classic else DEFAULT_APEX_SHIFT
+        if merge is None:
+            merge = 0.0 if classic else DEFAULT_MERGE
         if not (np.isfinite(apex_shift) and 0.0 <= apex_shift <= 1.5):
             raise ParameterError(f"apex_shift must be in 0..1.5, got {apex_shift}")
+        if not (np.isfinite(merge) and 0.0 <= merge <= 4.0):
+            raise ParameterError(f"merge must be in 0..4 ring radii, got {merge}")
+        self.merge = float(merge)
         self.model = model
         self.apex_shift = float(apex_shift)
         self.nonmax = bool(nonmax)
@@ -149,6 +182,7 @@ class SphereFast:
         elif lut.size_hw != model.size_hw:
             raise ParameterError(f"the LUT was built for {lut.size_hw}, model is {model.size_hw}")
         self.lut = lut
+        self.merge_radius_px = self.merge * lut.rc
         h, w = model.size_hw
         if threads is None:
             threads = os.cpu_count() or 1
@@ -182,6 +216,7 @@ class SphereFast:
             "rc": self.lut.rc,
             "k": self.lut.k,
             "apex_shift": self.apex_shift,
+            "merge": self.merge,
             "nonmax": self.nonmax,
             "max_keypoints": self.max_keypoints,
             "device": self.device,
@@ -350,6 +385,8 @@ class SphereFast:
         if len(ints_all) == 0:
             return Keypoints.empty(tuple(size_hw))
         order = np.lexsort((ints_all[:, 0], ints_all[:, 1], -ints_all[:, 2]))
+        if self.merge_radius_px > 0:
+            order = order[merge_mask(xy_all[order], self.merge_radius_px, size_hw)]
         total = len(order)
         order = order[: self.max_keypoints]
         ints_all = ints_all[order]

@@ -36,7 +36,7 @@ def _check_equal(det: SphereFast, img: np.ndarray, lut, t: int, n: int, shift: f
 @pytest.mark.parametrize("ring", RINGS)
 def test_random_images_match_reference(ring, small_lens, luts, device):
     lut = luts[ring]
-    det = SphereFast(small_lens, threshold=10, ring=ring, device=device, lut=lut, apex_shift=0.6)
+    det = SphereFast(small_lens, threshold=10, ring=ring, device=device, lut=lut, apex_shift=0.6, merge=0.0)
     found = 0
     for seed, n in zip(range(4), (9, 10, 11, 12)):
         img = smooth_noise(small_lens.size_hw, seed)
@@ -46,7 +46,7 @@ def test_random_images_match_reference(ring, small_lens, luts, device):
 
 def test_arc_lengths_13_to_16_match_reference(small_lens, luts, device):
     lut = luts["constant"]
-    det = SphereFast(small_lens, ring="constant", device=device, lut=lut, apex_shift=0.0)
+    det = SphereFast(small_lens, ring="constant", device=device, lut=lut, apex_shift=0.0, merge=0.0)
     img = smooth_noise(small_lens.size_hw, 7, blur=1.0)
     total = sum(_check_equal(det, img, lut, 5, n, 0.0) for n in (13, 14, 15, 16))
     assert total > 0
@@ -54,7 +54,7 @@ def test_arc_lengths_13_to_16_match_reference(small_lens, luts, device):
 
 def test_without_nonmax_every_corner_is_reported(small_lens, luts, device):
     lut = luts["circle"]
-    det = SphereFast(small_lens, ring="circle", nonmax=False, lut=lut, device=device)
+    det = SphereFast(small_lens, ring="circle", nonmax=False, lut=lut, device=device, merge=0.0)
     img = smooth_noise(small_lens.size_hw, 3)
     kps = det.detect(img)
     scores, _ = reference.fast_scores(img, lut, 20, 9)
@@ -72,6 +72,21 @@ def test_real_images_match_reference(ring, shared_datasets, device):
         model = OCamModel.from_file(shared_datasets / calib)
         img = cv2.imread(str(shared_datasets / image), cv2.IMREAD_GRAYSCALE)
         lut = build_lut(model, ring=ring)
-        det = SphereFast(model, threshold=25, ring=ring, lut=lut, device=device, apex_shift=0.6)
+        det = SphereFast(model, threshold=25, ring=ring, lut=lut, device=device, apex_shift=0.6, merge=0.0)
         for n in (9, 12):
             assert _check_equal(det, img, lut, 25, n, 0.6) > 0
+
+
+@pytest.mark.parametrize("ring", ["shape", "circle"])
+def test_merge_matches_the_reference_filtered_by_brute_force(ring, small_lens, luts, device):
+    lut = luts[ring]
+    det = SphereFast(small_lens, threshold=12, ring=ring, device=device, lut=lut, apex_shift=0.7, merge=1.3)
+    img = smooth_noise(small_lens.size_hw, 11)
+    kps = det.detect(img)
+    pix, xy, _ = reference.detect(img, lut, 12, 9, nonmax=True, apex_shift=0.7)
+    r = np.rint(np.clip(xy, 0, None))
+    d = np.linalg.norm(r[:, None] - r[None], axis=2)
+    better = np.tril(np.ones((len(xy), len(xy)), bool), -1)
+    keep = ~((d <= 1.3 * lut.rc) & better).any(axis=1)
+    assert 0 < keep.sum() < len(keep)
+    np.testing.assert_array_equal(kps.pixels, pix[keep])

@@ -1,0 +1,258 @@
+"""``spherefast bench``: speed and LUT memory, every figure measured in one run.
+
+For each image (real calibrations from ``../shared/datasets`` when present, and
+checkerboard rooms rendered through a 190-degree equidistant lens) and ring it reports
+the LUT build time, LUT bytes (per pixel and total), the median detect time after
+warm-up (kernels only, and end to end: host image in, keypoints out), the keypoints
+found, and OpenCV's planar FAST-9 (the detector users would otherwise pick) on the same
+image, with the ratio ours / OpenCV. On CUDA it adds the host-to-device copy time of the
+frame and the throughput of :meth:`SphereFast.detect_batch`.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import time
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import cv2
+import numpy as np
+import warp as wp
+
+from .camera import EquidistantModel
+from .camera.base import CameraModel
+from .detector import SphereFast, auto_ring
+from .lut import build_lut
+
+SHARED = Path(__file__).resolve().parents[2] / "shared" / "datasets"
+REAL = [
+    ("real 752x480 office (OCam)", "jingdongzhang-fisheye-752x480/calib_results.txt",
+     "jingdongzhang-fisheye-752x480/images/m2.jpg"),
+    ("real 1440x1440 Kodak 235deg (OCam)", "kodak-pixpro-sp360/calib_results_kodak.txt",
+     "kodak-pixpro-sp360/images/image2.jpg"),
+]  # fmt: skip
+
+
+def _median_time(fn: Callable[[], Any], repeat: int, warmup: int = 3) -> float:
+    for _ in range(warmup):
+        fn()
+    times = []
+    for _ in range(repeat):
+        t0 = time.perf_counter()
+        fn()
+        times.append(time.perf_counter() - t0)
+    return float(np.median(times))
+
+
+def synthetic_scene(size_hw: tuple[int, int], folder: Path | None) -> np.ndarray:
+    """A checkerboard room through a 190-degree lens (cached as PNG in ``folder``)."""
+    path = None if folder is None else folder / f"room_{size_hw[1]}x{size_hw[0]}.png"
+    if path is not None and path.is_file():
+        img = cv2.imread(str(path), cv2.IMREAD_GRAYSCALE)
+        if img is not None and img.shape == size_hw:
+            return img
+    from .evaluation.render import render
+    from .evaluation.scenes import checkerboard_room
+
+    model = EquidistantModel.from_fov(190.0, size_hw=size_hw)
+    view = render(model, checkerboard_room(seed=1), supersample=1, blur_sigma=0.8,
+                  noise_sigma=1.0, seed=1)  # fmt: skip
+    if path is not None:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        cv2.imwrite(str(path), view.image)
+    return view.image
+
+
+def scenes(sizes: list[tuple[int, int]], real: bool, folder: Path | None):
+    out: list[tuple[str, CameraModel, np.ndarray]] = []
+    if real and SHARED.is_dir():
+        from .camera import OCamModel
+
+        for name, calib, image in REAL:
+            img = cv2.imread(str(SHARED / image), cv2.IMREAD_GRAYSCALE)
+            if img is not None:
+                out.append((name, OCamModel.from_file(SHARED / calib), img))
+    for h, w in sizes:
+        model = EquidistantModel.from_fov(190.0, size_hw=(h, w))
+        out.append((f"synthetic {w}x{h} room (equidistant 190deg)", model,
+                    synthetic_scene((h, w), folder)))  # fmt: skip
+    return out
+
+
+def _opencv_time(img: np.ndarray, t: int, repeat: int) -> tuple[float, int]:
+    fd = cv2.FastFeatureDetector_create(t, True, cv2.FAST_FEATURE_DETECTOR_TYPE_9_16)
+    n = len(fd.detect(img))
+    return _median_time(lambda: fd.detect(img), repeat), n
+
+
+def _cuda_kernel_time(det: SphereFast, img: np.ndarray, t: int, n: int, repeat: int) -> float:
+    """Median per-detection time of the captured kernel sequence (zero, score, NMS)."""
+    ws = det._workspace()
+    ws.image.assign(img)
+    det._kernels(n)
+    with wp.ScopedDevice(det.device), wp.ScopedStream(ws.stream):
+        with wp.ScopedCapture(device=det.device, stream=ws.stream) as cap:
+            ws.count.zero_()
+            det._launch_band(ws, ws.image, t, n, 0, stream=ws.stream)
+    return _event_time(lambda: wp.capture_launch(cap.graph, stream=ws.stream), ws.stream,
+                       repeat)  # fmt: skip
+
+
+def _event_time(fn: Callable[[], Any], stream: Any, repeat: int, inner: int = 20) -> float:
+    for _ in range(3):
+        fn()
+    wp.synchronize_stream(stream)
+    times = []
+    for _ in range(max(3, repeat // inner)):
+        e0 = wp.Event(stream.device, enable_timing=True)
+        e1 = wp.Event(stream.device, enable_timing=True)
+        stream.record_event(e0)
+        for _ in range(inner):
+            fn()
+        stream.record_event(e1)
+        wp.synchronize_event(e1)
+        times.append(wp.get_event_elapsed_time(e0, e1) / 1e3 / inner)
+    return float(np.median(times))
+
+
+def _h2d_time(device: str, img: np.ndarray, repeat: int) -> float:
+    host = wp.array(img, dtype=wp.uint8, device="cpu", pinned=True)
+    dev = wp.empty(img.shape, dtype=wp.uint8, device=device)
+    stream = wp.get_stream(device)
+    return _event_time(lambda: wp.copy(dev, host, stream=stream), stream, repeat)
+
+
+def bench_one(name: str, model: CameraModel, img: np.ndarray, a: argparse.Namespace,
+              device: str) -> list[dict[str, Any]]:  # fmt: skip
+    rows = []
+    h, w = img.shape
+    t = a.threshold
+    ocv_s, ocv_n = _opencv_time(img, t, a.repeat)
+    h2d = _h2d_time(device, img, a.repeat) if device != "cpu" else None
+    luts: dict[tuple[str, float, str], tuple[Any, float]] = {}
+    for ring_layout in a.rings:
+        ring_name, _, layout = ring_layout.partition(":")
+        for n in a.n:
+            # "auto" is the detector's default: its ring and radius depend on n
+            ring, rc = auto_ring(n) if ring_name == "auto" else (ring_name, 3.0)
+            key = (ring, rc, layout)
+            if key not in luts:
+                t0 = time.perf_counter()
+                built = build_lut(model, ring=ring, rc=rc, layout=layout or "auto", cache=False)
+                luts[key] = (built, time.perf_counter() - t0)
+            lut, build_s = luts[key]
+            det = SphereFast(model, ring=ring, rc=rc, n=n, threshold=t, lut=lut, device=device)
+            e2e = _median_time(lambda d=det: d.detect(img), a.repeat)
+            kps = det.detect(img)
+            if device == "cpu":
+                gray = np.ascontiguousarray(img)
+                ws = det._workspace()
+                kern = _median_time(
+                    lambda d=det, ws=ws, g=gray, n=n: d._run_cpu(ws, g, t, n), a.repeat
+                )
+            else:
+                kern = _cuda_kernel_time(det, img, t, n, a.repeat)
+            row = {
+                "image": name, "size": f"{w}x{h}", "layout": lut.layout, "n": n,
+                "ring": ring if ring_name != "auto" else f"auto={ring}",
+                "lut_build_s": build_s, "lut_bytes": lut.nbytes,
+                "lut_bytes_per_px": lut.bytes_per_pixel, "lut_max_error_px": lut.max_error_px,
+                "kernel_s": kern, "detect_s": e2e, "keypoints": len(kps),
+                "opencv_s": ocv_s, "opencv_keypoints": ocv_n, "ratio": e2e / ocv_s,
+                "h2d_s": h2d,
+            }  # fmt: skip
+            if device != "cpu" and a.batch > 0:
+                frames = [img] * a.batch
+                det.detect_batch(frames)
+                bt = _median_time(lambda d=det, f=frames: d.detect_batch(f), 3, warmup=1)
+                row["batch_fps"] = a.batch / bt
+            rows.append(row)
+            det.close()
+    return rows
+
+
+def _fmt(rows: list[dict[str, Any]], device: str) -> str:
+    cols = ["size", "ring", "layout", "n", "build s", "LUT B/px", "LUT KB", "kernel ms",
+            "detect ms", "kps", "OpenCV ms", "ours/OCV"]  # fmt: skip
+    if device != "cpu":
+        cols += ["H2D ms", "det/H2D", "batch fps"]
+    lines = ["| " + " | ".join(cols) + " |", "|" + "---|" * len(cols)]
+    last = None
+    for r in rows:
+        if r["image"] != last:
+            lines.append(f"| **{r['image']}** |" + " |" * (len(cols) - 1))
+            last = r["image"]
+        vals = [r["size"], r["ring"], r["layout"], str(r["n"]), f"{r['lut_build_s']:.2f}",
+                f"{r['lut_bytes_per_px']:.3g}", f"{r['lut_bytes'] / 1024:.1f}",
+                f"{r['kernel_s'] * 1e3:.3f}", f"{r['detect_s'] * 1e3:.3f}", str(r["keypoints"]),
+                f"{r['opencv_s'] * 1e3:.3f}", f"{r['ratio']:.2f}"]  # fmt: skip
+        if device != "cpu":
+            vals += [f"{r['h2d_s'] * 1e3:.3f}", f"{r['detect_s'] / r['h2d_s']:.2f}",
+                     f"{r.get('batch_fps', float('nan')):.0f}"]  # fmt: skip
+        lines.append("| " + " | ".join(vals) + " |")
+    return "\n".join(lines)
+
+
+def machine(device: str) -> dict[str, Any]:
+    info: dict[str, Any] = {
+        "date": time.strftime("%Y-%m-%d"), "cpu": platform.processor() or platform.machine(),
+        "cores": os.cpu_count(), "device": device, "warp": wp.__version__,
+        "opencv": cv2.__version__, "opencv_threads": cv2.getNumThreads(),
+        "load_avg": os.getloadavg()[0] if hasattr(os, "getloadavg") else None,
+    }  # fmt: skip
+    try:
+        with open("/proc/cpuinfo") as f:
+            info["cpu"] = next(ln.split(":", 1)[1].strip() for ln in f if "model name" in ln)
+    except (OSError, StopIteration):
+        pass
+    if device != "cpu":
+        info["gpu"] = wp.get_device(device).name
+    return info
+
+
+def _size(text: str) -> tuple[int, int]:
+    w, _, h = text.lower().partition("x")
+    return int(h or w), int(w)
+
+
+def _add(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("bench", help="speed and LUT memory against OpenCV FAST")
+    p.add_argument("--device", default=None, help="cpu or cuda:0 (default: CUDA if present)")
+    p.add_argument("--sizes", nargs="*", default=["640x480", "1440x1440", "2048x2048"],
+                   help="synthetic scene sizes WxH")  # fmt: skip
+    p.add_argument("--rings", nargs="*", default=["auto", "circle", "constant"],
+                   help="ring[:layout], e.g. constant:radial")  # fmt: skip
+    p.add_argument("--n", nargs="*", type=int, default=[9, 12])
+    p.add_argument("--threshold", type=int, default=20)
+    p.add_argument("--repeat", type=int, default=50, help="timed runs per figure (median)")
+    p.add_argument("--batch", type=int, default=32, help="frames for detect_batch (CUDA)")
+    p.add_argument("--no-real", action="store_true", help="skip ../shared/datasets images")
+    p.add_argument("--scene-dir", default=None, help="cache of rendered scenes (PNG)")
+    p.add_argument("--json", help="write every figure and the machine here")
+
+
+def _run(a: argparse.Namespace) -> int:
+    from .device import resolve_device
+
+    device = resolve_device(a.device)
+    folder = Path(a.scene_dir) if a.scene_dir else Path.home() / ".cache" / "spherefast" / "scenes"
+    rows: list[dict[str, Any]] = []
+    for name, model, img in scenes([_size(s) for s in a.sizes], not a.no_real, folder):
+        rows.extend(bench_one(name, model, img, a, device))
+    info = machine(device)
+    print(f"spherefast bench on {device} ({info.get('gpu', info['cpu'])}, {info['cores']} cores, "
+          f"load {info['load_avg']}), {info['date']}, warp {info['warp']}, "
+          f"OpenCV {info['opencv']} ({info['opencv_threads']} threads)")  # fmt: skip
+    print(_fmt(rows, device))
+    if a.json:
+        Path(a.json).write_text(json.dumps({"machine": info, "rows": rows}, indent=1))
+    return 0
+
+
+def register(commands: dict) -> None:
+    commands["bench"] = (_add, _run)

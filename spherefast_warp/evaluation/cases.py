@@ -1,0 +1,259 @@
+"""Evaluation cases: images with exact (synthetic) or toolbox (real) ground truth.
+
+A :class:`Case` is one image, its camera, its true corners and the regions where the
+metrics look; synthetic cases also carry a second view under a known rotation, for
+repeatability. Lens classes group cases for the tables: the report's ideal lenses
+(``ideal-90``, ``ideal-150``, ``ideal-190``), real fisheyes (``fisheye``), real lenses
+beyond 180 degrees (``fisheye>180``) and catadioptric cameras (``catadioptric``).
+
+The "outer" region, where the targets are set, is incidence > 60 degrees for fisheyes;
+for a catadioptric camera (central blind spot, resolution growing outwards) it is the
+outer half of the useful annulus, the annulus being the span of image radii of the real
+set's toolbox corners.
+"""
+
+from __future__ import annotations
+
+import math
+import warnings
+from collections.abc import Iterator
+from dataclasses import dataclass
+
+import numpy as np
+
+from ..camera.base import CameraModel
+from ..camera.equidistant import EquidistantModel
+from ..errors import CalibrationWarning
+from .datasets import board_region_mask, load_toolbox_set, shared_datasets_dir
+from .render import Rendered, render, rotated_view, rotation_about, translated_view
+from .scenes import Scene, blocks_world, checkerboard_room, polygon_planes
+
+SCENES = {
+    "checkerboard": lambda seed: checkerboard_room(seed=seed),
+    "polygons": lambda seed: polygon_planes(seed=seed),
+    "blocks": lambda seed: blocks_world(seed=seed),
+}
+
+#: Real calibrations rendered through, by lens class (files under ../shared/datasets).
+REAL_LENSES = {
+    "fisheye": [
+        "toolbox:Fisheye2",
+        "vivekmudgal-fisheye-webcam/calib_results.txt",
+        "jingdongzhang-fisheye-752x480/calib_results.txt",
+    ],
+    "fisheye>180": ["kodak-pixpro-sp360/calib_results_kodak.txt"],
+    "catadioptric": ["toolbox:KaidanOmni"],
+}
+
+
+@dataclass(frozen=True, eq=False)
+class Case:
+    """One evaluation image.
+
+    Attributes:
+        name: unique label.
+        lens: lens label; lens_class: class for the tables; source: scene or real set.
+        model: the camera; image: ``[H, W]`` uint8.
+        gt_xy: ``[N, 2]`` true corners; gt_incidence: ``[N]`` radians.
+        region: ``[H, W]`` bool where detections count for precision.
+        outer: ``[H, W]`` bool, the outer region of the targets.
+        dont_care_xy: corners that neither count nor penalise (room edges).
+        mask: ``[H, W]`` bool detection mask (catadioptric blind spot) or None.
+        image2, rotation_12: second view with ``b2 = R12 @ b1`` (synthetic only).
+        view1, view3: the first view and one moved by a known translation (full runs),
+            whose depth maps transfer bearings between them.
+    """
+
+    name: str
+    lens: str
+    lens_class: str
+    source: str
+    model: CameraModel
+    image: np.ndarray
+    gt_xy: np.ndarray
+    gt_incidence: np.ndarray
+    region: np.ndarray
+    outer: np.ndarray
+    dont_care_xy: np.ndarray
+    mask: np.ndarray | None = None
+    image2: np.ndarray | None = None
+    rotation_12: np.ndarray | None = None
+    view1: Rendered | None = None
+    view3: Rendered | None = None
+
+
+def _radius_map(model: CameraModel) -> np.ndarray:
+    cx, cy = model.principal_point_xy
+    ys, xs = np.mgrid[0 : model.height, 0 : model.width]
+    return np.hypot(xs - cx, ys - cy)
+
+
+def _annulus(model: CameraModel, corners_xy: np.ndarray) -> tuple[float, float]:
+    cx, cy = model.principal_point_xy
+    r = np.hypot(corners_xy[:, 0] - cx, corners_xy[:, 1] - cy)
+    return float(r.min()), float(r.max())
+
+
+def outer_region(model: CameraModel, lens_class: str, annulus: tuple[float, float] | None):
+    """The targets' outer region (see the module docstring)."""
+    if lens_class == "catadioptric" and annulus is not None:
+        r = _radius_map(model)
+        return r > 0.5 * (annulus[0] + annulus[1])
+    inc = np.nan_to_num(model.incidence_map(), nan=0.0)
+    return inc > math.radians(60.0)
+
+
+def _load_lens(spec: str) -> tuple[str, CameraModel, tuple[float, float] | None]:
+    from ..camera.ocam import OCamModel
+
+    root = shared_datasets_dir()
+    if spec.startswith("toolbox:"):
+        ts = load_toolbox_set(spec.split(":", 1)[1])
+        corners = np.concatenate(
+            [next(iter(ts)).corners_xy]
+            + [
+                np.stack(
+                    [
+                        np.asarray(e["corners_col_1based"]) - 1,
+                        np.asarray(e["corners_row_1based"]) - 1,
+                    ],
+                    axis=1,
+                )
+                for e in ts.entries
+            ]
+        )
+        return spec.split(":", 1)[1], ts.model, _annulus(ts.model, corners)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", CalibrationWarning)
+        return spec.split("/")[0], OCamModel.from_file(root / spec), None
+
+
+def lenses_for(
+    quick: bool, size: int, only: tuple[str, ...] | None = None
+) -> list[tuple[str, str, CameraModel, tuple | None]]:
+    """``(lens, lens_class, model, annulus)`` for the suite (real ones when present).
+
+    ``only`` keeps the lenses whose name or class is listed.
+    """
+    out = [
+        lens for lens in _all_lenses(quick, size) if not only or lens[0] in only or lens[1] in only
+    ]
+    return out
+
+
+def _all_lenses(quick: bool, size: int) -> list[tuple[str, str, CameraModel, tuple | None]]:
+    out = []
+    fovs = (190,) if quick else (90, 150, 190)
+    for fov in fovs:
+        out.append(
+            (
+                f"ideal-{fov}",
+                f"ideal-{fov}",
+                EquidistantModel.from_fov(float(fov), (size, size)),
+                None,
+            )
+        )
+    if shared_datasets_dir() is None:
+        return out
+    for cls, specs in REAL_LENSES.items():
+        for spec in specs[:1] if quick else specs:
+            name, model, annulus = _load_lens(spec)
+            out.append((name, cls, model, annulus))
+    return out
+
+
+def synthetic_cases(
+    *,
+    quick: bool,
+    size: int = 640,
+    scenes: tuple[str, ...] | None = None,
+    lenses: tuple[str, ...] | None = None,
+    seed: int = 0,
+) -> Iterator[Case]:
+    """Rendered scenes through every suite lens, each with a rotated second view."""
+    rng = np.random.default_rng(seed)
+    names = scenes or (("checkerboard", "polygons") if quick else tuple(SCENES))
+    for lens, cls, model, annulus in lenses_for(quick, size, lenses):
+        mask = None
+        if cls == "catadioptric" and annulus is not None:
+            r = _radius_map(model)
+            mask = (r >= 0.9 * annulus[0]) & (r <= 1.05 * annulus[1])
+        outer = outer_region(model, cls, annulus)
+        for i, scene_name in enumerate(names):
+            scene: Scene = SCENES[scene_name](seed + i)
+            axis = rng.normal(size=3)
+            rot0 = rotation_about(axis, rng.uniform(0, 2 * np.pi))
+            opts = dict(supersample=4, blur_sigma=0.7, noise_sigma=2.0)
+            v1 = render(
+                model,
+                scene,
+                rotation=rot0,
+                translation=scene.camera_position,
+                seed=seed + i,
+                **opts,
+            )
+            r12 = rotation_about(rng.normal(size=3), math.radians(8.0))
+            v2 = rotated_view(v1, model, scene, r12, seed=seed + i + 100, **opts)
+            v3 = None
+            if not quick:
+                step = rng.normal(size=3)
+                step *= 0.15 / np.linalg.norm(step)  # 15 cm, inside rooms of 3-6 m
+                v3 = translated_view(v1, model, scene, step, seed=seed + i + 200, **opts)
+            vis = v1.corners_visible & (v1.corners_kind != "edge")
+            if mask is not None:
+                vis &= _lookup(mask, v1.corners_xy)
+            dc = v1.corners_xy[v1.corners_visible & (v1.corners_kind == "edge")]
+            region = v1.valid_mask if mask is None else (v1.valid_mask & mask)
+            yield Case(
+                name=f"{lens}/{scene_name}",
+                lens=lens,
+                lens_class=cls,
+                source=scene_name,
+                model=model,
+                image=v1.image,
+                gt_xy=v1.corners_xy[vis],
+                gt_incidence=v1.incidence[vis],
+                region=region,
+                outer=outer,
+                dont_care_xy=dc,
+                mask=mask,
+                image2=v2.image,
+                rotation_12=r12,
+                view1=v1 if v3 is not None else None,
+                view3=v3,
+            )
+
+
+def real_cases(*, quick: bool) -> Iterator[Case]:
+    """The toolbox checkerboard sets (Fisheye2, KaidanOmni) with their sub-pixel corners."""
+    if shared_datasets_dir() is None:
+        return
+    for set_name, cls in (("Fisheye2", "fisheye"), ("KaidanOmni", "catadioptric")):
+        ts = load_toolbox_set(set_name)
+        samples = list(ts)
+        corners = np.concatenate([s.corners_xy for s in samples])
+        annulus = _annulus(ts.model, corners) if cls == "catadioptric" else None
+        outer = outer_region(ts.model, cls, annulus)
+        for s in samples[:4] if quick else samples:
+            yield Case(
+                name=f"real-{set_name}/{s.name}",
+                lens=set_name,
+                lens_class=cls,
+                source=f"real-{set_name}",
+                model=ts.model,
+                image=s.image,
+                gt_xy=s.corners_xy,
+                gt_incidence=ts.model.incidence(s.corners_xy),
+                region=board_region_mask(s),
+                outer=outer,
+                dont_care_xy=np.zeros((0, 2)),
+            )
+
+
+def _lookup(mask: np.ndarray, xy: np.ndarray) -> np.ndarray:
+    h, w = mask.shape
+    xi, yi = np.rint(xy[:, 0]).astype(int), np.rint(xy[:, 1]).astype(int)
+    ok = (xi >= 0) & (xi < w) & (yi >= 0) & (yi < h)
+    out = np.zeros(len(xy), dtype=bool)
+    out[ok] = mask[yi[ok], xi[ok]]
+    return out

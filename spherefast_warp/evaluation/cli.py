@@ -1,0 +1,92 @@
+"""``spherefast eval``: the evaluation suite from the command line."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+from .detectors import DetectorSpec
+from .report import markdown_tables, overlays, plots, target_check, write_csv
+from .suite import SuiteConfig, aggregate, run_suite
+
+#: Quick run: the baseline, the report's seed ring and our default.
+QUICK_DETECTORS = (
+    DetectorSpec("opencv", None),
+    DetectorSpec("constant", "constant"),
+    DetectorSpec("default", "default"),
+)
+#: Full run: every seed mode of the report, the interpolation control and ablations.
+FULL_DETECTORS = (
+    DetectorSpec("opencv", None),
+    DetectorSpec("circle", "circle"),
+    DetectorSpec("constant", "constant"),
+    DetectorSpec("linear", "linear"),
+    DetectorSpec("lens", "lens"),
+    DetectorSpec("planar+shift", "planar", apex_shift=0.7),
+    DetectorSpec("planar+shift+merge", "planar", apex_shift=0.7, merge=1.3),
+    DetectorSpec("shape+shift", "shape", apex_shift=0.7),
+    DetectorSpec("circle+shift+merge", "circle", apex_shift=0.7, merge=1.3, rc12=3.75),
+    DetectorSpec("shape+shift+merge", "shape", apex_shift=0.7, merge=1.3, rc12=3.75),
+    DetectorSpec("default", "default"),
+)
+
+
+def _add(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("eval", help="measure detection quality: ours vs planar FAST")
+    p.add_argument("--quick", action="store_true", help="the < 2 minute subset")
+    p.add_argument("--out", default="eval_out", help="output folder (tables, CSV, plots)")
+    p.add_argument("--thresholds", type=int, nargs="+", default=[25])
+    p.add_argument("--n", type=int, nargs="+", default=[9, 12], dest="arcs")
+    p.add_argument("--size", type=int, default=None, help="ideal-lens image size, px")
+    p.add_argument("--no-real", action="store_true", help="skip the real checkerboard sets")
+    p.add_argument("--no-synthetic", action="store_true", help="skip the rendered scenes")
+    p.add_argument("--scenes", nargs="+", choices=("checkerboard", "polygons", "blocks"))
+    p.add_argument("--lenses", nargs="+", help="only these lenses or lens classes")
+
+
+def _run(a: argparse.Namespace) -> int:
+    out = Path(a.out)
+    out.mkdir(parents=True, exist_ok=True)
+    specs = QUICK_DETECTORS if a.quick else FULL_DETECTORS
+    config = SuiteConfig(
+        quick=a.quick,
+        thresholds=tuple(a.thresholds),
+        arcs=tuple(a.arcs),
+        size=a.size or (480 if a.quick else 640),
+        real=not a.no_real,
+        synthetic=not a.no_synthetic,
+        scenes=tuple(a.scenes) if a.scenes else None,
+        lenses=tuple(a.lenses) if a.lenses else None,
+    )
+    t0 = time.perf_counter()
+    rows, examples = run_suite(specs, config, keep_examples=4 if a.quick else 12)
+    agg = aggregate(rows)
+    if not agg:
+        print(
+            "spherefast eval: no cases ran (are the scenes or data sets available?)",
+            file=sys.stderr,
+        )
+        return 1
+    names = [s.name for s in specs]
+    write_csv(agg, out / "results.csv")
+    (out / "rows.json").write_text(json.dumps(rows))
+    targets, ok = target_check(agg)
+    tables = markdown_tables(agg, names)
+    figs = plots(agg, names, out) + overlays(examples, out)
+    (out / "results.md").write_text(
+        f"# spherefast evaluation ({'quick' if a.quick else 'full'})\n\n"
+        f"## Targets: default vs planar FAST\n\n{targets}\n## Tables\n{tables}"
+    )
+    print(targets)
+    print(
+        f"wrote {out / 'results.md'}, {out / 'results.csv'} and {len(figs)} figures "
+        f"in {time.perf_counter() - t0:.0f} s; targets {'all met' if ok else 'NOT all met'}"
+    )
+    return 0
+
+
+def register(commands: dict) -> None:
+    commands["eval"] = (_add, _run)

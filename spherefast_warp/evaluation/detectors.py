@@ -1,0 +1,133 @@
+"""The detectors the evaluation compares, behind one interface.
+
+A :class:`DetectorSpec` names a configuration (OpenCV's FAST, or one of ours); calling
+:meth:`DetectorSpec.build` for a camera gives a function ``image -> Detections``.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+from ..camera.base import CameraModel
+from ..detector import SphereFast, auto_ring
+from ..lut import RingLUT, build_lut
+
+# Ring tables are shared by every configuration of a comparison that uses the same
+# camera, ring, radius and mask: building them dominates the suite's run time otherwise.
+# The entry keeps the model and mask alive, so their ids cannot be reused by others.
+_LUTS: dict[tuple, tuple[CameraModel, np.ndarray | None, RingLUT]] = {}
+
+
+def shared_lut(model: CameraModel, ring: str, rc: float, mask: np.ndarray | None) -> RingLUT:
+    key = (id(model), ring, float(rc), None if mask is None else id(mask))
+    if key not in _LUTS:
+        _LUTS[key] = (model, mask, build_lut(model, ring=ring, rc=rc, mask=mask))
+    return _LUTS[key][2]
+
+
+@dataclass(frozen=True)
+class Detections:
+    """Detections as plain arrays, sorted best first."""
+
+    xy: np.ndarray  # [N, 2] pixels
+    bearings: np.ndarray  # [N, 3]
+    scores: np.ndarray  # [N]
+
+    def top(self, k: int) -> Detections:
+        return Detections(self.xy[:k], self.bearings[:k], self.scores[:k])
+
+    def __len__(self) -> int:
+        return int(self.xy.shape[0])
+
+
+@dataclass(frozen=True)
+class DetectorSpec:
+    """One detector configuration of the comparison.
+
+    Attributes:
+        name: label in tables and plots.
+        ring: a ring mode; "default" for the detector's own defaults (ring, rc, apex
+            shift and merge exactly as ``SphereFast(model)`` picks them); or None for
+            OpenCV's ``FastFeatureDetector`` (n = 9 only; for other n the baseline is our
+            "planar" ring, which equals OpenCV at n = 9).
+        apex_shift: apex shift fraction (0: off).
+        merge: merge radius in multiples of the ring radius (0: 3x3 NMS only).
+        rc9: ring radius at the axis for n = 9, pixels.
+        rc12: ring radius for n >= 12 (a wider ring suits the longer arc).
+    """
+
+    name: str
+    ring: str | None
+    apex_shift: float = 0.0
+    merge: float = 0.0
+    rc9: float = 3.0
+    rc12: float = 3.0
+
+    def rc(self, n: int) -> float:
+        return self.rc9 if n < 12 else self.rc12
+
+    def build(
+        self, model: CameraModel, *, n: int, threshold: int, mask: np.ndarray | None = None
+    ) -> Callable[[np.ndarray], Detections]:
+        if self.ring is None and n == 9:
+            fd = cv2.FastFeatureDetector_create(
+                threshold, True, cv2.FAST_FEATURE_DETECTOR_TYPE_9_16
+            )
+
+            def opencv(image: np.ndarray) -> Detections:
+                kps = fd.detect(image, mask=None if mask is None else mask.astype(np.uint8))
+                xy = np.array([k.pt for k in kps], np.float64).reshape(-1, 2)
+                sc = np.array([k.response for k in kps], np.float64)
+                order = np.lexsort((xy[:, 0], xy[:, 1], -sc)) if len(sc) else np.zeros(0, int)
+                xy, sc = xy[order], sc[order]
+                b, _ = model.unproject(xy)
+                return Detections(xy, b, sc)
+
+            opencv.radius_px = np.asarray(3.0)  # type: ignore[attr-defined]
+            return opencv
+        if self.ring == "default":
+            ring, rc = auto_ring(n)
+            det = SphereFast(
+                model,
+                threshold=threshold,
+                n=n,
+                mask=mask,
+                max_keypoints=1_000_000,
+                lut=shared_lut(model, ring, rc, mask),
+            )  # the default's own ring
+        else:
+            ring = self.ring or "planar"
+            rc = self.rc(n) if ring != "planar" else 3.0
+            det = SphereFast(
+                model,
+                threshold=threshold,
+                n=n,
+                ring=ring,
+                rc=rc,
+                apex_shift=self.apex_shift,
+                merge=self.merge,
+                mask=mask,
+                max_keypoints=1_000_000,
+                lut=shared_lut(model, ring, rc, mask),
+            )
+
+        def ours(image: np.ndarray) -> Detections:
+            k = det.detect(image)
+            return Detections(k.xy.astype(np.float64), k.bearings.astype(np.float64), k.scores)
+
+        ours.radius_px = det.lut.radius_px  # type: ignore[attr-defined]
+        return ours
+
+
+#: The report's seed modes, the interpolation control and our candidates.
+SEED_DETECTORS = (
+    DetectorSpec("opencv", None),
+    DetectorSpec("circle", "circle"),
+    DetectorSpec("constant", "constant"),
+    DetectorSpec("linear", "linear"),
+    DetectorSpec("lens", "lens"),
+)

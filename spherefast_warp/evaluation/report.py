@@ -1,0 +1,200 @@
+"""Tables, target checks, plots and overlay figures of an evaluation run."""
+
+from __future__ import annotations
+
+import csv
+import math
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from ..overlay import draw_keypoints, side_by_side
+from .cases import Case
+from .detectors import Detections
+
+BAND_ORDER = ("0-30", "30-60", "60-90", ">90", "outer", "all")
+BASELINE = "opencv"
+
+
+def _f(v: float, digits: int = 3) -> str:
+    return "-" if v is None or (isinstance(v, float) and math.isnan(v)) else f"{v:.{digits}f}"
+
+
+def write_csv(agg: list[dict], path: Path) -> None:
+    with open(path, "w", newline="") as fh:
+        w = csv.DictWriter(fh, fieldnames=list(agg[0].keys()))
+        w.writeheader()
+        w.writerows(agg)
+
+
+def _index(agg: list[dict]) -> dict[tuple, dict]:
+    return {
+        (a["data"], a["lens_class"], a["detector"], a["n"], a["t"], a["budget"], a["band"]): a
+        for a in agg
+    }
+
+
+def groups(agg: list[dict]) -> list[tuple[str, str]]:
+    return sorted({(a["data"], a["lens_class"]) for a in agg})
+
+
+def markdown_tables(agg: list[dict], detectors: list[str]) -> str:
+    """One table per (data, lens class, n, t): detectors x metrics, outer region and overall."""
+    idx = _index(agg)
+    out = []
+    for data, cls in groups(agg):
+        for n in sorted({a["n"] for a in agg}):
+            for t in sorted({a["t"] for a in agg}):
+                ref = idx.get((data, cls, BASELINE, n, t, "all", "all"))
+                if ref is None:
+                    continue
+                out.append(
+                    f"\n**{cls}, {data}, fast{n}, t={t}** ({int(ref['n_true'])} corners, "
+                    f"{int(idx[(data, cls, BASELINE, n, t, 'all', 'outer')]['n_true'])} outer)\n"
+                )
+                out.append(
+                    "| detector | R3 outer | R3 all | Rring all | P outer | P all | rep outer | "
+                    "rep all | rep-T all | err px | R3 outer (eq. budget) | P all (eq.) | "
+                    "rep all (eq.) |"
+                )
+                out.append("|---" * 13 + "|")
+                for d in detectors:
+                    a = {b: idx.get((data, cls, d, n, t, "all", b)) for b in ("outer", "all")}
+                    e = {b: idx.get((data, cls, d, n, t, "equal", b)) for b in ("outer", "all")}
+                    if a["all"] is None:
+                        continue
+                    out.append(
+                        f"| {d} | {_f(a['outer']['recall3'])} | {_f(a['all']['recall3'])} | "
+                        f"{_f(a['all']['recall_ring'])} | {_f(a['outer']['precision'])} | "
+                        f"{_f(a['all']['precision'])} | {_f(a['outer']['repeatability'])} | "
+                        f"{_f(a['all']['repeatability'])} | "
+                        f"{_f(a['all']['repeatability_translation'])} | "
+                        f"{_f(a['all']['error_px'], 2)} | "
+                        f"{_f(e['outer']['recall3'])} | {_f(e['all']['precision'])} | "
+                        f"{_f(e['all']['repeatability'])} |"
+                    )
+    return "\n".join(out) + "\n"
+
+
+def target_check(agg: list[dict], candidate: str = "default") -> tuple[str, bool]:
+    """The issue's targets for ``candidate`` vs planar FAST, per lens class; Markdown + all-pass."""
+    idx = _index(agg)
+    lines = [
+        "| lens class | data | n | t | R3 outer planar -> ours | recall target | "
+        "worst precision delta (band, budget) | worst repeatability delta | "
+        "central / 90-deg lens R3 delta | verdict |",
+        "|---" * 10 + "|",
+    ]
+    all_ok = True
+    for data, cls in groups(agg):
+        for n in sorted({a["n"] for a in agg}):
+            for t in sorted({a["t"] for a in agg}):
+                base = idx.get((data, cls, BASELINE, n, t, "all", "outer"))
+                ours = idx.get((data, cls, candidate, n, t, "all", "outer"))
+                if base is None or ours is None or not base["n_true"]:
+                    continue
+                rb, ro = base["recall3"], ours["recall3"]
+                need = 0.05 if n < 12 else 0.10
+                rec_ok = (ro >= rb + need) or (n < 12 and rb >= 0.95 and ro >= 0.99)
+                worst_p, worst_r = (math.inf, ""), (math.inf, "")
+                for budget in ("all", "equal"):
+                    for band in BAND_ORDER:
+                        b = idx.get((data, cls, BASELINE, n, t, budget, band))
+                        o = idx.get((data, cls, candidate, n, t, budget, band))
+                        if b is None or o is None:
+                            continue
+                        for key, worst, slot in (
+                            ("precision", worst_p, 0),
+                            ("repeatability", worst_r, 1),
+                        ):
+                            if b[key] == b[key] and o[key] == o[key]:  # both not NaN
+                                delta = o[key] - b[key]
+                                if delta < worst[0]:
+                                    if slot == 0:
+                                        worst_p = (delta, f"{band}, {budget}")
+                                    else:
+                                        worst_r = (delta, f"{band}, {budget}")
+                pr_ok = worst_p[0] >= -0.01
+                rp_ok = worst_r[0] >= -0.01 or worst_r[0] == math.inf
+                cb = idx.get((data, cls, BASELINE, n, t, "all", "0-30"))
+                co = idx.get((data, cls, candidate, n, t, "all", "0-30"))
+                central = "-"
+                central_ok = True
+                if cb and co and cb["n_true"]:
+                    dc = co["recall3"] - cb["recall3"]
+                    central = f"{dc:+.3f}"
+                    central_ok = dc >= -0.01
+                ok = rec_ok and pr_ok and rp_ok and central_ok
+                all_ok &= ok
+                rep_txt = "-" if worst_r[0] == math.inf else f"{worst_r[0]:+.3f} ({worst_r[1]})"
+                lines.append(
+                    f"| {cls} | {data} | {n} | {t} | {_f(rb)} -> {_f(ro)} ({ro - rb:+.3f}) | "
+                    f"{'met' if rec_ok else 'MISSED'} | {worst_p[0]:+.3f} ({worst_p[1]}) | "
+                    f"{rep_txt} | {central} | {'PASS' if ok else 'FAIL'} |"
+                )
+    return "\n".join(lines) + "\n", all_ok
+
+
+def plots(agg: list[dict], detectors: list[str], out_dir: Path) -> list[Path]:
+    """Recall and repeatability against incidence band, a PNG per lens class (matplotlib)."""
+    try:
+        import matplotlib
+
+        matplotlib.use("Agg")
+        import matplotlib.pyplot as plt
+    except ImportError:
+        return []
+    idx = _index(agg)
+    bands = ("0-30", "30-60", "60-90", ">90")
+    paths = []
+    for data, cls in groups(agg):
+        ns = sorted({a["n"] for a in agg})
+        t = sorted({a["t"] for a in agg})[0]
+        fig, axes = plt.subplots(1, 2 * len(ns), figsize=(5 * 2 * len(ns), 3.6), squeeze=False)
+        for j, n in enumerate(ns):
+            for k, (key, title) in enumerate(
+                (("recall3", "recall @ 3 px"), ("repeatability", "repeatability"))
+            ):
+                ax = axes[0, 2 * j + k]
+                for d in detectors:
+                    ys = [
+                        idx.get((data, cls, d, n, t, "all", b), {}).get(key, np.nan) for b in bands
+                    ]
+                    ax.plot(range(len(bands)), ys, marker="o", label=d)
+                ax.set_xticks(range(len(bands)), bands)
+                ax.set_xlabel("incidence (deg)")
+                ax.set_title(f"fast{n} {title}")
+                ax.set_ylim(0, 1.02)
+                ax.grid(alpha=0.3)
+        axes[0, 0].legend(fontsize=7)
+        fig.suptitle(f"{cls} ({data}), t={t}")
+        fig.tight_layout()
+        path = out_dir / f"bands_{data}_{cls.replace('>', 'gt')}.png"
+        fig.savefig(path, dpi=90)
+        plt.close(fig)
+        paths.append(path)
+    return paths
+
+
+def overlays(
+    examples: list[tuple[Case, dict[str, Detections]]],
+    out_dir: Path,
+    left: str = BASELINE,
+    right: str = "default",
+) -> list[Path]:
+    """Original FAST vs ours over the image: green detections, red ground truth."""
+    paths = []
+    for case, dets in examples:
+        if left not in dets or right not in dets:
+            continue
+        panels = [
+            draw_keypoints(
+                case.image, dets[name].xy, truth_xy=case.gt_xy, label=f"{name}: {len(dets[name])}"
+            )
+            for name in (left, right)
+        ]
+        path = out_dir / f"overlay_{case.name.replace('/', '_').replace('.jpg', '')}.png"
+        cv2.imwrite(str(path), side_by_side(*panels))
+        paths.append(path)
+    return paths

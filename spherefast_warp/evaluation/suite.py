@@ -1,0 +1,281 @@
+"""Running the comparison: every detector on every case, metrics per band, aggregated.
+
+Each (case, detector, n, t, budget) gives one row per incidence band plus ``outer`` (the
+targets' region, see :mod:`.cases`) of raw counts; :func:`aggregate` sums the counts over
+cases of a lens class and derives the ratios, so classes with many images weigh by
+corners, not by image. The equal-budget variant cuts every detector on a case to the
+top-K by score, K = the smallest count among the detectors compared there.
+"""
+
+from __future__ import annotations
+
+import math
+import sys
+import time
+from collections import defaultdict
+from collections.abc import Iterable, Sequence
+from dataclasses import dataclass
+
+import numpy as np
+
+from .cases import Case, real_cases, synthetic_cases
+from .detectors import Detections, DetectorSpec
+from .metrics import repeatability, score_detections
+from .render import depth_at, transfer_bearings
+
+COUNT_KEYS = (
+    "n_true",
+    "n_matched",
+    "n_ring",
+    "n_det",
+    "n_det_ok",
+    "err_sum",
+    "rep_n1",
+    "rep_n2",
+    "rep_matched",
+    "rept_n1",
+    "rept_n2",
+    "rept_matched",
+)
+
+
+@dataclass(frozen=True)
+class SuiteConfig:
+    quick: bool = True
+    thresholds: tuple[int, ...] = (25,)
+    arcs: tuple[int, ...] = (9, 12)
+    size: int = 640
+    real: bool = True
+    synthetic: bool = True
+    scenes: tuple[str, ...] | None = None
+    lenses: tuple[str, ...] | None = None
+
+
+def _translation_rep(case: Case, d: Detections, d3: Detections, valid: np.ndarray) -> dict:
+    v1, v3 = case.view1, case.view3
+    b13 = transfer_bearings(d.bearings, depth_at(v1.depth, d.xy), v1, v3)
+    b31 = transfer_bearings(d3.bearings, depth_at(v3.depth, d3.xy), v3, v1)
+    return repeatability(
+        d.bearings,
+        d3.bearings,
+        model1=case.model,
+        model2=case.model,
+        tol_rad=3.0 / case.model.focal_px,
+        bearings1_in_2=b13,
+        bearings2_in_1=b31,
+        valid_mask1=valid,
+        valid_mask2=valid,
+    )
+
+
+def _score(
+    case: Case,
+    d: Detections,
+    radius: np.ndarray,
+    view2: Detections | None,
+    view3: Detections | None = None,
+) -> dict:
+    """Counts per band and for the outer region."""
+    gi = np.clip(np.rint(case.gt_xy).astype(int), 0, [case.model.width - 1, case.model.height - 1])
+    ring_tol = (
+        np.maximum(radius[gi[:, 1], gi[:, 0]], 1.0)
+        if radius.ndim
+        else np.full(len(gi), float(radius))
+    )
+    out = {}
+    res = score_detections(
+        d.xy,
+        d.bearings,
+        case.gt_xy,
+        case.gt_incidence,
+        tol_px=3.0,
+        ring_tol_px=ring_tol,
+        region_mask=case.region,
+        dont_care_xy=case.dont_care_xy,
+    )
+    gt_outer = _inside(case.outer, case.gt_xy)
+    det_outer = _inside(case.outer, d.xy)
+    res_outer = score_detections(
+        d.xy[det_outer],
+        d.bearings[det_outer],
+        case.gt_xy[gt_outer],
+        case.gt_incidence[gt_outer],
+        tol_px=3.0,
+        ring_tol_px=ring_tol[gt_outer],
+        region_mask=case.region & case.outer,
+        dont_care_xy=case.dont_care_xy,
+    )
+    res["outer"] = res_outer["all"]
+    rep: dict = {}
+    if view2 is not None:
+        tol = 3.0 / case.model.focal_px
+        rep = repeatability(
+            d.bearings,
+            view2.bearings,
+            model1=case.model,
+            model2=case.model,
+            tol_rad=tol,
+            rotation_12=case.rotation_12,
+            valid_mask1=case.region,
+            valid_mask2=case.region,
+        )
+        rep_outer = repeatability(
+            d.bearings,
+            view2.bearings,
+            model1=case.model,
+            model2=case.model,
+            tol_rad=tol,
+            rotation_12=case.rotation_12,
+            valid_mask1=case.region & case.outer,
+            valid_mask2=case.region & case.outer,
+        )
+        rep["outer"] = rep_outer["all"]
+    rept: dict = {}
+    if view3 is not None and case.view3 is not None:
+        rept = _translation_rep(case, d, view3, case.region)
+        rept["outer"] = _translation_rep(case, d, view3, case.region & case.outer)["all"]
+    for band, s in res.items():
+        row = {
+            "n_true": s.n_true,
+            "n_matched": s.n_matched,
+            "n_ring": 0 if math.isnan(s.recall_ring) else round(s.recall_ring * s.n_true),
+            "n_det": s.n_detections,
+            "n_det_ok": 0 if math.isnan(s.precision) else round(s.precision * s.n_detections),
+            "err_sum": 0.0 if math.isnan(s.error_mean_px) else s.error_mean_px * s.n_matched,
+            "rep_n1": 0,
+            "rep_n2": 0,
+            "rep_matched": 0,
+            "rept_n1": 0,
+            "rept_n2": 0,
+            "rept_matched": 0,
+        }
+        if band in rep:
+            r = rep[band]
+            row.update(rep_n1=r.n1, rep_n2=r.n2, rep_matched=r.n_matched)
+        if band in rept:
+            r = rept[band]
+            row.update(rept_n1=r.n1, rept_n2=r.n2, rept_matched=r.n_matched)
+        out[band] = row
+    return out
+
+
+def _inside(mask: np.ndarray, xy: np.ndarray) -> np.ndarray:
+    h, w = mask.shape
+    xi, yi = np.rint(xy[:, 0]).astype(int), np.rint(xy[:, 1]).astype(int)
+    ok = (xi >= 0) & (xi < w) & (yi >= 0) & (yi < h)
+    res = np.zeros(len(xy), dtype=bool)
+    res[ok] = mask[yi[ok], xi[ok]]
+    return res
+
+
+def run_suite(
+    specs: Sequence[DetectorSpec],
+    config: SuiteConfig,
+    *,
+    progress=None,
+    keep_examples: int = 0,
+) -> tuple[list[dict], list[tuple[Case, dict[str, Detections]]]]:
+    """Evaluate ``specs`` on every case; returns (rows, a few examples for overlays).
+
+    A progress line per case goes to ``progress`` (default: standard error).
+    """
+    progress = sys.stderr if progress is None else progress
+    cases: list[Iterable[Case]] = []
+    if config.synthetic:
+        cases.append(
+            synthetic_cases(
+                quick=config.quick, size=config.size, scenes=config.scenes, lenses=config.lenses
+            )
+        )
+    if config.real:
+        cases.append(real_cases(quick=config.quick))
+    rows: list[dict] = []
+    examples: list[tuple[Case, dict[str, Detections]]] = []
+    built: dict[tuple, object] = {}
+    t0 = time.perf_counter()
+    count = 0
+    for stream in cases:
+        for case in stream:
+            count += 1
+            for n in config.arcs:
+                for t in config.thresholds:
+                    dets, dets2, dets3, radii = {}, {}, {}, {}
+                    for spec in specs:
+                        key = (id(case.model), id(case.mask), spec, n, t)
+                        if key not in built:
+                            built[key] = spec.build(case.model, n=n, threshold=t, mask=case.mask)
+                        fn = built[key]
+                        dets[spec.name] = fn(case.image)
+                        dets2[spec.name] = fn(case.image2) if case.image2 is not None else None
+                        dets3[spec.name] = fn(case.view3.image) if case.view3 is not None else None
+                        radii[spec.name] = getattr(fn, "radius_px", np.asarray(3.0))
+                    k_eq = min(len(d) for d in dets.values())
+                    for spec in specs:
+                        for budget in ("all", "equal"):
+                            d, d2, d3 = dets[spec.name], dets2[spec.name], dets3[spec.name]
+                            if budget == "equal":
+                                d = d.top(k_eq)
+                                d2 = None if d2 is None else d2.top(k_eq)
+                                d3 = None if d3 is None else d3.top(k_eq)
+                            for band, c in _score(case, d, radii[spec.name], d2, d3).items():
+                                rows.append(
+                                    {
+                                        "case": case.name,
+                                        "lens": case.lens,
+                                        "lens_class": case.lens_class,
+                                        "data": "real"
+                                        if case.source.startswith("real")
+                                        else "synthetic",
+                                        "source": case.source,
+                                        "detector": spec.name,
+                                        "n": n,
+                                        "t": t,
+                                        "budget": budget,
+                                        "band": band,
+                                        **c,
+                                    }
+                                )
+                    if len(examples) < keep_examples and n == config.arcs[0]:
+                        examples.append((case, dets))
+            print(
+                f"[eval] {count:3d} {case.name:40s} {time.perf_counter() - t0:6.1f} s",
+                file=progress,
+                flush=True,
+            )
+    return rows, examples
+
+
+def aggregate(rows: list[dict]) -> list[dict]:
+    """Sum counts by (data, lens_class, detector, n, t, budget, band) and derive ratios."""
+    acc: dict[tuple, dict[str, float]] = defaultdict(lambda: dict.fromkeys(COUNT_KEYS, 0.0))
+    for r in rows:
+        k = (r["data"], r["lens_class"], r["detector"], r["n"], r["t"], r["budget"], r["band"])
+        for c in COUNT_KEYS:
+            acc[k][c] += r[c]
+    out = []
+    for (data, cls, det, n, t, budget, band), c in sorted(acc.items()):
+        out.append(
+            {
+                "data": data,
+                "lens_class": cls,
+                "detector": det,
+                "n": n,
+                "t": t,
+                "budget": budget,
+                "band": band,
+                **{k: c[k] for k in COUNT_KEYS},
+                "recall3": _div(c["n_matched"], c["n_true"]),
+                "recall_ring": _div(c["n_ring"], c["n_true"]),
+                "precision": _div(c["n_det_ok"], c["n_det"]),
+                "error_px": _div(c["err_sum"], c["n_matched"]),
+                "repeatability": _div(c["rep_matched"], min(c["rep_n1"], c["rep_n2"])),
+                "repeatability_translation": _div(
+                    c["rept_matched"], min(c["rept_n1"], c["rept_n2"])
+                ),
+            }
+        )
+    return out
+
+
+def _div(a: float, b: float) -> float:
+    return float(a) / float(b) if b else float("nan")
