@@ -72,6 +72,12 @@ def add_serve_arguments(p: argparse.ArgumentParser) -> None:
     z.add_argument("--multicast-scouting", type=_on_off, metavar="on|off")
     d = p.add_argument_group("detector (applies to every camera)")
     d.add_argument("--device", help="Warp device, e.g. cpu or cuda:0 (default: CUDA if any)")
+    d.add_argument(
+        "--cpu-fallback",
+        action="store_true",
+        default=None,
+        help="run on the CPU if the device cannot be used at start (default: exit)",
+    )
     d.add_argument("--ring")
     d.add_argument("--threshold", type=int)
     d.add_argument("--n", type=int)
@@ -100,6 +106,7 @@ def config_from_args(args: argparse.Namespace) -> Any:
 
     overrides = {
         "device": args.device,
+        "cpu_fallback": args.cpu_fallback,
         "record": args.record,
         "record_frames": args.record_frames,
         "stream_queue": args.stream_queue,
@@ -120,6 +127,8 @@ def config_from_args(args: argparse.Namespace) -> Any:
 
 def run_serve(args: argparse.Namespace) -> int:
     """Serve until SIGINT or SIGTERM; the recording is finalised on the way out."""
+    from spherefast_warp.errors import DeviceError
+
     from .config import ConfigError
     from .node import DetectionService
 
@@ -140,6 +149,9 @@ def run_serve(args: argparse.Namespace) -> int:
             print("ready", flush=True)  # scripts wait for this line
             while not stop.wait(1.0):
                 pass
+    except DeviceError as exc:
+        log.error("cannot start on the requested device: %s", exc)
+        return 1
     except Exception as exc:
         log.error("service failed: %s: %s", type(exc).__name__, exc)
         return 1

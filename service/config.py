@@ -3,6 +3,7 @@
 Example ``service.toml``::
 
     device = "cuda:0"            # omit: CUDA when present, else CPU
+    cpu_fallback = true          # device unusable at start: run on the CPU (default: exit)
     record = "out.mcap"          # optional; record_frames = true adds the images
 
     [zenoh]
@@ -155,6 +156,8 @@ class ServiceConfig:
         request_queue: queries in flight per camera before new ones get ``busy``.
         max_pixels: largest frame accepted (checked before decoding).
         instance: name of this service instance (default: the Zenoh session id).
+        cpu_fallback: if the device cannot be used at start (no GPU, a failing one), run
+            on the CPU instead of exiting.
     """
 
     cameras: tuple[CameraConfig, ...]
@@ -166,6 +169,7 @@ class ServiceConfig:
     request_queue: int = 16
     max_pixels: int = 1 << 26
     instance: str | None = None
+    cpu_fallback: bool = False
 
 
 def _typed(value: Any, kind: type | tuple[type, ...], where: str) -> Any:
@@ -246,7 +250,7 @@ def load_config(
         try:
             with open(path, "rb") as fh:
                 data = tomllib.load(fh)
-        except (OSError, tomllib.TOMLDecodeError) as exc:
+        except (OSError, UnicodeDecodeError, tomllib.TOMLDecodeError) as exc:
             raise ConfigError(f"cannot read config {path}: {exc}") from exc
         base = Path(path).resolve().parent
     top = {f.name for f in fields(ServiceConfig)} | {"detector"}
@@ -326,6 +330,8 @@ def _validate(
         updates["record"] = _path(data["record"], base, "record")
     if data.get("record_frames") is not None:
         updates["record_frames"] = _typed(data["record_frames"], bool, "record_frames")
+    if data.get("cpu_fallback") is not None:
+        updates["cpu_fallback"] = _typed(data["cpu_fallback"], bool, "cpu_fallback")
     if data.get("instance") is not None:
         inst = _typed(data["instance"], str, "instance")
         if not _CAMERA_ID.match(inst):

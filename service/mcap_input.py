@@ -78,6 +78,26 @@ _DECODE_ERRORS = (McapError, DecodeError, struct.error, ValueError, IndexError, 
 Decoded = tuple[np.ndarray, int, str, "tuple[str, bytes] | None"]
 
 
+class _ClampedReads:
+    """A file whose ``read(n)`` never asks for more than the bytes left in it.
+
+    mcap's record parsers read a record's string and byte fields straight from the file
+    with the lengths the file claims, and CPython's buffered ``read(n)`` allocates ``n``
+    bytes before reading: a corrupt field length of 2^32 allocated 4 GiB (2^63 raised
+    OverflowError). Clamped, a short read ends in mcap's ``EndOfFile`` instead.
+    """
+
+    def __init__(self, fh: Any, size: int) -> None:
+        self._fh, self._size = fh, size
+
+    def read(self, n: int | None = -1) -> bytes:
+        left = max(0, self._size - self._fh.tell())
+        return self._fh.read(left if n is None or n < 0 else min(n, left))
+
+    def __getattr__(self, name: str) -> Any:
+        return getattr(self._fh, name)
+
+
 class McapInputError(Exception):
     """The input cannot be read at all (missing, not an MCAP file)."""
 
@@ -232,7 +252,8 @@ class McapImageReader:
         with open(self.path, "rb") as fh:
             # No record can be longer than the file: a corrupt length stops reading at
             # once instead of attempting a huge allocation.
-            stream = StreamReader(fh, emit_chunks=True, record_size_limit=self._size)
+            stream = StreamReader(_ClampedReads(fh, self._size), emit_chunks=True,
+                                  record_size_limit=self._size)  # fmt: skip
             records = stream.records
             while True:
                 offset = fh.tell()

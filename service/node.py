@@ -18,17 +18,22 @@ for the control thread, which sends the replies that need no detector (errors, i
 
 from __future__ import annotations
 
+import itertools
 import json
 import logging
+import os
 import queue
 import threading
 import time
 from collections.abc import Callable
+from pathlib import Path
 from typing import Any
 
+import numpy as np
 import zenoh
 
 from spherefast_warp import __version__
+from spherefast_warp.errors import DeviceError
 
 from .codec import ErrorCode, encode_error
 from .codec.frames import FRAME_VERSION
@@ -59,7 +64,14 @@ def build_detector(cam: CameraConfig, device: str | None) -> Any:
 
     model = load_camera_model(cam.calibration)
     mask = None if cam.mask is None else load_mask(cam.mask, model.size_hw)
-    return SphereFast(model, mask=mask, device=device, **cam.detector_options())
+    det = SphereFast(model, mask=mask, device=device, **cam.detector_options())
+    # One detection now, so a device that fails on first use (driver, memory, kernel
+    # load) fails the start, where the CPU fallback can still apply, not the first request.
+    try:
+        det.detect(np.zeros(model.size_hw, np.uint8))
+    except RuntimeError as exc:
+        raise DeviceError(f"device {det.device} failed its first detection: {exc}") from exc
+    return det
 
 
 class DetectionService:
@@ -116,10 +128,11 @@ class DetectionService:
             zenoh.ZError: the session cannot be opened (e.g. the port is taken).
         """
         try:
-            detectors = {c.id: self._factory(c, self.config.device) for c in self.config.cameras}
+            detectors = {c.id: self._build_detector(c) for c in self.config.cameras}
             if self._recorder is None and self.config.record is not None:
                 from .recorder import KeypointRecorder
 
+                _keep_previous(self.config.record)
                 self._recorder = KeypointRecorder(
                     self.config.record, record_frames=self.config.record_frames
                 )
@@ -141,8 +154,29 @@ class DetectionService:
         except BaseException:
             self.close()
             raise
-        log.info("service %s serving cameras %s", self.instance, sorted(self.pipelines))
+        log.info(
+            "service %s serving cameras %s",
+            self.instance,
+            {c: p.detector.settings.get("device") for c, p in sorted(self.pipelines.items())},
+        )
         return self
+
+    def _build_detector(self, cam: CameraConfig) -> Any:
+        """The camera's detector on the configured device, or on the CPU if allowed.
+
+        Raises:
+            DeviceError: the device is unusable and ``cpu_fallback`` is off (or the
+                device already was the CPU).
+        """
+        device = self.config.device
+        try:
+            return self._factory(cam, device)
+        except DeviceError as exc:
+            if device == "cpu" or not self.config.cpu_fallback:
+                hint = "" if device == "cpu" else " (use --device cpu, or allow --cpu-fallback)"
+                raise DeviceError(f"camera {cam.id!r}: {exc}{hint}") from exc
+            log.warning("camera %s: %s; falling back to the CPU", cam.id, exc)
+            return self._factory(cam, "cpu")
 
     def _spawn(self, fn: Callable[[], None], name: str) -> None:
         t = threading.Thread(target=fn, name=name, daemon=True)
@@ -309,6 +343,23 @@ class DetectionService:
             },
             "wire": {"frame_version": FRAME_VERSION, "keypoints_version": KEYPOINTS_VERSION},
         }
+
+
+def _keep_previous(path: Path) -> None:
+    """Move an existing recording to ``<stem>.<n><suffix>`` rather than overwrite it.
+
+    A service restarted with the same ``--record`` (by hand, or by systemd after a crash)
+    would otherwise truncate the previous run's file, which is all that is left of the
+    frames it answered before it died.
+    """
+    if not path.exists() or path.stat().st_size == 0:
+        return
+    for i in itertools.count(1):
+        kept = path.with_name(f"{path.stem}.{i}{path.suffix}")
+        if not kept.exists():
+            os.replace(path, kept)
+            log.warning("recording %s exists: moved it to %s", path, kept.name)
+            return
 
 
 def _quietly(fn: Callable[[], Any]) -> None:

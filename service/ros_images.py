@@ -25,6 +25,8 @@ from typing import Any
 import cv2
 import numpy as np
 
+from .codec import DEFAULT_MAX_PIXELS, CodecError, compressed_size_wh
+
 #: ROS 2 message definitions as rosbag2 writes them into MCAP schemas (ros2msg).
 _HEADER_DEFS = (
     "================================================================================\n"
@@ -123,6 +125,25 @@ def raw_to_array(
     return np.array(img, dtype=np.uint8, copy=True)
 
 
+def _check_compressed_header(head: bytes, data: Any, fmt: str) -> None:
+    """Refuse a PNG or JPEG whose header OpenCV would allocate too much for.
+
+    OpenCV allocates what the header claims (pixels, PNG chunk lengths) before decoding:
+    a few bytes can claim gigapixels.
+    """
+    kind = "png" if head.startswith(b"\x89PNG") else "jpeg" if head[:2] == b"\xff\xd8" else None
+    if kind is None:
+        return
+    try:
+        width, height = compressed_size_wh(bytes(data), kind)
+    except CodecError as exc:
+        raise ImageDecodeError("undecodable", f"{fmt or kind}: {exc.message}") from exc
+    if width * height > DEFAULT_MAX_PIXELS:
+        raise ImageDecodeError(
+            "undecodable", f"{kind} claims {width}x{height}, more than {DEFAULT_MAX_PIXELS} pixels"
+        )
+
+
 def compressed_to_array(data: bytes | bytearray | memoryview, fmt: str) -> np.ndarray:
     """Decode a compressed image (ROS ``CompressedImage`` / Foxglove ``CompressedImage``).
 
@@ -147,6 +168,7 @@ def compressed_to_array(data: bytes | bytearray | memoryview, fmt: str) -> np.nd
     if "compresseddepth" in low or (low and not any(k in low for k in _COMPRESSED)):
         raise ImageDecodeError("unknown-format", f"unsupported compressed format {fmt!r}")
     arr = np.frombuffer(data, dtype=np.uint8)
+    _check_compressed_header(bytes(data[:8]), data, fmt)
     img = cv2.imdecode(arr, cv2.IMREAD_UNCHANGED) if arr.size else None
     if img is None:
         raise ImageDecodeError(

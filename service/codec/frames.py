@@ -256,6 +256,7 @@ def compressed_size_wh(data: bytes, fmt: str) -> tuple[int, int]:
     if fmt == "png":
         if data[:8] != b"\x89PNG\r\n\x1a\n" or data[12:16] != b"IHDR" or len(data) < 24:
             raise CodecError(ErrorCode.BAD_FRAME, "format is png but the data has no PNG header")
+        _check_png_chunks(data)
         return struct.unpack(">II", data[16:24])
     if data[:2] != b"\xff\xd8":
         raise CodecError(ErrorCode.BAD_FRAME, "format is jpeg but the data has no JPEG header")
@@ -277,6 +278,26 @@ def compressed_size_wh(data: bytes, fmt: str) -> tuple[int, int]:
             continue
         i += 2 + struct.unpack(">H", data[i + 2 : i + 4])[0]
     raise CodecError(ErrorCode.BAD_FRAME, "JPEG data has no frame header (SOF) before its scan")
+
+
+def _check_png_chunks(data: bytes) -> None:
+    """Refuse a PNG whose chunk lengths run past its end.
+
+    OpenCV allocates a chunk's claimed length before reading it: a 128-byte PNG with a
+    chunk claiming 2^31 bytes made ``cv2.imdecode`` allocate 2 GiB (found by fuzzing).
+    """
+    i = 8
+    while i + 8 <= len(data):
+        length, kind = struct.unpack_from(">I4s", data, i)
+        if length > len(data) - i - 12:
+            raise CodecError(
+                ErrorCode.BAD_FRAME,
+                f"PNG chunk {kind!r} at byte {i} claims {length} bytes, "
+                f"{max(0, len(data) - i - 12)} follow",
+            )
+        if kind == b"IEND":
+            return
+        i += 12 + length
 
 
 def _decode_compressed(msg: CompressedImage, max_pixels: int) -> tuple[np.ndarray, str]:

@@ -139,7 +139,7 @@ def from_params(params: dict[str, Any]) -> CameraModel:
         return PinholeRadtanModel(*k, p["dist"], size, skew)
     except KeyError as exc:
         raise CalibrationError(f"model parameters of type {kind!r} lack {exc}") from exc
-    except (TypeError, ValueError) as exc:
+    except (TypeError, ValueError, IndexError) as exc:  # e.g. "center_xy": "" or [1]
         if isinstance(exc, CalibrationError):
             raise
         raise CalibrationError(f"malformed {kind!r} model parameters: {exc}") from exc
