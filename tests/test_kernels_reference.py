@@ -36,7 +36,9 @@ def _check_equal(det: SphereFast, img: np.ndarray, lut, t: int, n: int, shift: f
 @pytest.mark.parametrize("ring", RINGS)
 def test_random_images_match_reference(ring, small_lens, luts, device):
     lut = luts[ring]
-    det = SphereFast(small_lens, threshold=10, ring=ring, device=device, lut=lut, apex_shift=0.6, merge=0.0)
+    det = SphereFast(
+        small_lens, threshold=10, ring=ring, device=device, lut=lut, apex_shift=0.6, merge=0.0
+    )
     found = 0
     for seed, n in zip(range(4), (9, 10, 11, 12)):
         img = smooth_noise(small_lens.size_hw, seed)
@@ -72,7 +74,9 @@ def test_real_images_match_reference(ring, shared_datasets, device):
         model = OCamModel.from_file(shared_datasets / calib)
         img = cv2.imread(str(shared_datasets / image), cv2.IMREAD_GRAYSCALE)
         lut = build_lut(model, ring=ring)
-        det = SphereFast(model, threshold=25, ring=ring, lut=lut, device=device, apex_shift=0.6, merge=0.0)
+        det = SphereFast(
+            model, threshold=25, ring=ring, lut=lut, device=device, apex_shift=0.6, merge=0.0
+        )
         for n in (9, 12):
             assert _check_equal(det, img, lut, 25, n, 0.6) > 0
 
@@ -80,7 +84,9 @@ def test_real_images_match_reference(ring, shared_datasets, device):
 @pytest.mark.parametrize("ring", ["shape", "circle"])
 def test_merge_matches_the_reference_filtered_by_brute_force(ring, small_lens, luts, device):
     lut = luts[ring]
-    det = SphereFast(small_lens, threshold=12, ring=ring, device=device, lut=lut, apex_shift=0.7, merge=1.3)
+    det = SphereFast(
+        small_lens, threshold=12, ring=ring, device=device, lut=lut, apex_shift=0.7, merge=1.3
+    )
     img = smooth_noise(small_lens.size_hw, 11)
     kps = det.detect(img)
     pix, xy, _ = reference.detect(img, lut, 12, 9, nonmax=True, apex_shift=0.7)

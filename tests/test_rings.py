@@ -22,7 +22,11 @@ def test_sphere_ring_is_a_cone_of_the_given_angle():
     alpha = rng.uniform(0.01, 0.2, size=50)
     ring = sphere_ring(b, alpha)
     np.testing.assert_allclose(np.linalg.norm(ring, axis=2), 1.0, atol=1e-12)
-    np.testing.assert_allclose(np.einsum("nk,nik->ni", b, ring), np.broadcast_to(np.cos(alpha)[:, None], (50, 16)), atol=1e-12)
+    np.testing.assert_allclose(
+        np.einsum("nk,nik->ni", b, ring),
+        np.broadcast_to(np.cos(alpha)[:, None], (50, 16)),
+        atol=1e-12,
+    )
     # equally spaced around the axis: consecutive points subtend the same chord
     chords = np.linalg.norm(np.diff(ring, axis=1, append=ring[:, :1]), axis=2)
     np.testing.assert_allclose(chords, np.broadcast_to(chords[:, :1], chords.shape), atol=1e-12)
@@ -35,8 +39,14 @@ def test_constant_ring_at_the_centre_is_the_classic_radius_3_circle(lens):
     offs = ring[0] - centre[0]
     np.testing.assert_allclose(np.linalg.norm(offs, axis=1), 3.0, atol=1e-6)
     # same order and start as OpenCV's circle (first point below the pixel, then towards +x)
-    np.testing.assert_allclose(offs, 3.0 * np.stack([np.cos(RING_ANGLES), np.sin(RING_ANGLES)], 1), atol=1e-6)
-    np.testing.assert_allclose(np.arctan2(offs[:, 1], offs[:, 0]), np.arctan2(PLANAR_OFFSETS[:, 1], PLANAR_OFFSETS[:, 0]), atol=0.33)
+    np.testing.assert_allclose(
+        offs, 3.0 * np.stack([np.cos(RING_ANGLES), np.sin(RING_ANGLES)], 1), atol=1e-6
+    )
+    np.testing.assert_allclose(
+        np.arctan2(offs[:, 1], offs[:, 0]),
+        np.arctan2(PLANAR_OFFSETS[:, 1], PLANAR_OFFSETS[:, 0]),
+        atol=0.33,
+    )
 
 
 def test_ocam_constant_ring_normalises_to_a0(shared_datasets):
