@@ -142,9 +142,41 @@ def _run_demo(a: argparse.Namespace) -> int:
         truth_xy=truth,
         label=f"spherefast: {len(kp_ours)} kp, {near(kp_ours.xy)} hits",
     )
-    cv2.imwrite(a.output, side_by_side(left, right))
+    # an 8x zoom at the rim (70-95 degrees incidence), where the two differ most
+    box = (int(a.size * 0.80), int(a.size * 0.42), max(24, a.size // 8))
+    zooms = [
+        zoom_panel(view.image, k.xy, truth, box, scale=8, label=name)
+        for name, k in (("planar FAST, rim x8", kp_planar), ("spherefast, rim x8", kp_ours))
+    ]
+    top = side_by_side(left, right)
+    bottom = side_by_side(*zooms)
+    pad = max(0, top.shape[1] - bottom.shape[1])
+    bottom = cv2.copyMakeBorder(bottom, 6, 0, 0, pad, cv2.BORDER_CONSTANT, value=(255, 255, 255))
+    cv2.imwrite(a.output, np.vstack([top, bottom[:, : top.shape[1]]]))
     print(f"wrote {a.output}")
     return 0
+
+
+def zoom_panel(
+    image: np.ndarray,
+    xy: np.ndarray,
+    truth: np.ndarray,
+    box: tuple[int, int, int],
+    *,
+    scale: int,
+    label: str,
+) -> np.ndarray:
+    """A magnified crop (x0, y0, size) with detections and ground truth redrawn at scale."""
+    x0, y0, size = box
+    crop = image[y0 : y0 + size, x0 : x0 + size]
+    big = cv2.resize(crop, None, fx=scale, fy=scale, interpolation=cv2.INTER_NEAREST)
+
+    def inside(p: np.ndarray) -> np.ndarray:
+        q = (np.asarray(p, np.float64).reshape(-1, 2) - [x0, y0]) * scale + (scale - 1) / 2.0
+        keep = (q >= 0).all(axis=1) & (q[:, 0] < big.shape[1]) & (q[:, 1] < big.shape[0])
+        return q[keep]
+
+    return draw_keypoints(big, inside(xy), truth_xy=inside(truth), radius=4, label=label)
 
 
 COMMANDS["detect"] = (_add_detect, _run_detect)
