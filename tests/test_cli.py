@@ -72,7 +72,7 @@ def test_demo_writes_a_side_by_side_png(tmp_path, capsys):
     text = capsys.readouterr().out
     assert "planar FAST" in text and "true corners within 3 px" in text
     img = cv2.imread(str(out))
-    assert img.shape[0] == 200 and img.shape[1] >= 400
+    assert img.shape[1] >= 400 and img.shape[0] > 200  # side by side, with the rim zoom below
 
 
 def test_eval_quick_subset_writes_tables_and_targets(tmp_path, capsys):

@@ -6,6 +6,10 @@ repeatability. Lens classes group cases for the tables: the report's ideal lense
 (``ideal-90``, ``ideal-150``, ``ideal-190``), real fisheyes (``fisheye``), real lenses
 beyond 180 degrees (``fisheye>180``) and catadioptric cameras (``catadioptric``).
 
+Synthetic true corners count when visible and at least 4 px inside the valid image (a
+corner needs its neighbourhood in the picture); room-edge corners are don't-care. At a
+threshold t, every data set counts only the true corners whose 9x9 neighbourhood spans more
+than t grey levels (:meth:`Case.detectable`): no FAST variant can fire on the others.
 The "outer" region, where the targets are set, is incidence > 60 degrees for fisheyes;
 for a catadioptric camera (central blind spot, resolution growing outwards) it is the
 outer half of the useful annulus, the annulus being the span of image radii of the real
@@ -17,14 +21,16 @@ from __future__ import annotations
 import math
 import warnings
 from collections.abc import Iterator
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
+import cv2
 import numpy as np
 
 from ..camera.base import CameraModel
 from ..camera.equidistant import EquidistantModel
 from ..errors import CalibrationWarning
 from .datasets import board_region_mask, load_toolbox_set, shared_datasets_dir
+from .metrics import mask_at
 from .render import Rendered, render, rotated_view, rotation_about, translated_view
 from .scenes import Scene, blocks_world, checkerboard_room, polygon_planes
 
@@ -80,6 +86,19 @@ class Case:
     rotation_12: np.ndarray | None = None
     view1: Rendered | None = None
     view3: Rendered | None = None
+
+    def gt_contrast(self) -> np.ndarray:
+        """``[N]`` grey-level range (max - min) of each true corner's 9x9 neighbourhood."""
+        return local_contrast(self.image, self.gt_xy)
+
+    def detectable(self, threshold: int) -> Case:
+        """This case with only the true corners that a FAST test at ``threshold`` can see.
+
+        A FAST corner needs ring samples more than t away from the centre, so a corner
+        whose neighbourhood spans t grey levels or less is invisible to every variant.
+        """
+        keep = self.gt_contrast() > threshold
+        return replace(self, gt_xy=self.gt_xy[keep], gt_incidence=self.gt_incidence[keep])
 
 
 def _radius_map(model: CameraModel) -> np.ndarray:
@@ -200,8 +219,10 @@ def synthetic_cases(
                 step *= 0.15 / np.linalg.norm(step)  # 15 cm, inside rooms of 3-6 m
                 v3 = translated_view(v1, model, scene, step, seed=seed + i + 200, **opts)
             vis = v1.corners_visible & (v1.corners_kind != "edge")
-            if mask is not None:
-                vis &= _lookup(mask, v1.corners_xy)
+            # a corner needs its neighbourhood in the picture to be one: keep true corners
+            # at least DETECTABLE_MARGIN_PX inside the valid region (and the mask)
+            vis &= mask_at(_eroded(v1.valid_mask if mask is None else v1.valid_mask & mask),
+                           v1.corners_xy)  # fmt: skip
             dc = v1.corners_xy[v1.corners_visible & (v1.corners_kind == "edge")]
             region = v1.valid_mask if mask is None else (v1.valid_mask & mask)
             yield Case(
@@ -250,10 +271,21 @@ def real_cases(*, quick: bool) -> Iterator[Case]:
             )
 
 
-def _lookup(mask: np.ndarray, xy: np.ndarray) -> np.ndarray:
-    h, w = mask.shape
-    xi, yi = np.rint(xy[:, 0]).astype(int), np.rint(xy[:, 1]).astype(int)
-    ok = (xi >= 0) & (xi < w) & (yi >= 0) & (yi < h)
-    out = np.zeros(len(xy), dtype=bool)
-    out[ok] = mask[yi[ok], xi[ok]]
-    return out
+def local_contrast(image: np.ndarray, xy: np.ndarray, half: int = 4) -> np.ndarray:
+    """Max - min grey level in the ``(2 half + 1)^2`` window around each position."""
+    h, w = image.shape
+    big = cv2.dilate(image, np.ones((2 * half + 1,) * 2, np.uint8))
+    small = cv2.erode(image, np.ones((2 * half + 1,) * 2, np.uint8))
+    xi = np.clip(np.rint(xy[:, 0]).astype(int), 0, w - 1)
+    yi = np.clip(np.rint(xy[:, 1]).astype(int), 0, h - 1)
+    return big[yi, xi].astype(np.int64) - small[yi, xi].astype(np.int64)
+
+
+#: True corners closer than this to the edge of the valid image are not counted.
+DETECTABLE_MARGIN_PX = 4
+
+
+def _eroded(mask: np.ndarray) -> np.ndarray:
+    r = DETECTABLE_MARGIN_PX
+    disk = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * r + 1, 2 * r + 1))
+    return cv2.erode(mask.astype(np.uint8), disk, borderValue=0).astype(bool)

@@ -169,7 +169,8 @@ def top_k(xy: np.ndarray, scores: np.ndarray, k: int) -> np.ndarray:
     return order[:k]
 
 
-def _lookup(mask: np.ndarray, xy: np.ndarray) -> np.ndarray:
+def mask_at(mask: np.ndarray, xy: np.ndarray) -> np.ndarray:
+    """``[N]`` bool: ``mask`` at each position rounded to a pixel (False outside)."""
     h, w = mask.shape
     col, row = np.round(xy[:, 0]), np.round(xy[:, 1])
     inside = np.isfinite(col) & np.isfinite(row) & (col >= 0) & (col < w) & (row >= 0)
@@ -246,7 +247,7 @@ def score_detections(
     counted = (
         np.ones(det_xy.shape[0], dtype=bool)
         if region_mask is None
-        else _lookup(np.asarray(region_mask, dtype=bool), det_xy)
+        else mask_at(np.asarray(region_mask, dtype=bool), det_xy)
     )
     if dont_care_xy is not None and len(dont_care_xy) and (~matched_det).any():
         free = np.flatnonzero(~matched_det)
@@ -287,7 +288,7 @@ def in_valid_region(
     out = np.zeros(b.shape[0], dtype=bool)
     if finite.any():
         xy, ok = model.project(b[finite])
-        out[finite] = ok & _lookup(mask, xy)
+        out[finite] = ok & mask_at(mask, xy)
     return out
 
 

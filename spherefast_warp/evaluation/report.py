@@ -55,15 +55,23 @@ def markdown_tables(agg: list[dict], detectors: list[str]) -> str:
                 )
                 out.append(
                     "| detector | R3 outer | R3 all | Rring all | P outer | P all | rep outer | "
-                    "rep all | rep-T all | err px | R3 outer (eq. budget) | P all (eq.) | "
-                    "rep all (eq.) |"
+                    "rep all | rep-T all | err px | equal budget vs opencv: R3 outer | P all | "
+                    "rep all |"
                 )
                 out.append("|---" * 13 + "|")
                 for d in detectors:
                     a = {b: idx.get((data, cls, d, n, t, "all", b)) for b in ("outer", "all")}
                     e = {b: idx.get((data, cls, d, n, t, "equal", b)) for b in ("outer", "all")}
+                    p = {b: idx.get((data, cls, BASELINE, n, t, f"equal:{d}", b))
+                         for b in ("outer", "all")}  # fmt: skip
                     if a["all"] is None:
                         continue
+
+                    def pair(key: str, band: str, e=e, p=p) -> str:
+                        if e[band] is None or p[band] is None:
+                            return "-"
+                        return f"{_f(e[band][key])} / {_f(p[band][key])}"
+
                     out.append(
                         f"| {d} | {_f(a['outer']['recall3'])} | {_f(a['all']['recall3'])} | "
                         f"{_f(a['all']['recall_ring'])} | {_f(a['outer']['precision'])} | "
@@ -71,8 +79,8 @@ def markdown_tables(agg: list[dict], detectors: list[str]) -> str:
                         f"{_f(a['all']['repeatability'])} | "
                         f"{_f(a['all']['repeatability_translation'])} | "
                         f"{_f(a['all']['error_px'], 2)} | "
-                        f"{_f(e['outer']['recall3'])} | {_f(e['all']['precision'])} | "
-                        f"{_f(e['all']['repeatability'])} |"
+                        f"{pair('recall3', 'outer')} | {pair('precision', 'all')} | "
+                        f"{pair('repeatability', 'all')} |"
                     )
     return "\n".join(out) + "\n"
 
@@ -92,15 +100,24 @@ def target_check(agg: list[dict], candidate: str = "default") -> tuple[str, bool
             for t in sorted({a["t"] for a in agg}):
                 base = idx.get((data, cls, BASELINE, n, t, "all", "outer"))
                 ours = idx.get((data, cls, candidate, n, t, "all", "outer"))
-                if base is None or ours is None or not base["n_true"]:
+                if base is None or ours is None:
                     continue
-                rb, ro = base["recall3"], ours["recall3"]
                 need = 0.05 if n < 12 else 0.10
-                rec_ok = (ro >= rb + need) or (n < 12 and rb >= 0.95 and ro >= 0.99)
+                if base["n_true"]:
+                    rb, ro = base["recall3"], ours["recall3"]
+                    rec_ok = (ro >= rb + need) or (n < 12 and rb >= 0.95 and ro >= 0.99)
+                    rec_txt = f"{_f(rb)} -> {_f(ro)} ({ro - rb:+.3f})"
+                else:  # no outer region (a 90-degree lens): "no harm", within 1 point
+                    b_all = idx[(data, cls, BASELINE, n, t, "all", "all")]
+                    o_all = idx[(data, cls, candidate, n, t, "all", "all")]
+                    rb, ro = b_all["recall3"], o_all["recall3"]
+                    rec_ok = ro >= rb - 0.01
+                    rec_txt = f"no outer band; all: {_f(rb)} -> {_f(ro)} ({ro - rb:+.3f})"
                 worst_p, worst_r = (math.inf, ""), (math.inf, "")
                 for budget in ("all", "equal"):
+                    base_budget = budget if budget == "all" else f"equal:{candidate}"
                     for band in BAND_ORDER:
-                        b = idx.get((data, cls, BASELINE, n, t, budget, band))
+                        b = idx.get((data, cls, BASELINE, n, t, base_budget, band))
                         o = idx.get((data, cls, candidate, n, t, budget, band))
                         if b is None or o is None:
                             continue
@@ -129,7 +146,7 @@ def target_check(agg: list[dict], candidate: str = "default") -> tuple[str, bool
                 all_ok &= ok
                 rep_txt = "-" if worst_r[0] == math.inf else f"{worst_r[0]:+.3f} ({worst_r[1]})"
                 lines.append(
-                    f"| {cls} | {data} | {n} | {t} | {_f(rb)} -> {_f(ro)} ({ro - rb:+.3f}) | "
+                    f"| {cls} | {data} | {n} | {t} | {rec_txt} | "
                     f"{'met' if rec_ok else 'MISSED'} | {worst_p[0]:+.3f} ({worst_p[1]}) | "
                     f"{rep_txt} | {central} | {'PASS' if ok else 'FAIL'} |"
                 )

@@ -3,8 +3,10 @@
 Each (case, detector, n, t, budget) gives one row per incidence band plus ``outer`` (the
 targets' region, see :mod:`.cases`) of raw counts; :func:`aggregate` sums the counts over
 cases of a lens class and derives the ratios, so classes with many images weigh by
-corners, not by image. The equal-budget variant cuts every detector on a case to the
-top-K by score, K = the smallest count among the detectors compared there.
+corners, not by image. The equal-budget variant compares each detector with the baseline
+(the first spec) with both cut to the top-K by score, K = the smaller of their two
+counts on that image (rows ``budget="equal"`` for the detector and
+``budget="equal:<detector>"`` for the baseline's matching cut).
 """
 
 from __future__ import annotations
@@ -20,7 +22,7 @@ import numpy as np
 
 from .cases import Case, real_cases, synthetic_cases
 from .detectors import Detections, DetectorSpec
-from .metrics import repeatability, score_detections
+from .metrics import mask_at, repeatability, score_detections
 from .render import depth_at, transfer_bearings
 
 COUNT_KEYS = (
@@ -49,6 +51,12 @@ class SuiteConfig:
     synthetic: bool = True
     scenes: tuple[str, ...] | None = None
     lenses: tuple[str, ...] | None = None
+
+
+def _rotation_rep(case: Case, d: Detections, d2: Detections, valid: np.ndarray) -> dict:
+    return repeatability(d.bearings, d2.bearings, model1=case.model, model2=case.model,
+                         tol_rad=3.0 / case.model.focal_px, rotation_12=case.rotation_12,
+                         valid_mask1=valid, valid_mask2=valid)  # fmt: skip
 
 
 def _translation_rep(case: Case, d: Detections, d3: Detections, valid: np.ndarray) -> dict:
@@ -93,8 +101,8 @@ def _score(
         region_mask=case.region,
         dont_care_xy=case.dont_care_xy,
     )
-    gt_outer = _inside(case.outer, case.gt_xy)
-    det_outer = _inside(case.outer, d.xy)
+    gt_outer = mask_at(case.outer, case.gt_xy)
+    det_outer = mask_at(case.outer, d.xy)
     res_outer = score_detections(
         d.xy[det_outer],
         d.bearings[det_outer],
@@ -108,28 +116,8 @@ def _score(
     res["outer"] = res_outer["all"]
     rep: dict = {}
     if view2 is not None:
-        tol = 3.0 / case.model.focal_px
-        rep = repeatability(
-            d.bearings,
-            view2.bearings,
-            model1=case.model,
-            model2=case.model,
-            tol_rad=tol,
-            rotation_12=case.rotation_12,
-            valid_mask1=case.region,
-            valid_mask2=case.region,
-        )
-        rep_outer = repeatability(
-            d.bearings,
-            view2.bearings,
-            model1=case.model,
-            model2=case.model,
-            tol_rad=tol,
-            rotation_12=case.rotation_12,
-            valid_mask1=case.region & case.outer,
-            valid_mask2=case.region & case.outer,
-        )
-        rep["outer"] = rep_outer["all"]
+        rep = _rotation_rep(case, d, view2, case.region)
+        rep["outer"] = _rotation_rep(case, d, view2, case.region & case.outer)["all"]
     rept: dict = {}
     if view3 is not None and case.view3 is not None:
         rept = _translation_rep(case, d, view3, case.region)
@@ -159,13 +147,18 @@ def _score(
     return out
 
 
-def _inside(mask: np.ndarray, xy: np.ndarray) -> np.ndarray:
-    h, w = mask.shape
-    xi, yi = np.rint(xy[:, 0]).astype(int), np.rint(xy[:, 1]).astype(int)
-    ok = (xi >= 0) & (xi < w) & (yi >= 0) & (yi < h)
-    res = np.zeros(len(xy), dtype=bool)
-    res[ok] = mask[yi[ok], xi[ok]]
-    return res
+def _equal_budget(a: tuple, b: tuple) -> tuple[tuple, tuple]:
+    """Cut two detectors' (view 1, view 2, view 3) detections to equal counts, per view."""
+    out_a, out_b = [], []
+    for da, db in zip(a, b):
+        if da is None or db is None:
+            out_a.append(da)
+            out_b.append(db)
+            continue
+        k = min(len(da), len(db))
+        out_a.append(da.top(k))
+        out_b.append(db.top(k))
+    return tuple(out_a), tuple(out_b)
 
 
 def run_suite(
@@ -199,6 +192,7 @@ def run_suite(
             count += 1
             for n in config.arcs:
                 for t in config.thresholds:
+                    scored = case.detectable(t)
                     dets, dets2, dets3, radii = {}, {}, {}, {}
                     for spec in specs:
                         key = (id(case.model), id(case.mask), spec, n, t)
@@ -209,31 +203,30 @@ def run_suite(
                         dets2[spec.name] = fn(case.image2) if case.image2 is not None else None
                         dets3[spec.name] = fn(case.view3.image) if case.view3 is not None else None
                         radii[spec.name] = getattr(fn, "radius_px", np.asarray(3.0))
-                    k_eq = min(len(d) for d in dets.values())
+                    base = specs[0].name
+                    meta = {
+                        "case": case.name,
+                        "lens": case.lens,
+                        "lens_class": case.lens_class,
+                        "data": "real" if case.source.startswith("real") else "synthetic",
+                        "source": case.source,
+                        "n": n,
+                        "t": t,
+                    }
+                    views = {name: (dets[name], dets2[name], dets3[name]) for name in dets}
                     for spec in specs:
-                        for budget in ("all", "equal"):
-                            d, d2, d3 = dets[spec.name], dets2[spec.name], dets3[spec.name]
-                            if budget == "equal":
-                                d = d.top(k_eq)
-                                d2 = None if d2 is None else d2.top(k_eq)
-                                d3 = None if d3 is None else d3.top(k_eq)
-                            for band, c in _score(case, d, radii[spec.name], d2, d3).items():
+                        runs = [(spec.name, "all", views[spec.name])]
+                        if spec.name != base:
+                            # equal budget, pairwise: both cut to the smaller count, per view
+                            mine, theirs = _equal_budget(views[spec.name], views[base])
+                            runs += [
+                                (spec.name, "equal", mine),
+                                (base, f"equal:{spec.name}", theirs),
+                            ]
+                        for name, budget, (d, d2, d3) in runs:
+                            for band, c in _score(scored, d, radii[name], d2, d3).items():
                                 rows.append(
-                                    {
-                                        "case": case.name,
-                                        "lens": case.lens,
-                                        "lens_class": case.lens_class,
-                                        "data": "real"
-                                        if case.source.startswith("real")
-                                        else "synthetic",
-                                        "source": case.source,
-                                        "detector": spec.name,
-                                        "n": n,
-                                        "t": t,
-                                        "budget": budget,
-                                        "band": band,
-                                        **c,
-                                    }
+                                    {**meta, "detector": name, "budget": budget, "band": band, **c}
                                 )
                     if len(examples) < keep_examples and n == config.arcs[0]:
                         examples.append((case, dets))
