@@ -15,6 +15,14 @@ from .detectors import Detections
 
 BAND_ORDER = ("0-30", "30-60", "60-90", ">90", "outer", "all")
 BASELINE = "opencv"
+#: Precision / repeatability deltas are judged only in bands where both detectors have at
+#: least this many detections (precision) or matched-view detections (repeatability):
+#: below it one detection moves the ratio by more than the 1-point tolerance.
+MIN_SUPPORT = 50
+
+
+def _support(a: dict, key: str) -> float:
+    return a["n_det"] if key == "precision" else min(a["rep_n1"], a["rep_n2"])
 
 
 def _f(v: float, digits: int = 3) -> str:
@@ -91,8 +99,8 @@ def target_check(agg: list[dict], candidate: str = "default") -> tuple[str, bool
     lines = [
         "| lens class | data | n | t | R3 outer planar -> ours | recall target | "
         "worst precision delta (band, budget) | worst repeatability delta | "
-        "central / 90-deg lens R3 delta | verdict |",
-        "|---" * 10 + "|",
+        "central / 90-deg lens R3 delta | drops in bands of < 50 items (not judged) | verdict |",
+        "|---" * 11 + "|",
     ]
     all_ok = True
     for data, cls in groups(agg):
@@ -114,6 +122,7 @@ def target_check(agg: list[dict], candidate: str = "default") -> tuple[str, bool
                     rec_ok = ro >= rb - 0.01
                     rec_txt = f"no outer band; all: {_f(rb)} -> {_f(ro)} ({ro - rb:+.3f})"
                 worst_p, worst_r = (math.inf, ""), (math.inf, "")
+                thin: list[str] = []
                 for budget in ("all", "equal"):
                     base_budget = budget if budget == "all" else f"equal:{candidate}"
                     for band in BAND_ORDER:
@@ -125,14 +134,21 @@ def target_check(agg: list[dict], candidate: str = "default") -> tuple[str, bool
                             ("precision", worst_p, 0),
                             ("repeatability", worst_r, 1),
                         ):
-                            if b[key] == b[key] and o[key] == o[key]:  # both not NaN
-                                delta = o[key] - b[key]
-                                if delta < worst[0]:
-                                    if slot == 0:
-                                        worst_p = (delta, f"{band}, {budget}")
-                                    else:
-                                        worst_r = (delta, f"{band}, {budget}")
-                pr_ok = worst_p[0] >= -0.01
+                            if not (b[key] == b[key] and o[key] == o[key]):  # a NaN
+                                continue
+                            delta = o[key] - b[key]
+                            where = f"{band}, {budget}"
+                            if _support(b, key) < MIN_SUPPORT or _support(o, key) < MIN_SUPPORT:
+                                if delta < -0.01:
+                                    n_min = int(min(_support(b, key), _support(o, key)))
+                                    thin.append(f"{key[:3]} {delta:+.3f} ({where}, n={n_min})")
+                                continue
+                            if delta < worst[0]:
+                                if slot == 0:
+                                    worst_p = (delta, where)
+                                else:
+                                    worst_r = (delta, where)
+                pr_ok = worst_p[0] >= -0.01 or worst_p[0] == math.inf
                 rp_ok = worst_r[0] >= -0.01 or worst_r[0] == math.inf
                 cb = idx.get((data, cls, BASELINE, n, t, "all", "0-30"))
                 co = idx.get((data, cls, candidate, n, t, "all", "0-30"))
@@ -145,10 +161,11 @@ def target_check(agg: list[dict], candidate: str = "default") -> tuple[str, bool
                 ok = rec_ok and pr_ok and rp_ok and central_ok
                 all_ok &= ok
                 rep_txt = "-" if worst_r[0] == math.inf else f"{worst_r[0]:+.3f} ({worst_r[1]})"
+                pre_txt = "-" if worst_p[0] == math.inf else f"{worst_p[0]:+.3f} ({worst_p[1]})"
                 lines.append(
                     f"| {cls} | {data} | {n} | {t} | {rec_txt} | "
-                    f"{'met' if rec_ok else 'MISSED'} | {worst_p[0]:+.3f} ({worst_p[1]}) | "
-                    f"{rep_txt} | {central} | {'PASS' if ok else 'FAIL'} |"
+                    f"{'met' if rec_ok else 'MISSED'} | {pre_txt} | {rep_txt} | {central} | "
+                    f"{'; '.join(thin) or '-'} | {'PASS' if ok else 'FAIL'} |"
                 )
     return "\n".join(lines) + "\n", all_ok
 
