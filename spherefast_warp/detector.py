@@ -23,7 +23,7 @@ from .images import to_gray_u8
 from .kernels import nms_kernel, score_kernel
 from .keypoints import Keypoints
 from .lut import RingLUT, build_lut
-from .suppression import merge_mask
+from .suppression import merge_positions
 
 #: The default ring, set from the evaluation suite's evidence (README "Results"):
 #: "auto" picks per arc length the ring and radius that measured best.
@@ -107,7 +107,8 @@ class SphereFast:
         apex_shift: move each corner towards the middle of its passing arc by this
             fraction of the ring offset (None: 0 for "planar", else 0.7).
         merge: after the apex shift, drop a corner when a better one lies within
-            ``merge * rc`` pixels (None: 0 for "planar", else 1.3); 0 disables it.
+            ``merge * rc`` pixels, and move each survivor to the mean position of itself
+            and the duplicates it dropped (None: 0 for "planar", else 1.3); 0 disables it.
         nonmax: 3x3 non-maximum suppression on the score.
         max_keypoints: keep at most this many (the best by score).
         mask: optional ``[H, W]`` mask, non-zero where detection is allowed.
@@ -385,12 +386,14 @@ class SphereFast:
         if len(ints_all) == 0:
             return Keypoints.empty(tuple(size_hw))
         order = np.lexsort((ints_all[:, 0], ints_all[:, 1], -ints_all[:, 2]))
+        xy = xy_all[order]
         if self.merge_radius_px > 0:
-            order = order[merge_mask(xy_all[order], self.merge_radius_px, size_hw)]
+            keep, xy = merge_positions(xy, self.merge_radius_px, size_hw)
+            order, xy = order[keep], xy[keep]
         total = len(order)
         order = order[: self.max_keypoints]
         ints_all = ints_all[order]
-        xy = xy_all[order].astype(np.float32)
+        xy = xy[: self.max_keypoints].astype(np.float32)
         h, w = size_hw
         np.clip(xy[:, 0], 0, w - 1, out=xy[:, 0])
         np.clip(xy[:, 1], 0, h - 1, out=xy[:, 1])

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from spherefast_warp.suppression import merge_mask
+from spherefast_warp.suppression import merge_mask, merge_positions
 
 
 def test_keeps_the_best_of_a_cluster_and_isolated_points():
@@ -38,3 +38,24 @@ def test_agrees_with_brute_force_on_random_points():
     better = np.tril(np.ones((400, 400), bool), -1)  # j < i is better than i
     expected = ~((d <= 4.0) & better).any(axis=1)
     np.testing.assert_array_equal(keep, expected)
+
+
+def test_survivors_move_to_the_mean_of_their_duplicates():
+    xy = np.array([[10.0, 10.0], [12.0, 10.0], [11.0, 12.0], [30.0, 30.0]])
+    keep, moved = merge_positions(xy, 3.0, (64, 64))
+    np.testing.assert_array_equal(keep, [True, False, False, True])
+    np.testing.assert_allclose(moved[0], [11.0, 32.0 / 3.0])
+    np.testing.assert_allclose(moved[3], [30.0, 30.0])
+
+
+def test_merge_positions_agree_with_brute_force():
+    rng = np.random.default_rng(5)
+    xy = rng.uniform(0, 99, size=(300, 2))
+    keep, moved = merge_positions(xy, 4.0, (100, 100))
+    r = np.rint(xy)
+    close = np.linalg.norm(r[:, None] - r[None], axis=2) <= 4.0
+    worse = np.triu(np.ones((300, 300), bool), 1)  # j > i: worse than i
+    np.testing.assert_array_equal(keep, ~(close & worse.T).any(axis=1))
+    for i in np.flatnonzero(keep):
+        members = np.flatnonzero(close[i] & worse[i])
+        np.testing.assert_allclose(moved[i], xy[np.r_[i, members]].mean(axis=0))

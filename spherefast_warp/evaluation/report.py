@@ -21,6 +21,17 @@ BASELINE = "opencv"
 MIN_SUPPORT = 50
 
 
+#: The detectors drawn in the band plots (the tables list all of them).
+PLOT_STYLE = {
+    "opencv": dict(color="black", ls="--", marker="o"),
+    "circle": dict(color="tab:orange", marker="s", alpha=0.8),
+    "constant": dict(color="tab:green", marker="^", alpha=0.8),
+    "lens": dict(color="tab:purple", marker="v", alpha=0.8),
+    "planar+shift+merge": dict(color="tab:gray", marker="x"),
+    "default": dict(color="tab:red", marker="o", lw=2.5),
+}
+
+
 def _support(a: dict, key: str) -> float:
     return a["n_det"] if key == "precision" else min(a["rep_n1"], a["rep_n2"])
 
@@ -191,11 +202,11 @@ def plots(agg: list[dict], detectors: list[str], out_dir: Path) -> list[Path]:
                 (("recall3", "recall @ 3 px"), ("repeatability", "repeatability"))
             ):
                 ax = axes[0, 2 * j + k]
-                for d in detectors:
+                for d in [d for d in detectors if d in PLOT_STYLE]:
                     ys = [
                         idx.get((data, cls, d, n, t, "all", b), {}).get(key, np.nan) for b in bands
                     ]
-                    ax.plot(range(len(bands)), ys, marker="o", label=d)
+                    ax.plot(range(len(bands)), ys, label=d, **PLOT_STYLE[d])
                 ax.set_xticks(range(len(bands)), bands)
                 ax.set_xlabel("incidence (deg)")
                 ax.set_title(f"fast{n} {title}")
