@@ -50,7 +50,7 @@ _KEYPOINTS_SCHEMA_TEXT = (
     "spherefast keypoints: the binary payload of service.codec.encode_keypoints "
     f"(magic 'SFKP', version {KEYPOINTS_VERSION}, little-endian header, frame_id, settings "
     f"JSON, then N x {len(KEYPOINT_FIELDS)} float32 ({', '.join(KEYPOINT_FIELDS)}); "
-    "byte layout in docs/readme/service.md). Decode with service.codec.decode_keypoints.\n"
+    "byte layout in README.md, 'Wire format'). Decode with service.codec.decode_keypoints.\n"
 )
 #: Foxglove's point annotations count from the top-left corner of the top-left pixel;
 #: spherefast's pixel centres are integers, so points are shifted by half a pixel.
