@@ -27,7 +27,6 @@ import os
 import queue
 import shutil
 import signal
-import socket
 import subprocess
 import sys
 import tempfile
@@ -41,6 +40,7 @@ import numpy as np
 
 from service.client import DetectorClient, ServiceError
 from service.codec import encode_raw_frame
+from service.loopback import endpoint, free_port
 from spherefast_warp import EquidistantModel, OCamModel
 
 #: The two cameras: an OCamCalib 320x240 and an equidistant 288x256 (as the service tests).
@@ -48,17 +48,6 @@ CAMERA_HW = {"front": (240, 320), "rear": (256, 288)}
 
 
 # Service process -----------------------------------------------------------------------
-
-
-def free_port() -> int:
-    """A TCP port on 127.0.0.1 that was free a moment ago."""
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
-def endpoint(port: int) -> str:
-    return f"tcp/127.0.0.1:{port}"
 
 
 def write_calibrations(folder: Path) -> dict[str, Path]:

@@ -30,11 +30,11 @@ from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import numpy as np
-import zenoh
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from load_test import ServeProcess, endpoint, free_port, noise_image  # noqa: E402
+from load_test import ServeProcess, noise_image  # noqa: E402
 
+from service.loopback import endpoint, free_port, router_session  # noqa: E402
 from spherefast_warp import EquidistantModel  # noqa: E402
 
 
@@ -53,14 +53,6 @@ class ScaleResult:
     keypoints_per_s: float
     p50_ms: float
     p99_ms: float
-
-
-def router_session(port: int) -> zenoh.Session:
-    conf = zenoh.Config()
-    conf.insert_json5("mode", '"router"')
-    conf.insert_json5("listen/endpoints", json.dumps([endpoint(port)]))
-    conf.insert_json5("scouting/multicast/enabled", "false")
-    return zenoh.open(conf)
 
 
 def _client_process(

@@ -8,7 +8,6 @@ from __future__ import annotations
 
 import json
 import queue
-import socket
 import threading
 import time
 from pathlib import Path
@@ -16,25 +15,14 @@ from typing import Any
 
 import cv2
 import numpy as np
-import zenoh
 
 from service.client import DetectorClient
 from service.config import load_config
+from service.loopback import endpoint, free_port, router_session  # noqa: F401
 from service.node import DetectionService, build_detector
 from spherefast_warp import EquidistantModel, OCamModel
 
 SIZE_HW = (240, 320)
-
-
-def free_port() -> int:
-    """A TCP port on 127.0.0.1 that was free a moment ago."""
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
-def endpoint(port: int) -> str:
-    return f"tcp/127.0.0.1:{port}"
 
 
 def write_calibrations(folder: Path) -> dict[str, Path]:
@@ -109,15 +97,6 @@ class GatedFactory:
     def __call__(self, cam: Any, device: str | None) -> GatedDetector:
         det = self.detectors[cam.id] = GatedDetector(build_detector(cam, device))
         return det
-
-
-def router_session(port: int) -> zenoh.Session:
-    """A router-mode Zenoh session on loopback (zenohd is not needed)."""
-    conf = zenoh.Config()
-    conf.insert_json5("mode", '"router"')
-    conf.insert_json5("listen/endpoints", json.dumps([endpoint(port)]))
-    conf.insert_json5("scouting/multicast/enabled", "false")
-    return zenoh.open(conf)
 
 
 def wait_for(predicate: Any, timeout: float = 10.0, what: str = "condition") -> Any:

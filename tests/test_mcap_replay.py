@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import queue
-import socket
 from pathlib import Path
 
 import numpy as np
@@ -13,6 +12,7 @@ from mcap_ros2.writer import Writer as Ros2Writer
 from test_mcap_fixtures import KINDS, PERIOD, T0, frames, write_kind, write_ros2
 
 from service.codec import decode_frame, split_frame
+from service.loopback import free_port
 from service.mcap_input import McapImageReader
 from service.replay import ReplayError, camera_name, frame_payload, run_replay
 from service.ros_images import ROS_IMAGE_MSGDEF, array_to_ros_image
@@ -111,12 +111,6 @@ def test_replay_errors(tmp_path: Path) -> None:
     assert summary.published == {"cam": 1, "other": 1}
 
 
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
 def _config(listen: str | None = None, connect: str | None = None) -> zenoh.Config:
     conf = zenoh.Config()
     conf.insert_json5("mode", '"peer"')
@@ -131,7 +125,7 @@ def _config(listen: str | None = None, connect: str | None = None) -> zenoh.Conf
 def test_replay_over_zenoh_loopback(tmp_path: Path) -> None:
     imgs = frames(3)
     src = write_kind("fg-png-pb", tmp_path / "in.mcap", imgs)
-    endpoint = f"tcp/127.0.0.1:{_free_port()}"
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
     got: queue.Queue = queue.Queue()
     with zenoh.open(_config(listen=endpoint)) as service_side:
         sub = service_side.declare_subscriber("spherefast/*/image",
