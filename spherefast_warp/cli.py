@@ -32,16 +32,17 @@ def load_model(path: str) -> CameraModel:
 def add_detector_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--threshold", type=int, default=20, help="FAST threshold t (1..254)")
     p.add_argument("--n", type=int, default=9, help="contiguous arc length (9..16)")
-    p.add_argument("--ring", default=DEFAULT_RING, choices=sorted(RING_MODES))
-    p.add_argument("--rc", type=float, default=3.0, help="ring radius at the axis, px")
+    p.add_argument("--ring", default=DEFAULT_RING, choices=["auto", *sorted(RING_MODES)])
+    p.add_argument("--rc", type=float, default=None, help="ring radius at the axis, px")
     p.add_argument("--k", type=float, default=None, help="ring growth (linear/lens)")
     p.add_argument("--apex-shift", type=float, default=None, help="apex shift (0 = off)")
+    p.add_argument("--merge", type=float, default=None, help="merge radius in rings (0 = off)")
     p.add_argument("--device", default=None, help="cpu, cuda:0, ... (default: CUDA if present)")
 
 
 def detector_from_args(model: CameraModel, a: argparse.Namespace, **over) -> SphereFast:
     opts = dict(threshold=a.threshold, n=a.n, ring=a.ring, rc=a.rc, k=a.k,
-                apex_shift=a.apex_shift, device=a.device)  # fmt: skip
+                apex_shift=a.apex_shift, merge=a.merge, device=a.device)  # fmt: skip
     opts.update(over)
     return SphereFast(model, **opts)
 

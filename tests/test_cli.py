@@ -89,3 +89,13 @@ def test_eval_quick_subset_writes_tables_and_targets(tmp_path, capsys):
     outer = [r for r in rows if r["band"] == "outer" and r["budget"] == "all"]
     assert all(0.0 <= float(r["recall3"]) <= 1.0 for r in outer)
     assert any(p.name.startswith("bands_") for p in out.iterdir())
+
+
+def test_detect_default_ring_follows_the_arc_length(scene_files, tmp_path):
+    calib, image, _ = scene_files
+    for n, ring, rc in ((9, "shape", 3.0), (12, "circle", 3.75)):
+        out = tmp_path / f"k{n}.json"
+        assert main(["detect", str(image), "--calib", str(calib), "--device", "cpu",
+                     "--n", str(n), "--ring", "auto", "--json", str(out)]) == 0  # fmt: skip
+        settings = json.loads(out.read_text())["settings"]
+        assert (settings["ring"], settings["rc"], settings["merge"]) == (ring, rc, 1.3)
