@@ -10,4 +10,5 @@ python3 -m venv .venv
 .venv/bin/python -m pip install --quiet -e '.[test]'
 mkdir -p out
 .venv/bin/spherefast-service process recordings/fisheye_ros2.mcap -o out/keypoints.mcap \
-    --calib recordings/fisheye_ros2_calib.txt --copy-input --overlay out/overlay.png "$@"
+    --calib recordings/fisheye_ros2_calib.txt --mask recordings/fisheye_ros2_mask.png \
+    --copy-input --overlay out/overlay.png "$@"

@@ -33,6 +33,7 @@ import cv2
 import numpy as np
 
 from spherefast_warp import SphereFast, SphereFastError
+from spherefast_warp.masks import load_mask
 
 from .codec import Frame, encode_keypoints
 from .config import load_camera_model
@@ -66,6 +67,7 @@ class ProcessOptions:
     n: int = 9
     ring: str | None = None
     device: str | None = None
+    mask: str | None = None
     copy_input: bool = False
     overlay: str | None = None
     queue_size: int = 8
@@ -125,7 +127,9 @@ def _detectors(opts: ProcessOptions) -> tuple[dict[str, SphereFast], Callable[[s
         kwargs["ring"] = opts.ring
     for path in dict.fromkeys(opts.calib.values()):
         try:
-            by_file[path] = SphereFast(load_camera_model(path), **kwargs)
+            model = load_camera_model(path)
+            mask = None if opts.mask is None else load_mask(opts.mask, model.size_hw)
+            by_file[path] = SphereFast(model, mask=mask, **kwargs)
         except SphereFastError as exc:
             raise ProcessError(f"{path}: {exc}") from exc
 
@@ -417,6 +421,8 @@ def add_process_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--n", type=int, default=9, help="FAST arc length 9..16 (default 9)")
     p.add_argument("--ring", default=None, help="sampling ring (default: the detector's)")
     p.add_argument("--device", default=None, help="Warp device: cpu, cuda:0 (default: auto)")
+    p.add_argument("--mask", metavar="PNG",
+                   help="detection mask image, non-zero = detect (the image circle)")  # fmt: skip
     p.add_argument(
         "--copy-input",
         action="store_true",
@@ -433,7 +439,7 @@ def process_main(args: argparse.Namespace) -> int:
         opts = ProcessOptions(input=args.input, output=args.output,
                               calib=parse_calib(args.calib), topics=args.topics,
                               threshold=args.threshold, n=args.n, ring=args.ring,
-                              device=args.device, copy_input=args.copy_input,
+                              device=args.device, mask=args.mask, copy_input=args.copy_input,
                               overlay=args.overlay)  # fmt: skip
         summary = run_process(opts, log=log)
     except (ProcessError, RecorderError, SphereFastError) as exc:

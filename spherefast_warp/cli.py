@@ -15,6 +15,8 @@ import numpy as np
 from .camera import CameraModel, EquidistantModel
 from .detector import DEFAULT_RING, SphereFast
 from .errors import SphereFastError
+from .images import to_gray_u8
+from .masks import image_circle_mask, load_mask
 from .overlay import draw_keypoints, side_by_side
 from .rings import RING_MODES
 
@@ -63,6 +65,9 @@ def _add_detect(sub: argparse._SubParsersAction) -> None:
     add_detector_options(p)
     p.add_argument("-o", "--output", help="write an overlay PNG of the detections")
     p.add_argument("--json", help="write the keypoints as JSON")
+    p.add_argument("--mask", metavar="PNG", help="detection mask image (non-zero = detect)")
+    p.add_argument("--auto-mask", action="store_true",
+                   help="estimate the image circle from the image, detect inside")  # fmt: skip
     p.add_argument("--compare", action="store_true",
                    help="overlay OpenCV FAST and ours side by side with counts")  # fmt: skip
 
@@ -72,7 +77,12 @@ def _run_detect(a: argparse.Namespace) -> int:
     image = cv2.imread(a.image, cv2.IMREAD_UNCHANGED)
     if image is None:
         raise SphereFastError(f"cannot read image {a.image}")
-    det = detector_from_args(model, a)
+    mask = None
+    if a.mask:
+        mask = load_mask(a.mask, model.size_hw)
+    elif a.auto_mask:
+        mask = image_circle_mask(to_gray_u8(image, model.size_hw))
+    det = detector_from_args(model, a, mask=mask)
     gray = det.detect  # validated inside detect
     t0 = time.perf_counter()
     kps = gray(image)

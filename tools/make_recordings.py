@@ -12,6 +12,9 @@ Two recordings, each with its OCamCalib ``calib_results.txt``:
   off-centre principal point and a slight affine stretch.
   Calibration: ``fisheye_foxglove_calib.txt``.
 
+Each lens also gets ``fisheye_<name>_mask.png``, its image circle minus 4 px: the mask
+that keeps the detector off the circle's black border.
+
 The lenses are OCamCalib polynomials fitted (float64, degree 6) to an equidistant
 fisheye, and every frame is ray-traced through the OCamCalib model itself, so the
 calibration files are exact for the images. Pixels outside the image circle are black,
@@ -148,13 +151,31 @@ def write_foxglove(path: str, frames: list[np.ndarray]) -> None:
                                  publish_time=stamp, sequence=i)  # fmt: skip
 
 
+def circle_mask(lens: Lens, margin_px: float = 4.0) -> np.ndarray:
+    """The lens's image circle minus a margin (uint8, 255 = detect): the detection mask."""
+    cy, cx = lens.model.center_rc
+    yy, xx = np.mgrid[0 : SIZE_HW[0], 0 : SIZE_HW[1]]
+    inside = np.hypot(yy - cy, xx - cx) <= lens.circle_px - margin_px
+    return np.where(inside, 255, 0).astype(np.uint8)
+
+
+def write_masks(out: str) -> None:
+    """``fisheye_<name>_mask.png`` for every lens (no rendering: the circle is known)."""
+    for name, item in lenses().items():
+        cv2.imwrite(os.path.join(out, f"fisheye_{name}_mask.png"), circle_mask(item))
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--out", default="recordings", help="output folder (default recordings)")
     ap.add_argument("--frames", type=int, default=30, help="frames per camera (default 30)")
     ap.add_argument("--jobs", type=int, default=os.cpu_count() or 1, help="render processes")
+    ap.add_argument("--masks-only", action="store_true", help="only (re)write the mask PNGs")
     args = ap.parse_args(argv)
     os.makedirs(args.out, exist_ok=True)
+    write_masks(args.out)
+    if args.masks_only:
+        return 0
     lens = lenses()
     room = checkerboard_room((4.0, 3.0, 4.0), square_m=0.4, seed=3)
     blocks = blocks_world(n_blocks=10, seed=5)
