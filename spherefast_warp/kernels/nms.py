@@ -13,8 +13,7 @@ import functools
 
 import warp as wp
 
-from .sampling import radial_words
-from .segment_test import LAYOUTS, longest_run, ring_point
+from .segment_test import LAYOUTS, longest_run, ring_point, ring_words
 
 
 @functools.cache
@@ -75,22 +74,11 @@ def nms_kernel(layout: str) -> wp.Kernel:
             if apex_shift != 0.0:
                 arc = longest_run(arcs[y, x])
             if arc >= 0:
-                p = wp.int32(0)
-                t = wp.int32(0)
-                m0 = wp.int32(0)
-                m1 = wp.int32(0)
-                if wp.static(mode == 1):
-                    p = y * w + x
-                if wp.static(mode == 2):
-                    p = y * w + x
-                    t = lut[p, 0]
-                    m0 = lut[p, 1]
-                    m1 = lut[p, 2]
-                if wp.static(mode == 3):
-                    words = radial_words(table, frame, x, y)
-                    t = words[0]
-                    m0 = words[1]
-                    m1 = words[2]
+                words = ring_words(mode, lut, table, frame, x, y, w)
+                p = words[0]
+                t = words[1]
+                m0 = words[2]
+                m1 = words[3]
                 k0 = (arc >> 1) & 15
                 k1 = k0
                 if (arc & 1) == 1:

@@ -39,6 +39,38 @@ def ring_point(
     return affine_point(t, m0, m1, k)
 
 
+@wp.func
+def ring_words(
+    layout: int,
+    lut: wp.array2d(dtype=wp.int32),
+    table: wp.array2d(dtype=wp.float32),
+    frame: wp.array(dtype=wp.float32),
+    x: int,
+    y: int,
+    w: int,
+) -> wp.vec4i:
+    """Where pixel (x, y)'s ring is: (table row p, affine words t, m0, m1) for ``layout``.
+
+    ``layout`` is a literal (a kernel's compile-time constant): the other branches fold away.
+    """
+    p = wp.int32(0)
+    t = wp.int32(0)
+    m0 = wp.int32(0)
+    m1 = wp.int32(0)
+    if layout == 1 or layout == 2:
+        p = y * w + x
+    if layout == 2:
+        t = lut[p, 0]
+        m0 = lut[p, 1]
+        m1 = lut[p, 2]
+    if layout == 3:
+        words = radial_words(table, frame, x, y)
+        t = words[0]
+        m0 = words[1]
+        m1 = words[2]
+    return wp.vec4i(p, t, m0, m1)
+
+
 @functools.cache
 def score_kernel(n: int, layout: str) -> wp.Kernel:
     """The segment-test kernel for arc length ``n`` (9..16) and ring ``layout``.
@@ -75,22 +107,11 @@ def score_kernel(n: int, layout: str) -> wp.Kernel:
             if mask[y, x] == wp.uint8(0):
                 scores[y, x] = 0
                 continue
-            p = wp.int32(0)
-            t = wp.int32(0)
-            m0 = wp.int32(0)
-            m1 = wp.int32(0)
-            if wp.static(mode == 1):
-                p = y * w + x
-            if wp.static(mode == 2):
-                p = y * w + x
-                t = lut[p, 0]
-                m0 = lut[p, 1]
-                m1 = lut[p, 2]
-            if wp.static(mode == 3):
-                words = radial_words(table, frame, x, y)
-                t = words[0]
-                m0 = words[1]
-                m1 = words[2]
+            words = ring_words(mode, lut, table, frame, x, y, w)
+            p = words[0]
+            t = words[1]
+            m0 = words[2]
+            m1 = words[3]
             c = int(img[y, x]) * 256
             hi = c + tt
             lo = c - tt
