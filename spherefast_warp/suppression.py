@@ -37,30 +37,32 @@ def close_pairs(
     cell = max(1, int(np.ceil(radius)))
     ncols = w // cell + 3
     key = (py // cell + 1) * ncols + (px // cell + 1)
+    # Detections sorted by cell, with each cell's first index and count in dense tables.
     order = np.argsort(key, kind="stable")
-    sorted_key = key[order]
+    ncells = (h // cell + 3) * ncols
+    per_cell = np.bincount(key, minlength=ncells)
+    first = np.cumsum(per_cell) - per_cell
     r2 = radius * radius + 1e-9
+    index = np.arange(n)
     found_i, found_j = [], []
     # Each unordered pair of neighbouring cells once: the cell itself and 4 of its 8
-    # neighbours.
+    # neighbours; within a cell each pair once (other > i).
     for dy, dx in ((0, 0), (0, 1), (1, -1), (1, 0), (1, 1)):
         target = key + dy * ncols + dx
-        lo = np.searchsorted(sorted_key, target, side="left")
-        counts = np.searchsorted(sorted_key, target, side="right") - lo
+        counts = per_cell[target]
         total = int(counts.sum())
         if total == 0:
             continue
-        i = np.repeat(np.arange(n), counts)
-        starts = np.repeat(lo - (np.cumsum(counts) - counts), counts)
+        i = np.repeat(index, counts)
+        starts = np.repeat(first[target] - (np.cumsum(counts) - counts), counts)
         other = order[starts + np.arange(total)]
         d2 = (px[i] - px[other]) ** 2 + (py[i] - py[other]) ** 2
-        close = (d2 <= r2) & (other != i)
+        close = (d2 <= r2) & ((other > i) if (dy, dx) == (0, 0) else True)
         found_i.append(np.minimum(i[close], other[close]))
         found_j.append(np.maximum(i[close], other[close]))
     if not found_i:
         return empty, empty
-    pairs = np.unique(np.stack([np.concatenate(found_i), np.concatenate(found_j)], axis=1), axis=0)
-    return pairs[:, 0], pairs[:, 1]
+    return np.concatenate(found_i), np.concatenate(found_j)
 
 
 def merge_mask(xy: np.ndarray, radius: float, size_hw: tuple[int, int]) -> np.ndarray:
