@@ -35,38 +35,13 @@ import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
-import cv2
 import numpy as np
 
 from service.client import DetectorClient, ServiceError
 from service.codec import encode_raw_frame
-from service.loopback import endpoint, free_port
-from spherefast_warp import EquidistantModel, OCamModel
-
-#: The two cameras: an OCamCalib 320x240 and an equidistant 288x256 (as the service tests).
-CAMERA_HW = {"front": (240, 320), "rear": (256, 288)}
-
+from service.loopback import DEMO_CAMERAS_HW, endpoint, free_port, noise_frame, write_demo_cameras
 
 # Service process -----------------------------------------------------------------------
-
-
-def write_calibrations(folder: Path) -> dict[str, Path]:
-    """Calibration files of :data:`CAMERA_HW`'s cameras, written into ``folder``."""
-    folder.mkdir(parents=True, exist_ok=True)
-    ocam = OCamModel(
-        pol=[-200.0, 0, 1e-3], center_rc=(119.5, 159.5), affine=(1.0, 0.0, 0.0), size_hw=(240, 320)
-    )
-    equi = EquidistantModel.from_fov(180.0, size_hw=CAMERA_HW["rear"])
-    (folder / "front.txt").write_text(ocam.to_text())
-    (folder / "rear.json").write_text(json.dumps(equi.params()))
-    return {"front": folder / "front.txt", "rear": folder / "rear.json"}
-
-
-def noise_image(size_hw: tuple[int, int], seed: int) -> np.ndarray:
-    """Seeded blurred noise: a thousand corners or so."""
-    rng = np.random.default_rng(seed)
-    img = cv2.GaussianBlur(rng.uniform(0, 255, size_hw).astype(np.float32), (0, 0), 1.5)
-    return cv2.normalize(img, None, 0, 255, cv2.NORM_MINMAX).astype(np.uint8)
 
 
 def serve_command() -> list[str]:
@@ -240,7 +215,7 @@ def run_load(
     tmp = tempfile.TemporaryDirectory() if workdir is None else None
     folder = Path(tmp.name) if tmp else Path(workdir)
     try:
-        calibs = write_calibrations(folder)
+        calibs = write_demo_cameras(folder)
         port = free_port()
         with ServeProcess(serve_args(calibs, port, device)) as svc:
             svc.wait_ready()
@@ -261,9 +236,10 @@ def _drive(
     deadline_s: float,
 ) -> LoadReport:
     report = LoadReport(clients=clients, requests_per_client=requests, fps=fps)
-    cams = sorted(CAMERA_HW)
+    cams = sorted(DEMO_CAMERAS_HW)
     pool = {
-        c: [noise_image(CAMERA_HW[c], 10 * k + i) for i in range(4)] for k, c in enumerate(cams)
+        c: [noise_frame(DEMO_CAMERAS_HW[c], 10 * k + i) for i in range(4)]
+        for k, c in enumerate(cams)
     }
     payloads = {c: [encode_raw_frame(im) for im in ims] for c, ims in pool.items()}
     counts = {c: [None] * 4 for c in cams}  # keypoint counts of each image, from warm-up

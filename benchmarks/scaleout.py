@@ -32,9 +32,14 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from load_test import ServeProcess, noise_image  # noqa: E402
+from load_test import ServeProcess  # noqa: E402
 
-from service.loopback import endpoint, free_port, router_session  # noqa: E402
+from service.loopback import (  # noqa: E402
+    endpoint,
+    free_port,
+    noise_frame,  # noqa: E402
+    router_session,
+)
 from spherefast_warp import EquidistantModel  # noqa: E402
 
 
@@ -68,7 +73,7 @@ def _client_process(
     from service.client import DetectorClient, ServiceError
     from service.codec import encode_raw_frame
 
-    payloads = [encode_raw_frame(noise_image(size_hw, seed + k)) for k in range(4)]
+    payloads = [encode_raw_frame(noise_frame(size_hw, seed + k)) for k in range(4)]
     lat, kps, errors = [], 0, 0
     with DetectorClient(router, mode="client", timeout=timeout) as c:
         len(c.detect(camera, payloads[0]))  # connected and routed before the clock starts

@@ -23,8 +23,9 @@ import time
 from pathlib import Path
 from typing import Any
 
-import cv2
 import numpy as np
+
+from .loopback import noise_frame
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -36,12 +37,6 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--format", default="raw", choices=("raw", "png", "jpeg"))
     p.add_argument("--port", type=int, default=17447, help="loopback port of the service")
     p.add_argument("--json", metavar="FILE", help="also write the figures as JSON")
-
-
-def _image(size_hw: tuple[int, int]) -> np.ndarray:
-    rng = np.random.default_rng(0)
-    img = cv2.GaussianBlur(rng.uniform(0, 255, size_hw).astype(np.float32), (0, 0), 1.5)
-    return cv2.normalize(img, None, 0, 255, cv2.NORM_MINMAX).astype(np.uint8)
 
 
 def _pct(times: list[float]) -> tuple[float, float]:
@@ -141,7 +136,7 @@ def run(args: argparse.Namespace) -> int:
             model = EquidistantModel.from_fov(190.0, size_hw=(h, w))
             calib = Path(tmp) / f"bench_{w}x{h}.json"
             calib.write_text(json.dumps(model.params()))
-            img = _image((h, w))
+            img = noise_frame((h, w), 0)
             local = _in_process(model, img, args.device, args.requests)
             proc = _start_service(calib, args.port, args.device)
             endpoint = f"tcp/127.0.0.1:{args.port}"

@@ -1,15 +1,24 @@
-"""Loopback deployment helpers: free ports, endpoints and a router-mode session.
+"""The loopback rig: free ports, endpoints, a router-mode session, two demo cameras and
+seeded noise frames.
 
-Used by the tests, the load test and the scale-out benchmark, which all run Zenoh peers on
-explicit 127.0.0.1 endpoints with multicast scouting off.
+Used by the tests, ``spherefast-service bench``, the load test and the scale-out benchmark,
+which all run Zenoh peers on explicit 127.0.0.1 endpoints with multicast scouting off.
 """
 
 from __future__ import annotations
 
 import json
 import socket
+from pathlib import Path
 
+import cv2
+import numpy as np
 import zenoh
+
+from spherefast_warp import EquidistantModel, OCamModel
+
+#: The demo cameras' image sizes (height, width): an OCamCalib "front", an equidistant "rear".
+DEMO_CAMERAS_HW = {"front": (240, 320), "rear": (256, 288)}
 
 
 def free_port() -> int:
@@ -31,3 +40,26 @@ def router_session(port: int) -> zenoh.Session:
     conf.insert_json5("listen/endpoints", json.dumps([endpoint(port)]))
     conf.insert_json5("scouting/multicast/enabled", "false")
     return zenoh.open(conf)
+
+
+def write_demo_cameras(folder: Path) -> dict[str, Path]:
+    """Calibrations of :data:`DEMO_CAMERAS_HW`'s cameras written into ``folder``.
+
+    ``front``: an OCamCalib ``calib_results.txt`` (320x240); ``rear``: an equidistant
+    180-degree lens as params JSON (288x256).
+    """
+    folder = Path(folder)
+    folder.mkdir(parents=True, exist_ok=True)
+    ocam = OCamModel(pol=[-200.0, 0, 1e-3], center_rc=(119.5, 159.5), affine=(1.0, 0.0, 0.0),
+                     size_hw=DEMO_CAMERAS_HW["front"])  # fmt: skip
+    equi = EquidistantModel.from_fov(180.0, size_hw=DEMO_CAMERAS_HW["rear"])
+    (folder / "front.txt").write_text(ocam.to_text())
+    (folder / "rear.json").write_text(json.dumps(equi.params()))
+    return {"front": folder / "front.txt", "rear": folder / "rear.json"}
+
+
+def noise_frame(size_hw: tuple[int, int], seed: int) -> np.ndarray:
+    """Seeded blurred noise as ``[H, W]`` uint8: hundreds to thousands of corners."""
+    rng = np.random.default_rng(seed)
+    img = cv2.GaussianBlur(rng.uniform(0, 255, size_hw).astype(np.float32), (0, 0), 1.5)
+    return cv2.normalize(img, None, 0, 255, cv2.NORM_MINMAX).astype(np.uint8)

@@ -6,41 +6,27 @@ multicast scouting off, so tests never see each other or the network.
 
 from __future__ import annotations
 
-import json
 import queue
 import threading
 import time
 from pathlib import Path
 from typing import Any
 
-import cv2
 import numpy as np
 
 from service.client import DetectorClient
 from service.config import load_config
-from service.loopback import endpoint, free_port, router_session  # noqa: F401
+from service.loopback import (  # noqa: F401  (re-exported for the test modules)
+    DEMO_CAMERAS_HW,
+    endpoint,
+    free_port,
+    router_session,
+)
+from service.loopback import noise_frame as noise_image  # noqa: F401
+from service.loopback import write_demo_cameras as write_calibrations  # noqa: F401
 from service.node import DetectionService, build_detector
-from spherefast_warp import EquidistantModel, OCamModel
 
-SIZE_HW = (240, 320)
-
-
-def write_calibrations(folder: Path) -> dict[str, Path]:
-    """Two small cameras: an OCamCalib file (320x240) and an equidistant JSON (288x256)."""
-    ocam = OCamModel(
-        pol=[-200.0, 0, 1e-3], center_rc=(119.5, 159.5), affine=(1.0, 0.0, 0.0), size_hw=SIZE_HW
-    )
-    equi = EquidistantModel.from_fov(180.0, size_hw=(256, 288))
-    (folder / "front.txt").write_text(ocam.to_text())
-    (folder / "rear.json").write_text(json.dumps(equi.params()))
-    return {"front": folder / "front.txt", "rear": folder / "rear.json"}
-
-
-def noise_image(size_hw: tuple[int, int], seed: int) -> np.ndarray:
-    """Seeded blurred noise: hundreds of corners."""
-    rng = np.random.default_rng(seed)
-    img = cv2.GaussianBlur(rng.uniform(0, 255, size_hw).astype(np.float32), (0, 0), 1.5)
-    return cv2.normalize(img, None, 0, 255, cv2.NORM_MINMAX).astype(np.uint8)
+SIZE_HW = DEMO_CAMERAS_HW["front"]
 
 
 def service_config(calibs: dict[str, Path], port: int, **overrides: Any):
