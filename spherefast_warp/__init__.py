@@ -1,6 +1,7 @@
 """spherefast: FAST corners on the sphere for fisheye and omnidirectional cameras."""
 
 from .camera import CameraModel, EquidistantModel, OCamModel
+from .config import DetectorConfig
 from .detector import DEFAULT_RING, SphereFast
 from .errors import (
     CalibrationError,
@@ -15,6 +16,7 @@ from .lut import RingLUT, build_lut
 
 __all__ = [
     "DEFAULT_RING",
+    "DetectorConfig",
     "Keypoints",
     "RingLUT",
     "SphereFast",

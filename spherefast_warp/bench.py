@@ -26,7 +26,8 @@ import warp as wp
 
 from .camera import EquidistantModel
 from .camera.base import CameraModel
-from .detector import SphereFast, auto_ring
+from .config import auto_ring
+from .detector import SphereFast
 from .lut import build_lut
 
 SHARED = Path(__file__).resolve().parents[2] / "shared" / "datasets"

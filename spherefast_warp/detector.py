@@ -17,6 +17,7 @@ import numpy as np
 import warp as wp
 
 from .camera.base import CameraModel
+from .config import OPTIONS, DetectorConfig
 from .device import ensure_loaded, resolve_device
 from .errors import ParameterError
 from .images import to_gray_u8
@@ -25,38 +26,8 @@ from .keypoints import Keypoints
 from .lut import RingLUT, build_lut
 from .suppression import merge_positions
 
-#: The default ring, set from the evaluation suite's evidence (README "Results"):
-#: "auto" picks per arc length the ring and radius that measured best.
-DEFAULT_RING = "auto"
-#: ``ring="auto"``: (ring, rc) for n < 12 and for n >= 12. fast9 gains most from the
-#: lens-shaped ring of fixed size; fast12 from a wider interpolated circle (it fires on
-#: the acute corners that the lens's distortion makes, which the sphere ring undoes).
-AUTO_RINGS = {"short": ("shape", 3.0), "long": ("circle", 3.75)}
-
-
-def auto_ring(n: int) -> tuple[str, float]:
-    """The (ring, rc) that ``ring="auto"`` picks for arc length ``n``."""
-    return AUTO_RINGS["short" if n < 12 else "long"]
-
-
-#: Default apex shift (fraction of the ring offset) for every ring but "planar".
-DEFAULT_APEX_SHIFT = 0.7
-#: Default merge radius in ring radii (rc) for every ring but "planar".
-DEFAULT_MERGE = 1.3
-
-
-def _check_threshold(threshold: Any) -> int:
-    if isinstance(threshold, bool) or not isinstance(threshold, (int, np.integer)):
-        raise ParameterError(f"threshold must be an integer in 1..254, got {threshold!r}")
-    if not 1 <= int(threshold) <= 254:
-        raise ParameterError(f"threshold must be in 1..254, got {threshold}")
-    return int(threshold)
-
-
-def _check_n(n: Any) -> int:
-    if isinstance(n, bool) or not isinstance(n, (int, np.integer)) or not 9 <= int(n) <= 16:
-        raise ParameterError(f"n (arc length) must be an integer in 9..16, got {n!r}")
-    return int(n)
+#: The default ring (see :data:`spherefast_warp.config.AUTO_RINGS`).
+DEFAULT_RING = OPTIONS["ring"].default
 
 
 class _Workspace:
@@ -132,51 +103,31 @@ class SphereFast:
     def __init__(
         self,
         model: CameraModel,
+        config: DetectorConfig | None = None,
         *,
-        threshold: int = 20,
-        n: int = 9,
-        ring: str = DEFAULT_RING,
-        rc: float | None = None,
-        k: float | None = None,
-        apex_shift: float | None = None,
-        merge: float | None = None,
-        nonmax: bool = True,
-        max_keypoints: int = 20000,
         mask: np.ndarray | None = None,
         device: str | None = None,
         threads: int | None = None,
         lut: RingLUT | None = None,
+        **overrides: Any,
     ) -> None:
         if not isinstance(model, CameraModel):
             raise ParameterError(f"model must be a CameraModel, got {type(model).__name__}")
-        self.threshold = _check_threshold(threshold)
-        self.n = _check_n(n)
-        if isinstance(max_keypoints, bool) or not isinstance(max_keypoints, (int, np.integer)):
-            raise ParameterError(f"max_keypoints must be an integer, got {max_keypoints!r}")
-        if not 1 <= max_keypoints <= 10_000_000:
-            raise ParameterError(f"max_keypoints must be in 1..10000000, got {max_keypoints}")
-        self.ring_requested = ring if lut is None else lut.ring
+        if config is not None and not isinstance(config, DetectorConfig):
+            raise ParameterError(f"config must be a DetectorConfig, got {type(config).__name__}")
+        config = (config or DetectorConfig()).replace(**overrides)
         if lut is not None:
-            ring = lut.ring
-        elif ring == "auto":
-            ring, rc_auto = auto_ring(self.n)
-            rc = rc_auto if rc is None else rc
-        if rc is None:
-            rc = 3.0
-        classic = ring == "planar"
-        if apex_shift is None:
-            apex_shift = 0.0 if classic else DEFAULT_APEX_SHIFT
-        if merge is None:
-            merge = 0.0 if classic else DEFAULT_MERGE
-        if not (np.isfinite(apex_shift) and 0.0 <= apex_shift <= 1.5):
-            raise ParameterError(f"apex_shift must be in 0..1.5, got {apex_shift}")
-        if not (np.isfinite(merge) and 0.0 <= merge <= 4.0):
-            raise ParameterError(f"merge must be in 0..4 ring radii, got {merge}")
+            config = config.replace(ring=lut.ring, rc=lut.rc)
+        self.config = config
+        res = config.resolved()
+        self.threshold = res.threshold
+        self.n = res.n
+        self.max_keypoints = res.max_keypoints
+        ring, rc, k, apex_shift, merge = res.ring, res.rc, config.k, res.apex_shift, res.merge
         self.merge = float(merge)
         self.model = model
         self.apex_shift = float(apex_shift)
-        self.nonmax = bool(nonmax)
-        self.max_keypoints = int(max_keypoints)
+        self.nonmax = bool(res.nonmax)
         self.device = resolve_device(device)
         if lut is None:
             lut = build_lut(model, ring=ring, rc=rc, k=k, mask=mask)
@@ -280,8 +231,7 @@ class SphereFast:
             graph = ws.graphs[(t, n)] = cap.graph
         return graph
 
-    def detect(self, image: Any, *, threshold: int | None = None, n: int | None = None
-               ) -> Keypoints:  # fmt: skip
+    def detect(self, image: Any, mask: Any = None, **overrides: Any) -> Keypoints:
         """Detect corners in one image.
 
         Args:
@@ -297,8 +247,8 @@ class SphereFast:
             ImageShapeError: wrong size, channels or dtype.
             ParameterError: threshold or n out of range.
         """
-        t = self.threshold if threshold is None else _check_threshold(threshold)
-        arc_n = self.n if n is None else _check_n(n)
+        cfg = self.config.with_frame(**overrides).resolved()
+        t, arc_n = cfg.threshold, cfg.n
         gray = to_gray_u8(image, self.model.size_hw)
         ws = self._workspace()
         if ws.cuda:
@@ -322,8 +272,7 @@ class SphereFast:
             list(self._pool.map(lambda b: self._launch_band(ws, img, t, n, b),
                                 range(len(self._bands))))  # fmt: skip
 
-    def detect_batch(self, frames: Any, *, threshold: int | None = None, n: int | None = None
-                     ) -> list[Keypoints]:  # fmt: skip
+    def detect_batch(self, frames: Any, **overrides: Any) -> list[Keypoints]:
         """Detect corners in many frames (offline throughput); results in frame order.
 
         On CUDA, frames go round-robin through several workspaces on their own streams,
@@ -337,10 +286,10 @@ class SphereFast:
         Raises:
             ImageShapeError, ParameterError: as :meth:`detect`.
         """
-        t = self.threshold if threshold is None else _check_threshold(threshold)
-        arc_n = self.n if n is None else _check_n(n)
+        cfg = self.config.with_frame(**overrides).resolved()
+        t, arc_n = cfg.threshold, cfg.n
         if self.device == "cpu":
-            return [self.detect(f, threshold=t, n=arc_n) for f in frames]
+            return [self.detect(f, **overrides) for f in frames]
         pool = getattr(self._local, "batch_ws", None)
         if pool is None:
             pool = self._local.batch_ws = [self._workspace()] + [

@@ -13,7 +13,8 @@ import cv2
 import numpy as np
 
 from ..camera.base import CameraModel
-from ..detector import SphereFast, auto_ring
+from ..config import auto_ring
+from ..detector import SphereFast
 from ..lut import RingLUT, build_lut
 
 # Ring tables are shared by every configuration of a comparison that uses the same
