@@ -37,9 +37,17 @@ from pathlib import Path
 
 import numpy as np
 
-from service.client import DetectorClient, ServiceError
-from service.codec import encode_raw_frame
-from service.loopback import DEMO_CAMERAS_HW, endpoint, free_port, noise_frame, write_demo_cameras
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))  # the loopback rig
+from loopback import (  # noqa: E402
+    DEMO_CAMERAS_HW,
+    endpoint,
+    free_port,
+    noise_frame,
+    write_demo_cameras,
+)
+
+from service.client import DetectorClient, ServiceError  # noqa: E402
+from service.codec import encode_raw_frame  # noqa: E402
 
 # Service process -----------------------------------------------------------------------
 

@@ -32,14 +32,9 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from load_test import ServeProcess  # noqa: E402
+from load_test import ServeProcess  # noqa: E402  (it puts tests/, the loopback rig, on sys.path)
+from loopback import endpoint, free_port, noise_frame, router_session  # noqa: E402
 
-from service.loopback import (  # noqa: E402
-    endpoint,
-    free_port,
-    noise_frame,  # noqa: E402
-    router_session,
-)
 from spherefast_warp import EquidistantModel  # noqa: E402
 
 

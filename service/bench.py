@@ -23,9 +23,19 @@ import time
 from pathlib import Path
 from typing import Any
 
+import cv2
 import numpy as np
 
-from .loopback import noise_frame
+
+def noise_frame(size_hw: tuple[int, int], seed: int) -> np.ndarray:
+    """The benchmark's frame: seeded blurred noise as ``[H, W]`` uint8, with hundreds to
+    thousands of corners (a reply heavy with keypoints, as from a textured scene).
+
+    The service tests, the load test and the scale-out benchmark send the same frames.
+    """
+    rng = np.random.default_rng(seed)
+    img = cv2.GaussianBlur(rng.uniform(0, 255, size_hw).astype(np.float32), (0, 0), 1.5)
+    return cv2.normalize(img, None, 0, 255, cv2.NORM_MINMAX).astype(np.uint8)
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:

@@ -1,7 +1,8 @@
 """``spherefast-service``: the command line of the detection service.
 
-Subcommands live in :data:`COMMANDS`: a name maps to ``(help, add_arguments, run)``.
-Adding one is a line here and two small functions in its own module.
+Subcommands live in :data:`COMMANDS` (a :class:`~spherefast_warp.subcommands.Subcommand`
+table, the same pattern as ``spherefast``'s): adding one is a line here and two small
+functions in its own module; only the chosen command's module is imported.
 """
 
 from __future__ import annotations
@@ -11,8 +12,11 @@ import logging
 import signal
 import sys
 import threading
-from collections.abc import Callable, Sequence
+from collections.abc import Sequence
 from typing import Any
+
+from spherefast_warp import DetectorConfig
+from spherefast_warp.subcommands import Subcommand, parse_args, run
 
 log = logging.getLogger("spherefast.service")
 
@@ -70,7 +74,7 @@ def add_serve_arguments(p: argparse.ArgumentParser) -> None:
         help="set any Zenoh config key, e.g. transport/auth/usrpwd/user",
     )
     z.add_argument("--multicast-scouting", type=_on_off, metavar="on|off")
-    d = p.add_argument_group("detector (applies to every camera)")
+    d = p.add_argument_group("device")
     d.add_argument("--device", help="Warp device, e.g. cpu or cuda:0 (default: CUDA if any)")
     d.add_argument(
         "--cpu-fallback",
@@ -78,13 +82,10 @@ def add_serve_arguments(p: argparse.ArgumentParser) -> None:
         default=None,
         help="run on the CPU if the device cannot be used at start (default: exit)",
     )
-    d.add_argument("--ring")
-    d.add_argument("--threshold", type=int)
-    d.add_argument("--n", type=int)
-    d.add_argument("--max-keypoints", type=int)
-    d.add_argument("--rc", type=float)
-    d.add_argument("--k", type=float)
-    d.add_argument("--mask", metavar="FILE")
+    DetectorConfig.add_arguments(
+        p, title="detector (every camera; beats the config file's [detector] and cameras)"
+    )
+    p.add_argument("--mask", metavar="FILE", help="detection mask image for every camera")
     s = p.add_argument_group("service")
     s.add_argument("--record", metavar="FILE", help="write keypoints to this MCAP file")
     s.add_argument(
@@ -120,8 +121,8 @@ def config_from_args(args: argparse.Namespace) -> Any:
         "zenoh.multicast_scouting": args.multicast_scouting,
         "zenoh.options": dict(args.zenoh_option) or None,
     }
-    for name in ("ring", "threshold", "n", "max_keypoints", "rc", "k", "mask"):
-        overrides[f"detector.{name}"] = getattr(args, name)
+    given = {**DetectorConfig.args_given(args), "mask": args.mask}
+    overrides.update({f"detector.{name}": value for name, value in given.items()})
     return load_config(args.config, cameras=args.camera, overrides=overrides)
 
 
@@ -161,56 +162,27 @@ def run_serve(args: argparse.Namespace) -> int:
     return 0
 
 
-def _add_bench(p: argparse.ArgumentParser) -> None:
-    from .bench import add_arguments
-
-    add_arguments(p)
-
-
-def _run_bench(args: argparse.Namespace) -> int:
-    from .bench import run
-
-    return run(args)
-
-
-def _lazy(name: str) -> tuple[Callable[[Any], None], Callable[[Any], int]]:
-    """``add_<name>_arguments`` and ``<name>_main`` of ``service.<name>``, imported on use."""
-    import importlib
-
-    def mod() -> Any:
-        return importlib.import_module(f"service.{name}")
-
-    return (lambda p: mod().__dict__[f"add_{name}_arguments"](p),
-            lambda args: mod().__dict__[f"{name}_main"](args))  # fmt: skip
-
-
-#: name -> (help, add_arguments(parser), run(args) -> exit code)
-COMMANDS: dict[
-    str, tuple[str, Callable[[argparse.ArgumentParser], None], Callable[[argparse.Namespace], int]]
-] = {
-    "serve": ("run the detection service", add_serve_arguments, run_serve),
-    "bench": ("latency and throughput against in-process detect", _add_bench, _run_bench),
-    "process": ("detect corners in an MCAP recording", *_lazy("process")),
-    "replay": ("publish an MCAP recording's frames to the service", *_lazy("replay")),
-}
+#: Every sub-command: name -> where it lives (imported only when chosen).
+COMMANDS: dict[str, Subcommand] = {
+    "serve": Subcommand("run the detection service", __name__, "add_serve_arguments",
+                        "run_serve"),
+    "bench": Subcommand("latency and throughput against in-process detect", "service.bench"),
+    "process": Subcommand("detect corners in an MCAP recording", "service.process",
+                          "add_process_arguments", "process_main"),
+    "replay": Subcommand("publish an MCAP recording's frames to the service",
+                         "service.replay", "add_replay_arguments", "replay_main"),
+}  # fmt: skip
 
 
 def main(argv: Sequence[str] | None = None) -> int:
     """Entry point of ``spherefast-service``."""
     parser = argparse.ArgumentParser(prog="spherefast-service", description=__doc__.splitlines()[0])
     parser.add_argument("--log-level", default="INFO", help="DEBUG, INFO, WARNING, ERROR")
-    sub = parser.add_subparsers(dest="command", required=True)
-    argv = list(sys.argv[1:] if argv is None else argv)
-    chosen = next((a for a in argv if a in COMMANDS), None)
-    for name, (help_text, add_arguments, _) in COMMANDS.items():
-        sub_parser = sub.add_parser(name, help=help_text, description=help_text)
-        if name == chosen:  # only the command that runs imports its module (and its deps)
-            add_arguments(sub_parser)
-    args = parser.parse_args(argv)
+    args = parse_args(parser, COMMANDS, argv)
     logging.basicConfig(
         level=args.log_level.upper(), format="%(asctime)s %(levelname)s %(name)s: %(message)s"
     )
-    return COMMANDS[args.command][2](args)
+    return run(COMMANDS, args)
 
 
 if __name__ == "__main__":

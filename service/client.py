@@ -28,8 +28,8 @@ from .codec import (
     encode_compressed_frame,
     encode_raw_frame,
 )
-from .config import ZenohSettings
-from .node import LIVELINESS_PREFIX, key
+from .keys import key, liveliness_key
+from .zenoh_config import ZenohSettings
 
 log = logging.getLogger("spherefast.client")
 
@@ -90,6 +90,11 @@ def error_from_reply(payload: bytes) -> ServiceError:
     """The typed exception for an error reply's payload."""
     code, message = decode_error(payload)
     return _BY_CODE.get(code, ServiceError)(message, code)
+
+
+def _parameter(value: Any) -> str:
+    """A selector parameter's text (the service parses it with ``DetectorConfig``)."""
+    return ("true" if value else "false") if isinstance(value, bool) else str(value)
 
 
 class Subscription:
@@ -193,6 +198,7 @@ class DetectorClient:
         sequence: int | None = None,
         stamp_ns: int | None = None,
         frame_id: str = "",
+        **options: Any,
     ) -> KeypointsMessage:
         """Detect corners in one frame by request/reply.
 
@@ -203,6 +209,9 @@ class DetectorClient:
             threshold, n: per-request detector overrides.
             format: "raw", "png" or "jpeg" for array images.
             sequence, stamp_ns, frame_id: frame metadata (default: a counter, now, "").
+            options: any other per-frame detector option (``nonmax=False``,
+                ``max_keypoints=500``, ...: ``spherefast_warp.config.FRAME_KEYS``); the
+                service validates them (an unknown or build option is ``BadRequestError``).
 
         Returns:
             The keypoints, with the frame's sequence and timestamp echoed.
@@ -214,7 +223,8 @@ class DetectorClient:
             CodecError: the image cannot be encoded, or the reply does not decode.
         """
         payload, _ = self._payload(image, format, sequence, stamp_ns, frame_id)
-        params = {k: str(v) for k, v in (("threshold", threshold), ("n", n)) if v is not None}
+        given = {"threshold": threshold, "n": n, **options}
+        params = {k: _parameter(v) for k, v in given.items() if v is not None}
         selector = zenoh.Selector(key(camera, "detect"), params)
         timeout = self.timeout if timeout is None else float(timeout)
         deadline = time.monotonic() + timeout
@@ -292,7 +302,7 @@ class DetectorClient:
 
     def services(self, *, timeout: float = 1.0) -> list[str]:
         """Instance names of the services whose liveliness token is up."""
-        replies = self._session.liveliness().get(f"{LIVELINESS_PREFIX}/*", timeout=timeout)
+        replies = self._session.liveliness().get(liveliness_key("*"), timeout=timeout)
         return sorted(str(r.ok.key_expr).rsplit("/", 1)[1] for r in replies if r.ok is not None)
 
     def cameras(self, *, timeout: float = 1.0) -> dict[str, dict[str, Any]]:

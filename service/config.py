@@ -14,25 +14,27 @@ Example ``service.toml``::
     multicast_scouting = false
     options = { "transport/shared_memory/enabled" = true }   # any Zenoh key, JSON value
 
-    [detector]                   # defaults for every camera
+    [detector]                   # defaults for every camera: any detector option
     threshold = 20
     n = 9
 
     [[cameras]]
     id = "front"
-    calibration = "front_calib.txt"   # OCamCalib text, or JSON of a model's params()
-    ring = "lens"
+    calibration = "front_calib.txt"   # any format spherefast_warp.camera.load reads
+    ring = "lens"                     # any detector option, as in [detector]
     threshold = 25
     max_keypoints = 5000
     mask = "front_mask.png"           # non-zero where detection is allowed
 
-Relative paths are resolved against the TOML file's folder. Precedence: command-line
-flags > the camera's table > ``[detector]`` > built-in defaults.
+The detector options are those of :class:`spherefast_warp.DetectorConfig` (the same
+names, types, ranges and defaults as ``spherefast detect --help`` shows); each table goes
+through :meth:`~spherefast_warp.DetectorConfig.from_mapping`. Relative paths are resolved
+against the TOML file's folder (a ``--mask`` flag's against the working directory).
+Precedence: command-line flags > the camera's table > ``[detector]`` > built-in defaults.
 """
 
 from __future__ import annotations
 
-import json
 import os
 import re
 from collections.abc import Iterable, Mapping
@@ -40,25 +42,30 @@ from dataclasses import dataclass, field, fields, replace
 from pathlib import Path
 from typing import Any
 
-import cv2
-import numpy as np
-
 try:  # Python >= 3.11
     import tomllib
 except ModuleNotFoundError:  # pragma: no cover - Python 3.10
     import tomli as tomllib
-import zenoh
 
-from spherefast_warp.camera import CameraModel, from_params, load
-from spherefast_warp.errors import CalibrationError
+from spherefast_warp import DetectorConfig, ParameterError
+from spherefast_warp.config import OPTIONS
 
-DEFAULT_LISTEN = "tcp/127.0.0.1:7447"
+from .zenoh_config import DEFAULT_LISTEN, MODES, ConfigError, ZenohSettings
+
+__all__ = [
+    "DEFAULT_LISTEN",
+    "CameraConfig",
+    "ConfigError",
+    "ServiceConfig",
+    "ZenohSettings",
+    "load_config",
+]
+
 _CAMERA_ID = re.compile(r"^[A-Za-z0-9_][A-Za-z0-9_.-]{0,63}$")
-_MODES = ("peer", "client", "router")
-
-
-class ConfigError(ValueError):
-    """A configuration file or flag is missing, malformed or inconsistent."""
+#: Keys of a ``[[cameras]]`` table besides the detector options.
+_CAMERA_KEYS = ("id", "calibration", "mask")
+#: Keys of ``[detector]`` (and of the ``detector.*`` overrides): the options and a mask.
+_DETECTOR_TABLE_KEYS = (*OPTIONS, "mask")
 
 
 @dataclass(frozen=True)
@@ -67,80 +74,15 @@ class CameraConfig:
 
     Attributes:
         id: the camera's name, a single Zenoh key chunk (``spherefast/<id>/...``).
-        calibration: OCamCalib ``calib_results.txt`` or a ``.json`` of ``model.params()``.
-        ring, threshold, n, max_keypoints, rc, k: detector options (None: its default).
+        calibration: a calibration file (:func:`spherefast_warp.camera.load` reads it).
+        detector: the camera's detector options, every layer of the configuration applied.
         mask: optional image file, non-zero where detection is allowed.
     """
 
     id: str
     calibration: Path
-    ring: str | None = None
-    threshold: int | None = None
-    n: int | None = None
-    max_keypoints: int | None = None
-    rc: float | None = None
-    k: float | None = None
+    detector: DetectorConfig = field(default_factory=DetectorConfig)
     mask: Path | None = None
-
-    def detector_options(self) -> dict[str, Any]:
-        """Keyword arguments for ``SphereFast`` (without model, mask and device)."""
-        names = ("ring", "threshold", "n", "max_keypoints", "rc", "k")
-        return {n: getattr(self, n) for n in names if getattr(self, n) is not None}
-
-
-_DETECTOR_KEYS = ("ring", "threshold", "n", "max_keypoints", "rc", "k", "mask")
-
-
-@dataclass(frozen=True)
-class ZenohSettings:
-    """How to open the Zenoh session; None fields leave Zenoh's (or the file's) value.
-
-    Attributes:
-        mode: "peer", "client" or "router".
-        listen, connect: endpoints such as ``tcp/127.0.0.1:7447``.
-        config_file: a Zenoh JSON5 configuration, loaded first and passed through unchanged.
-        multicast_scouting: turn UDP multicast discovery on or off.
-        options: extra ``key/path -> JSON value`` insertions (``Config.insert_json5``).
-    """
-
-    mode: str | None = None
-    listen: tuple[str, ...] | None = None
-    connect: tuple[str, ...] | None = None
-    config_file: Path | None = None
-    multicast_scouting: bool | None = None
-    options: tuple[tuple[str, Any], ...] = ()
-
-    def to_zenoh(
-        self, *, default_mode: str = "peer", default_listen: Iterable[str] = ()
-    ) -> zenoh.Config:
-        """Build the ``zenoh.Config``. Defaults apply only when no config file is given.
-
-        Raises:
-            ConfigError: the file does not load or a value is rejected by Zenoh.
-        """
-        try:
-            if self.config_file is not None:
-                conf = zenoh.Config.from_file(str(self.config_file))
-                mode, listen = self.mode, self.listen
-            else:
-                conf = zenoh.Config()
-                mode = self.mode or default_mode
-                listen = self.listen
-                if listen is None and mode != "client":  # a client never listens
-                    listen = tuple(default_listen)
-            if mode is not None:
-                conf.insert_json5("mode", json.dumps(mode))
-            if listen:
-                conf.insert_json5("listen/endpoints", json.dumps(list(listen)))
-            if self.connect:
-                conf.insert_json5("connect/endpoints", json.dumps(list(self.connect)))
-            if self.multicast_scouting is not None:
-                conf.insert_json5("scouting/multicast/enabled", json.dumps(self.multicast_scouting))
-            for key, value in self.options:
-                conf.insert_json5(key, json.dumps(value))
-        except zenoh.ZError as exc:
-            raise ConfigError(f"invalid Zenoh configuration: {exc}") from exc
-        return conf
 
 
 @dataclass(frozen=True)
@@ -196,32 +138,45 @@ def _endpoints(value: Any, where: str) -> tuple[str, ...]:
     return tuple(_typed(v, str, f"{where}[]") for v in items)
 
 
-def _camera(table: Mapping[str, Any], defaults: Mapping[str, Any], base: Path) -> CameraConfig:
+def _detector(layers: Iterable[tuple[Mapping[str, Any], str]]) -> DetectorConfig:
+    """The defaults with each ``(table, where)`` layer applied in turn (later ones win).
+
+    Raises:
+        ConfigError: a value of the wrong type or out of range (the message names its layer).
+    """
+    config = DetectorConfig()
+    try:
+        for table, where in layers:
+            options = {k: v for k, v in table.items() if k in OPTIONS}
+            config = DetectorConfig.from_mapping(options, base=config, where=where)
+    except ParameterError as exc:
+        raise ConfigError(str(exc)) from exc
+    return config
+
+
+def _camera(
+    table: Mapping[str, Any], defaults: Mapping[str, Any], flags: Mapping[str, Any], base: Path
+) -> CameraConfig:
     where = f"camera {table.get('id', '?')!r}"
-    _check_keys(table, ("id", "calibration", *_DETECTOR_KEYS), where)
+    _check_keys(table, (*_CAMERA_KEYS, *OPTIONS), where)
     cam_id = _typed(table.get("id"), str, f"{where}: id")
     if not _CAMERA_ID.match(cam_id):
         raise ConfigError(f"camera id {cam_id!r} must match {_CAMERA_ID.pattern} (a key chunk)")
     if "calibration" not in table:
         raise ConfigError(f"{where} has no calibration file")
-    merged = {**defaults, **{k: v for k, v in table.items() if k in _DETECTOR_KEYS}}
-    opts: dict[str, Any] = {}
-    for key, kind in (
-        ("ring", str),
-        ("threshold", int),
-        ("n", int),
-        ("max_keypoints", int),
-        ("rc", (int, float)),
-        ("k", (int, float)),
-    ):
-        if merged.get(key) is not None:
-            opts[key] = _typed(merged[key], kind, f"{where}: {key}")
-    mask = merged.get("mask")
+    detector = _detector(
+        ((defaults, "[detector] "), (table, f"{where}: "), (flags, "command line: "))
+    )
+    mask = None
+    for source, folder in ((flags, Path.cwd()), (table, base), (defaults, base)):
+        if source.get("mask") is not None:
+            mask = _path(source["mask"], folder, f"{where}: mask")
+            break
     return CameraConfig(
         id=cam_id,
         calibration=_path(table["calibration"], base, f"{where}: calibration"),
-        mask=None if mask is None else _path(mask, base, f"{where}: mask"),
-        **opts,
+        detector=detector,
+        mask=mask,
     )
 
 
@@ -238,7 +193,8 @@ def load_config(
         cameras: ``(id, calibration file)`` pairs from ``--camera``; an existing id gets
             the new calibration, a new id is added.
         overrides: flag values by dotted key (``"device"``, ``"zenoh.listen"``,
-            ``"detector.threshold"``, ...); None values are ignored.
+            ``"detector.threshold"``, ``"detector.mask"``, ...); None values are ignored.
+            ``detector.*`` values beat every camera's table.
 
     Raises:
         ConfigError: unreadable TOML, an unknown key, a wrong type or value, no camera,
@@ -258,42 +214,41 @@ def load_config(
     zt = dict(_typed(data.get("zenoh", {}), dict, "[zenoh]"))
     dt = dict(_typed(data.get("detector", {}), dict, "[detector]"))
     _check_keys(zt, [f.name for f in fields(ZenohSettings)], "[zenoh]")
-    _check_keys(dt, _DETECTOR_KEYS, "[detector]")
+    _check_keys(dt, _DETECTOR_TABLE_KEYS, "[detector]")
     cams = [dict(_typed(c, dict, "[[cameras]]")) for c in data.get("cameras", [])]
+    flags: dict[str, Any] = {}
     for key, value in (overrides or {}).items():
         if value is None:
             continue
         section, _, name = key.rpartition(".")
-        target = {"": data, "zenoh": zt, "detector": dt}.get(section)
+        if section == "detector":
+            flags[name] = value
+            continue
+        target = {"": data, "zenoh": zt}.get(section)
         if target is None:
             raise ConfigError(f"unknown override {key!r}")
         if name == "options" and isinstance(value, dict):
             value = {**_typed(target.get("options", {}), dict, "zenoh.options"), **value}
         target[name] = value
+    _check_keys(flags, _DETECTOR_TABLE_KEYS, "the detector overrides")
     for cam_id, calib in cameras:
         found = [c for c in cams if c.get("id") == cam_id]
         if found:
             found[0]["calibration"] = calib
         else:
             cams.append({"id": cam_id, "calibration": str(Path(calib).resolve())})
-    # Flags beat camera tables: re-apply command-line detector values over each camera.
-    flag_det = {
-        k.split(".", 1)[1]: v
-        for k, v in (overrides or {}).items()
-        if k.startswith("detector.") and v is not None
-    }
-    cams = [{**c, **flag_det} for c in cams]
-    return _validate(data, zt, dt, cams, base)
+    return _validate(data, zt, dt, flags, cams, base)
 
 
 def _validate(
     data: dict[str, Any],
     zt: dict[str, Any],
     dt: dict[str, Any],
+    flags: dict[str, Any],
     cams: list[dict[str, Any]],
     base: Path,
 ) -> ServiceConfig:
-    cameras = tuple(_camera(c, dt, base) for c in cams)
+    cameras = tuple(_camera(c, dt, flags, base) for c in cams)
     if not cameras:
         raise ConfigError("no camera configured: add [[cameras]] or --camera NAME=CALIB_FILE")
     ids = [c.id for c in cameras]
@@ -305,8 +260,8 @@ def _validate(
             if p is not None and not p.is_file():
                 raise ConfigError(f"camera {cam.id!r}: file {p} does not exist")
     mode = zt.get("mode")
-    if mode is not None and mode not in _MODES:
-        raise ConfigError(f"zenoh mode must be one of {_MODES}, got {mode!r}")
+    if mode is not None and mode not in MODES:
+        raise ConfigError(f"zenoh mode must be one of {MODES}, got {mode!r}")
     options = _typed(zt.get("options", {}), dict, "zenoh.options")
     zenoh_settings = ZenohSettings(
         mode=mode,
@@ -344,43 +299,3 @@ def _validate(
                 raise ConfigError(f"{key} must be at least 1, got {value}")
             updates[key] = value
     return replace(cfg, **updates)
-
-
-def load_camera_model(path: str | os.PathLike[str]) -> CameraModel:
-    """Read a calibration file into a camera model.
-
-    A ``.json`` holding a model's ``params()`` (``type``, ``size_hw``, ...) is rebuilt with
-    ``from_params``; anything else goes to ``spherefast_warp.camera.load`` (OCamCalib,
-    OpenCV, ROS, Kalibr, Basalt).
-
-    Raises:
-        CalibrationError: unreadable or malformed file, or an unknown model type.
-    """
-    path = Path(path)
-    if path.suffix.lower() == ".json":
-        try:
-            data = json.loads(path.read_text(encoding="utf-8"))
-        except (OSError, ValueError) as exc:
-            raise CalibrationError(f"cannot read calibration {path}: {exc}") from exc
-        if isinstance(data, dict) and "type" in data and "size_hw" in data:
-            try:
-                return from_params(data)
-            except (TypeError, ValueError) as exc:
-                raise CalibrationError(f"{path}: {exc}") from exc
-    return load(path)
-
-
-def load_mask(path: str | os.PathLike[str], size_hw: tuple[int, int]) -> np.ndarray:
-    """Read a mask image as uint8 ``[H, W]`` (1 where detection is allowed).
-
-    Raises:
-        ConfigError: unreadable, or not the camera's size.
-    """
-    img = cv2.imread(str(path), cv2.IMREAD_GRAYSCALE)
-    if img is None:
-        raise ConfigError(f"cannot read mask image {path}")
-    if img.shape != tuple(size_hw):
-        raise ConfigError(
-            f"mask {path} is {img.shape[1]}x{img.shape[0]}, camera is {size_hw[1]}x{size_hw[0]}"
-        )
-    return (img > 0).astype(np.uint8)

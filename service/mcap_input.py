@@ -38,11 +38,10 @@ from mcap.records import Channel, Chunk, Footer, Message, Schema
 from mcap.stream_reader import CRCValidationError, StreamReader, breakup_chunk
 from mcap_ros2.decoder import DecoderFactory as Ros2DecoderFactory
 
+from .codec import ImageDecodeError, decode_raw_image
 from .ros_images import (
-    ImageDecodeError,
     compressed_to_array,
     foxglove_json_to_array,
-    raw_to_array,
     ros_compressed_to_array,
     ros_image_to_array,
     ros_stamp_ns,
@@ -124,7 +123,7 @@ class ImageMessage:
     Attributes:
         image: ``uint8`` ``[H, W]`` or ``[H, W, 3]`` BGR; None when ``skip_reason`` is set.
         stamp_ns: the image's own timestamp (header stamp), nanoseconds.
-        skip_reason: a short key (see :class:`~service.ros_images.ImageDecodeError`).
+        skip_reason: a short key (see :class:`~service.codec.ImageDecodeError`).
         record: the raw MCAP message (for copying it to the output unchanged).
         compressed: ``(format, bytes)`` of a compressed image as recorded (its format
             string as the message gives it), so it can be forwarded without re-encoding.
@@ -372,8 +371,8 @@ def _fgros_stamp(msg: Any) -> int:
 def _ros2_fg_raw(cdr: Callable[[bytes], Any]) -> Callable[[bytes], Decoded]:
     def decode(data: bytes) -> Decoded:
         m = cdr(data)
-        img = raw_to_array(m.data, width=m.width, height=m.height, encoding=m.encoding,
-                           step=m.step)  # fmt: skip
+        img = decode_raw_image(m.data, width=m.width, height=m.height, encoding=m.encoding,
+                               step=m.step)  # fmt: skip
         return img, _fgros_stamp(m), m.frame_id, None
 
     return decode
@@ -394,7 +393,8 @@ def _pb_stamp(msg: Any) -> int:
 
 def _pb_raw(data: bytes) -> Decoded:
     m = PbRawImage.FromString(data)
-    img = raw_to_array(m.data, width=m.width, height=m.height, encoding=m.encoding, step=m.step)
+    img = decode_raw_image(m.data, width=m.width, height=m.height, encoding=m.encoding,
+                           step=m.step)  # fmt: skip
     return img, _pb_stamp(m), m.frame_id, None
 
 

@@ -1,11 +1,12 @@
 """The Zenoh side of the detection service: one session, its declarations, its threads.
 
-Key expressions (``<camera>`` is a configured camera id):
+Key expressions (``<camera>`` is a configured camera id; built by :mod:`service.keys`):
 
 * ``spherefast/<camera>/image``: subscribed; frames to detect on (the stream path);
 * ``spherefast/<camera>/keypoints``: published, one result per processed stream frame;
 * ``spherefast/<camera>/detect``: queryable; payload a frame, reply its keypoints;
-  selector parameters ``threshold`` and ``n`` override the detector per request;
+  selector parameters override the detector's per-frame options for that request
+  (``threshold``, ``n``, ...: :data:`spherefast_warp.config.FRAME_KEYS`);
 * ``spherefast/<camera>/info``: queryable; JSON with the model, size, settings, counters;
 * ``spherefast/*/detect`` and ``spherefast/*/info``: non-complete catch-alls that answer
   ``unknown_camera`` for cameras no instance serves (Zenoh routes a query to a complete
@@ -38,33 +39,28 @@ from spherefast_warp.errors import DeviceError
 from .codec import ErrorCode, encode_error
 from .codec.frames import FRAME_VERSION
 from .codec.keypoints import KEYPOINTS_VERSION
-from .config import DEFAULT_LISTEN, CameraConfig, ServiceConfig, load_camera_model, load_mask
+from .config import DEFAULT_LISTEN, CameraConfig, ServiceConfig
+from .keys import key, liveliness_key
 from .pipeline import CameraPipeline, Job
 
 log = logging.getLogger("spherefast.service")
 
-PREFIX = "spherefast"
-LIVELINESS_PREFIX = f"{PREFIX}/service"
 _CONTROL_QUEUE = 1024
 
 
-def key(camera: str, leaf: str) -> str:
-    """``spherefast/<camera>/<leaf>``."""
-    return f"{PREFIX}/{camera}/{leaf}"
-
-
 def build_detector(cam: CameraConfig, device: str | None) -> Any:
-    """The default detector factory: ``SphereFast`` from the camera's files.
+    """The default detector factory: ``SphereFast`` from the camera's files and options.
 
     Raises:
-        spherefast_warp.SphereFastError: bad calibration, option or device.
-        ConfigError: unreadable mask.
+        spherefast_warp.SphereFastError: bad calibration, mask, option or device.
     """
     from spherefast_warp import SphereFast
+    from spherefast_warp.camera import load
+    from spherefast_warp.masks import load_mask
 
-    model = load_camera_model(cam.calibration)
+    model = load(cam.calibration)
     mask = None if cam.mask is None else load_mask(cam.mask, model.size_hw)
-    det = SphereFast(model, mask=mask, device=device, **cam.detector_options())
+    det = SphereFast(model, cam.detector, mask=mask, device=device)
     # One detection now, so a device that fails on first use (driver, memory, kernel
     # load) fails the start, where the CPU fallback can still apply, not the first request.
     try:
@@ -196,7 +192,7 @@ class DetectionService:
             self._declared.append(
                 s.declare_queryable(key("*", leaf), self._on_other, complete=False)
             )
-        self._declared.append(s.liveliness().declare_token(f"{LIVELINESS_PREFIX}/{self.instance}"))
+        self._declared.append(s.liveliness().declare_token(liveliness_key(self.instance)))
 
     def wait(self, timeout: float | None = None) -> bool:
         """Block until :meth:`close` (e.g. from a signal handler); True if closed."""

@@ -23,6 +23,8 @@ import time
 from dataclasses import dataclass, field
 from typing import Any, Protocol
 
+from spherefast_warp import DetectorConfig
+from spherefast_warp.config import BUILD_KEYS, FRAME_KEYS
 from spherefast_warp.errors import ImageShapeError, ParameterError
 
 from .codec import CodecError, ErrorCode, Frame, decode_frame, encode_keypoints
@@ -40,7 +42,8 @@ class Job:
         kind: ``"request"`` (a query waiting for its reply) or ``"stream"``.
         payload: the frame payload (bytes, or anything with ``to_bytes()``).
         token: opaque to the pipeline (the node's Zenoh query); handed back to the sink.
-        params: selector parameters (``threshold``, ``n``) as strings.
+        params: selector parameters as strings: per-frame detector overrides
+            (``threshold``, ``n``, ...: ``spherefast_warp.config.FRAME_KEYS``).
         received: ``time.perf_counter()`` when the callback queued it.
     """
 
@@ -50,7 +53,7 @@ class Job:
     params: dict[str, str] = field(default_factory=dict)
     received: float = field(default_factory=time.perf_counter)
     frame: Frame | None = None
-    overrides: dict[str, int] = field(default_factory=dict)
+    overrides: dict[str, Any] = field(default_factory=dict)
     kps: Any = None
     timing: dict[str, float] = field(default_factory=dict)
 
@@ -218,20 +221,29 @@ class CameraPipeline:
         job.payload = None  # the decoded image is all that is needed from here on
         job.timing["decode_s"] = time.perf_counter() - start
 
-    def _parse_params(self, params: dict[str, str]) -> dict[str, int]:
-        out: dict[str, int] = {}
-        for key, value in params.items():
-            if key.startswith("_"):  # Zenoh's own selector parameters (_time, _anyke)
-                continue
-            if key not in ("threshold", "n"):
-                raise CodecError(ErrorCode.BAD_REQUEST, f"unknown parameter {key!r} (threshold, n)")
-            try:
-                out[key] = int(value)
-            except ValueError:
-                raise CodecError(
-                    ErrorCode.BAD_REQUEST, f"{key}={value!r} is not an integer"
-                ) from None
-        return out
+    def _parse_params(self, params: dict[str, str]) -> dict[str, Any]:
+        """The request's per-frame overrides, parsed by the detector's configuration.
+
+        Raises:
+            CodecError: ``bad_request`` for an unknown or build option or a bad value.
+        """
+        given = {k: v for k, v in params.items() if not k.startswith("_")}  # not Zenoh's own
+        try:
+            if set(given) & set(BUILD_KEYS):
+                DetectorConfig().with_frame(**given)  # raises, saying why they cannot change
+            return DetectorConfig.frame_overrides(given)
+        except ParameterError as exc:
+            raise CodecError(ErrorCode.BAD_REQUEST, str(exc)) from None
+
+    def _settings_for(self, overrides: dict[str, Any]) -> dict[str, Any]:
+        """The settings a result reports: the detector's, with this request's overrides
+        resolved as the detector resolves them (``ring="auto"`` follows a per-call n)."""
+        config = getattr(self.detector, "config", None)
+        if not overrides or not isinstance(config, DetectorConfig):
+            return {**self._settings, **overrides}
+        resolved = config.with_frame(**overrides).resolved().to_dict()
+        changed = {k: resolved[k] for k in (*FRAME_KEYS, "ring", "rc", "k")}
+        return {k: changed.get(k, v) for k, v in self._settings.items()}
 
     def _detect_loop(self) -> None:
         while (job := self._to_detect.get()) is not _STOP:
@@ -255,7 +267,7 @@ class CameraPipeline:
     def _finish_loop(self) -> None:
         while (job := self._to_finish.get()) is not _STOP:
             try:
-                settings = {**self._settings, **job.overrides}
+                settings = self._settings_for(job.overrides)
                 job.timing["total_s"] = time.perf_counter() - job.received
                 frame = job.frame
                 payload = encode_keypoints(

@@ -32,11 +32,12 @@ from typing import Any, TextIO
 import cv2
 import numpy as np
 
-from spherefast_warp import SphereFast, SphereFastError
+from spherefast_warp import DetectorConfig, SphereFast, SphereFastError
+from spherefast_warp.camera import load
 from spherefast_warp.masks import load_mask
+from spherefast_warp.overlay import draw_keypoints
 
 from .codec import Frame, encode_keypoints
-from .config import load_camera_model
 from .mcap_input import (
     ImageMessage,
     McapImageReader,
@@ -63,9 +64,7 @@ class ProcessOptions:
     output: str
     calib: dict[str | None, str]
     topics: list[str] | None = None
-    threshold: int = 20
-    n: int = 9
-    ring: str | None = None
+    detector: DetectorConfig = field(default_factory=DetectorConfig)
     device: str | None = None
     mask: str | None = None
     copy_input: bool = False
@@ -122,14 +121,11 @@ def parse_calib(values: list[str]) -> dict[str | None, str]:
 def _detectors(opts: ProcessOptions) -> tuple[dict[str, SphereFast], Callable[[str], Any]]:
     """Build one detector per distinct calibration file; returns (by file, lookup)."""
     by_file: dict[str, SphereFast] = {}
-    kwargs: dict[str, Any] = {"threshold": opts.threshold, "n": opts.n, "device": opts.device}
-    if opts.ring is not None:
-        kwargs["ring"] = opts.ring
     for path in dict.fromkeys(opts.calib.values()):
         try:
-            model = load_camera_model(path)
+            model = load(path)
             mask = None if opts.mask is None else load_mask(opts.mask, model.size_hw)
-            by_file[path] = SphereFast(model, mask=mask, **kwargs)
+            by_file[path] = SphereFast(model, opts.detector, mask=mask, device=opts.device)
         except SphereFastError as exc:
             raise ProcessError(f"{path}: {exc}") from exc
 
@@ -295,7 +291,7 @@ def run_process(
             kps = _detect_one(msg, detector_factory, summary, frame_index, q_out,
                               decode_s, queued_at)  # fmt: skip
             if kps is not None and opts.overlay and summary.frames == 1:
-                write_overlay(opts.overlay, msg.image, kps)
+                _write_overlay(opts.overlay, msg.image, kps)
             bar.update(summary.frames)
     except KeyboardInterrupt:
         summary.interrupted = True
@@ -366,12 +362,9 @@ def _detect_one(msg: ImageMessage, factory: Callable[[str], Any], summary: Proce
     return kps
 
 
-def write_overlay(path: str, image: np.ndarray, kps: Any) -> None:
-    """Save ``image`` with a green circle at every keypoint (sub-pixel) as a PNG."""
-    out = cv2.cvtColor(image, cv2.COLOR_GRAY2BGR) if image.ndim == 2 else image.copy()
-    for x, y in np.round(np.asarray(kps.xy, np.float64) * 16).astype(int):
-        cv2.circle(out, (int(x), int(y)), 3 * 16, (40, 255, 40), 1, cv2.LINE_AA, shift=4)
-    if not cv2.imwrite(path, out):
+def _write_overlay(path: str, image: np.ndarray, kps: Any) -> None:
+    """Save ``image`` with its keypoints drawn (:func:`~spherefast_warp.overlay.draw_keypoints`)."""
+    if not cv2.imwrite(path, draw_keypoints(image, kps.xy)):
         raise ProcessError(f"cannot write the overlay image {path}")
 
 
@@ -408,8 +401,8 @@ def add_process_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("input", help="input MCAP file (never modified)")
     p.add_argument("-o", "--output", required=True, help="output MCAP file")
     p.add_argument("--calib", action="append", required=True, metavar="[TOPIC=]FILE",
-                   help="OCamCalib calib_results.txt; FILE for every image topic, "
-                        "TOPIC=FILE for one (repeatable)")  # fmt: skip
+                   help="calibration file (OCamCalib, OpenCV, ROS, Kalibr, Basalt, ...); "
+                        "FILE for every image topic, TOPIC=FILE for one (repeatable)")  # fmt: skip
     p.add_argument(
         "--topic",
         action="append",
@@ -417,9 +410,6 @@ def add_process_arguments(p: argparse.ArgumentParser) -> None:
         metavar="TOPIC",
         help="image topic to process (repeatable; default: every image topic)",
     )
-    p.add_argument("--threshold", type=int, default=20, help="FAST threshold (default 20)")
-    p.add_argument("--n", type=int, default=9, help="FAST arc length 9..16 (default 9)")
-    p.add_argument("--ring", default=None, help="sampling ring (default: the detector's)")
     p.add_argument("--device", default=None, help="Warp device: cpu, cuda:0 (default: auto)")
     p.add_argument("--mask", metavar="PNG",
                    help="detection mask image, non-zero = detect (the image circle)")  # fmt: skip
@@ -430,6 +420,7 @@ def add_process_arguments(p: argparse.ArgumentParser) -> None:
     )
     p.add_argument("--overlay", metavar="PNG", help="also save the first frame with its corners")
     p.add_argument("--quiet", action="store_true", help="no progress bar, no summary")
+    DetectorConfig.add_arguments(p)
 
 
 def process_main(args: argparse.Namespace) -> int:
@@ -438,8 +429,8 @@ def process_main(args: argparse.Namespace) -> int:
     try:
         opts = ProcessOptions(input=args.input, output=args.output,
                               calib=parse_calib(args.calib), topics=args.topics,
-                              threshold=args.threshold, n=args.n, ring=args.ring,
-                              device=args.device, mask=args.mask, copy_input=args.copy_input,
+                              detector=DetectorConfig.from_args(args), device=args.device,
+                              mask=args.mask, copy_input=args.copy_input,
                               overlay=args.overlay)  # fmt: skip
         summary = run_process(opts, log=log)
     except (ProcessError, RecorderError, SphereFastError) as exc:

@@ -26,9 +26,9 @@ import zenoh
 from foxglove_schemas_protobuf.CompressedImage_pb2 import CompressedImage
 
 from .codec import COMPRESSED_SCHEMA, RAW_SCHEMA, encode_raw_frame, wrap_frame_message
-from .config import ConfigError, ZenohSettings
+from .keys import key
 from .mcap_input import ImageMessage, McapImageReader, McapInputError
-from .node import key
+from .zenoh_config import ConfigError, ZenohSettings
 
 _SUFFIXES = {"image_raw", "image", "compressed", "image_rect", "image_color", "image_mono",
              "image_rect_color"}  # fmt: skip

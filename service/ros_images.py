@@ -1,16 +1,16 @@
 """Image messages <-> NumPy: ROS 2 ``sensor_msgs`` and Foxglove (protobuf or JSON).
 
 Every decoder returns what the detector takes: ``uint8`` ``[H, W]`` (mono) or
-``[H, W, 3]`` BGR. Conversions:
+``[H, W, 3]`` BGR:
 
-* ``mono8``/``8UC1`` as is; ``bgr8``/``8UC3`` as is; ``rgb8`` -> BGR; ``bgra8``/``rgba8``
-  drop alpha;
-* ``mono16``/``16UC1`` scaled to 8 bits by ``>> 8`` (the full 16-bit range maps onto
-  0..255, as ``cv_bridge`` does), honouring ``is_bigendian`` (Foxglove's are little-endian);
-* compressed JPEG / PNG / WebP through ``cv2.imdecode`` (16-bit PNG scaled as above).
+* raw pixels through :func:`service.codec.decode_raw_image`, the decoder the service
+  uses too (every encoding a camera driver emits: mono, colour, Bayer, YUV 4:2:2, 16-bit,
+  32FC1; see :mod:`service.codec.raw_image`);
+* compressed JPEG / PNG / WebP through ``cv2.imdecode`` (16-bit PNG scaled by ``>> 8``).
 
-Everything else (Bayer, YUV, float depth, ``compressedDepth``) raises
-:class:`ImageDecodeError` with a short ``reason`` so that callers can count skips by kind.
+Anything else (``compressedDepth``, video codecs) raises
+:class:`~service.codec.ImageDecodeError` with a short ``reason`` so that callers can count
+skips by kind.
 
 References:
     ``sensor_msgs/msg/Image`` and ``CompressedImage`` (ROS 2 common_interfaces);
@@ -25,7 +25,13 @@ from typing import Any
 import cv2
 import numpy as np
 
-from .codec import DEFAULT_MAX_PIXELS, CodecError, compressed_size_wh
+from .codec import (
+    DEFAULT_MAX_PIXELS,
+    CodecError,
+    ImageDecodeError,
+    compressed_size_wh,
+    decode_raw_image,
+)
 
 #: ROS 2 message definitions as rosbag2 writes them into MCAP schemas (ros2msg).
 _HEADER_DEFS = (
@@ -44,85 +50,7 @@ ROS_IMAGE_MSGDEF = (
 )
 ROS_COMPRESSED_IMAGE_MSGDEF = "std_msgs/Header header\nstring format\nuint8[] data\n" + _HEADER_DEFS
 
-_CHANNELS = {
-    "mono8": 1, "8uc1": 1, "bgr8": 3, "rgb8": 3, "8uc3": 3, "bgra8": 4, "rgba8": 4,
-    "8uc4": 4, "mono16": 1, "16uc1": 1,
-}  # fmt: skip
 _COMPRESSED = ("jpeg", "jpg", "png", "webp")
-
-
-class ImageDecodeError(ValueError):
-    """An image message could not be turned into an array.
-
-    Attributes:
-        reason: a short, stable key for counting skips (``"unknown-encoding"``,
-            ``"undecodable"``, ``"bad-size"``, ``"unknown-format"``, ``"bad-message"``).
-    """
-
-    def __init__(self, reason: str, message: str) -> None:
-        super().__init__(message)
-        self.reason = reason
-
-
-def raw_to_array(
-    data: bytes | bytearray | memoryview,
-    *,
-    width: int,
-    height: int,
-    encoding: str,
-    step: int = 0,
-    is_bigendian: bool = False,
-) -> np.ndarray:
-    """Decode an uncompressed image buffer (ROS ``Image`` / Foxglove ``RawImage``).
-
-    Args:
-        data: pixel bytes, ``step`` bytes per row (rows may be padded).
-        width: image width, pixels.
-        height: image height, pixels.
-        encoding: ROS/Foxglove encoding name (case-insensitive).
-        step: bytes per row; 0 means tightly packed.
-        is_bigendian: byte order of 16-bit pixels.
-
-    Returns:
-        ``uint8`` ``[H, W]`` or ``[H, W, 3]`` BGR (a copy, independent of ``data``).
-
-    Raises:
-        ImageDecodeError: unknown encoding, zero size or too little data.
-
-    Example:
-        >>> raw_to_array(bytes([1, 2, 3, 4]), width=2, height=2, encoding="mono8").tolist()
-        [[1, 2], [3, 4]]
-    """
-    enc = encoding.strip().lower()
-    channels = _CHANNELS.get(enc)
-    if channels is None:
-        raise ImageDecodeError("unknown-encoding", f"unknown image encoding {encoding!r}")
-    width, height = int(width), int(height)
-    if width <= 0 or height <= 0:
-        raise ImageDecodeError("bad-size", f"image has size {width}x{height}")
-    depth = 2 if enc in ("mono16", "16uc1") else 1
-    row_bytes = width * channels * depth
-    step = int(step) or row_bytes
-    if step < row_bytes or len(data) < step * (height - 1) + row_bytes:
-        raise ImageDecodeError(
-            "bad-size",
-            f"{encoding} {width}x{height} needs {row_bytes} bytes per row, "
-            f"got step {step} and {len(data)} bytes",
-        )
-    buf = np.frombuffer(data, dtype=np.uint8, count=step * (height - 1) + row_bytes)
-    rows = np.lib.stride_tricks.as_strided(buf, shape=(height, row_bytes), strides=(step, 1))
-    if depth == 2:
-        dtype = ">u2" if is_bigendian else "<u2"
-        img16 = np.ascontiguousarray(rows).view(dtype).reshape(height, width)
-        return (img16 >> 8).astype(np.uint8)
-    img = rows.reshape(height, width, channels) if channels > 1 else rows
-    if enc == "rgb8":
-        return np.ascontiguousarray(img[:, :, ::-1])
-    if enc == "rgba8":
-        return np.ascontiguousarray(img[:, :, 2::-1])
-    if channels == 4:
-        return np.ascontiguousarray(img[:, :, :3])
-    return np.array(img, dtype=np.uint8, copy=True)
 
 
 def _check_compressed_header(head: bytes, data: Any, fmt: str) -> None:
@@ -197,9 +125,9 @@ def ros_image_to_array(msg: Any) -> np.ndarray:
     """A decoded ``sensor_msgs/msg/Image`` (e.g. from mcap-ros2-support) as an array.
 
     Raises:
-        ImageDecodeError: see :func:`raw_to_array`.
+        ImageDecodeError: see :func:`service.codec.decode_raw_image`.
     """
-    return raw_to_array(
+    return decode_raw_image(
         msg.data,
         width=msg.width,
         height=msg.height,
@@ -233,7 +161,7 @@ def foxglove_json_to_array(
 
     Raises:
         ImageDecodeError: ``bad-message`` for missing/ill-typed fields, or the errors of
-            :func:`raw_to_array` / :func:`compressed_to_array`.
+            :func:`~service.codec.decode_raw_image` / :func:`compressed_to_array`.
     """
     try:
         data = base64.b64decode(obj.get("data", ""), validate=True)
@@ -242,7 +170,7 @@ def foxglove_json_to_array(
         frame_id = str(obj.get("frame_id", ""))
         compressed = None
         if schema_name.endswith("RawImage"):
-            image = raw_to_array(
+            image = decode_raw_image(
                 data,
                 width=int(obj["width"]),
                 height=int(obj["height"]),

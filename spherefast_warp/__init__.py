@@ -12,7 +12,7 @@ from .errors import (
     SphereFastError,
 )
 from .keypoints import Keypoints
-from .lut import RingLUT, build_lut
+from .ring import RingLUT, build_lut
 
 __all__ = [
     "DEFAULT_RING",

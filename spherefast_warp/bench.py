@@ -24,13 +24,14 @@ import cv2
 import numpy as np
 import warp as wp
 
-from .camera import EquidistantModel
+from .camera import EquidistantModel, load
 from .camera.base import CameraModel
-from .config import auto_ring
+from .config import DetectorConfig
 from .detector import SphereFast
-from .lut import build_lut
+from .evaluation.datasets import shared_datasets_dir
+from .ring import build_lut
 
-SHARED = Path(__file__).resolve().parents[2] / "shared" / "datasets"
+#: Real images (name, calibration, image) under the shared data sets, when present.
 REAL = [
     ("real 752x480 office (OCam)", "jingdongzhang-fisheye-752x480/calib_results.txt",
      "jingdongzhang-fisheye-752x480/images/m2.jpg"),
@@ -71,13 +72,11 @@ def synthetic_scene(size_hw: tuple[int, int], folder: Path | None) -> np.ndarray
 
 def scenes(sizes: list[tuple[int, int]], real: bool, folder: Path | None):
     out: list[tuple[str, CameraModel, np.ndarray]] = []
-    if real and SHARED.is_dir():
-        from .camera import OCamModel
-
-        for name, calib, image in REAL:
-            img = cv2.imread(str(SHARED / image), cv2.IMREAD_GRAYSCALE)
-            if img is not None:
-                out.append((name, OCamModel.from_file(SHARED / calib), img))
+    shared = shared_datasets_dir() if real else None
+    for name, calib, image in REAL if shared is not None else ():
+        img = cv2.imread(str(shared / image), cv2.IMREAD_GRAYSCALE)
+        if img is not None:
+            out.append((name, load(shared / calib), img))
     for h, w in sizes:
         model = EquidistantModel.from_fov(190.0, size_hw=(h, w))
         out.append((f"synthetic {w}x{h} room (equidistant 190deg)", model,
@@ -91,17 +90,19 @@ def _opencv_time(img: np.ndarray, t: int, repeat: int) -> tuple[float, int]:
     return _median_time(lambda: fd.detect(img), repeat), n
 
 
-def _cuda_kernel_time(det: SphereFast, img: np.ndarray, t: int, n: int, repeat: int) -> float:
-    """Median per-detection time of the captured kernel sequence (zero, score, NMS)."""
+def _kernel_time(det: SphereFast, img: np.ndarray, repeat: int) -> float:
+    """Median per-detection time of the kernels alone: on CUDA a captured graph of every
+    kernel (score, NMS, merge, order, bearings) without the copies; on the CPU the whole
+    detection less the image conversion."""
+    cfg, stage = det._frame(())
     ws = det._workspace()
+    if det.device == "cpu":
+        gray = np.ascontiguousarray(img)
+        return _median_time(lambda: det._run_cpu(ws, gray, None, cfg, stage), repeat)
     ws.image.assign(img)
-    det._kernels(n)
-    with wp.ScopedDevice(det.device), wp.ScopedStream(ws.stream):
-        with wp.ScopedCapture(device=det.device, stream=ws.stream) as cap:
-            ws.count.zero_()
-            det._launch_band(ws, ws.image, t, n, 0, stream=ws.stream)
-    return _event_time(lambda: wp.capture_launch(cap.graph, stream=ws.stream), ws.stream,
-                       repeat)  # fmt: skip
+    det._write_params(ws.params, cfg, stage, False)
+    graph = det._capture(ws, stage, copies=False)
+    return _event_time(lambda: wp.capture_launch(graph, stream=ws.stream), ws.stream, repeat)
 
 
 def _event_time(fn: Callable[[], Any], stream: Any, repeat: int, inner: int = 20) -> float:
@@ -132,32 +133,26 @@ def bench_one(name: str, model: CameraModel, img: np.ndarray, a: argparse.Namesp
               device: str) -> list[dict[str, Any]]:  # fmt: skip
     rows = []
     h, w = img.shape
-    t = a.threshold
-    ocv_s, ocv_n = _opencv_time(img, t, a.repeat)
+    base = DetectorConfig.from_args(a)
+    ocv_s, ocv_n = _opencv_time(img, base.threshold, a.repeat)
     h2d = _h2d_time(device, img, a.repeat) if device != "cpu" else None
-    luts: dict[tuple[str, float, str], tuple[Any, float]] = {}
+    luts: dict[Any, tuple[Any, float]] = {}
     for ring_layout in a.rings:
         ring_name, _, layout = ring_layout.partition(":")
-        for n in a.n:
-            # "auto" is the detector's default: its ring and radius depend on n
-            ring, rc = auto_ring(n) if ring_name == "auto" else (ring_name, 3.0)
-            key = (ring, rc, layout)
-            if key not in luts:
+        for n in a.arcs:
+            cfg = base.replace(ring=ring_name, n=n, layout=layout or base.layout)
+            spec = cfg.ring_spec()  # "auto": the ring and radius the detector picks for n
+            if spec not in luts:
                 t0 = time.perf_counter()
-                built = build_lut(model, ring=ring, rc=rc, layout=layout or "auto", cache=False)
-                luts[key] = (built, time.perf_counter() - t0)
-            lut, build_s = luts[key]
-            det = SphereFast(model, ring=ring, rc=rc, n=n, threshold=t, lut=lut, device=device)
+                built = build_lut(model, ring=spec.ring, rc=spec.rc, k=spec.k,
+                                  layout=spec.layout, cache=False)  # fmt: skip
+                luts[spec] = (built, time.perf_counter() - t0)
+            lut, build_s = luts[spec]
+            ring = spec.ring
+            det = SphereFast(model, cfg, lut=lut, device=device)
             e2e = _median_time(lambda d=det: d.detect(img), a.repeat)
             kps = det.detect(img)
-            if device == "cpu":
-                gray = np.ascontiguousarray(img)
-                ws = det._workspace()
-                kern = _median_time(
-                    lambda d=det, ws=ws, g=gray, n=n: d._run_cpu(ws, g, t, n), a.repeat
-                )
-            else:
-                kern = _cuda_kernel_time(det, img, t, n, a.repeat)
+            kern = _kernel_time(det, img, a.repeat)
             row = {
                 "image": name, "size": f"{w}x{h}", "layout": lut.layout, "n": n,
                 "ring": ring if ring_name != "auto" else f"auto={ring}",
@@ -221,23 +216,28 @@ def _size(text: str) -> tuple[int, int]:
     return int(h or w), int(w)
 
 
-def _add(sub: argparse._SubParsersAction) -> None:
-    p = sub.add_parser("bench", help="speed and LUT memory against OpenCV FAST")
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    """Flags of ``spherefast bench``: the detector's, then the sweep over rings and n."""
+    p.conflict_handler = "resolve"  # the sweep's --ring/--rings and --n replace the detector's
     p.add_argument("--device", default=None, help="cpu or cuda:0 (default: CUDA if present)")
+    DetectorConfig.add_arguments(p, title="detector (every measured configuration)")
+    sweep = p.add_argument_group("sweep (one row per ring and n)")
+    sweep.add_argument("--rings", "--ring", nargs="+", dest="rings", metavar="RING[:LAYOUT]",
+                       default=["auto", "circle", "constant"],
+                       help="rings, e.g. auto shape constant:radial "
+                            "[default: auto circle constant]")  # fmt: skip
+    sweep.add_argument("--n", nargs="+", type=int, dest="arcs", metavar="N", default=[9, 12],
+                       help="arc lengths [default: 9 12]")  # fmt: skip
     p.add_argument("--sizes", nargs="*", default=["640x480", "1440x1440", "2048x2048"],
                    help="synthetic scene sizes WxH")  # fmt: skip
-    p.add_argument("--rings", nargs="*", default=["auto", "circle", "constant"],
-                   help="ring[:layout], e.g. constant:radial")  # fmt: skip
-    p.add_argument("--n", nargs="*", type=int, default=[9, 12])
-    p.add_argument("--threshold", type=int, default=20)
     p.add_argument("--repeat", type=int, default=50, help="timed runs per figure (median)")
     p.add_argument("--batch", type=int, default=32, help="frames for detect_batch (CUDA)")
-    p.add_argument("--no-real", action="store_true", help="skip ../shared/datasets images")
+    p.add_argument("--no-real", action="store_true", help="skip the shared real images")
     p.add_argument("--scene-dir", default=None, help="cache of rendered scenes (PNG)")
     p.add_argument("--json", help="write every figure and the machine here")
 
 
-def _run(a: argparse.Namespace) -> int:
+def run(a: argparse.Namespace) -> int:
     from .device import resolve_device
 
     device = resolve_device(a.device)
@@ -253,7 +253,3 @@ def _run(a: argparse.Namespace) -> int:
     if a.json:
         Path(a.json).write_text(json.dumps({"machine": info, "rows": rows}, indent=1))
     return 0
-
-
-def register(commands: dict) -> None:
-    commands["bench"] = (_add, _run)

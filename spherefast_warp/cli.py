@@ -1,52 +1,30 @@
-"""The ``spherefast`` command line: detect, demo, eval, bench."""
+"""The ``spherefast`` command line: detect, demo, eval, bench, cache."""
 
 from __future__ import annotations
 
 import argparse
+import importlib
 import json
 import sys
 import time
-from collections.abc import Callable
 from pathlib import Path
+from typing import Any
 
 import cv2
 import numpy as np
 
-from .camera import CameraModel, EquidistantModel
-from .detector import DEFAULT_RING, SphereFast
+from .camera import EquidistantModel, load
+from .config import DetectorConfig
+from .detector import SphereFast
 from .errors import SphereFastError
 from .images import to_gray_u8
 from .masks import image_circle_mask, load_mask
 from .overlay import draw_keypoints, side_by_side
-from .rings import RING_MODES
-
-Command = Callable[[argparse.Namespace], int]
-COMMANDS: dict[str, tuple[Callable[[argparse._SubParsersAction], None], Command]] = {}
+from .subcommands import Subcommand, add_subcommands, run
 
 
-def load_model(path: str) -> CameraModel:
-    """Any supported calibration file (see :func:`spherefast_warp.camera.load`)."""
-    from .camera import load
-
-    return load(path)
-
-
-def add_detector_options(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--threshold", type=int, default=20, help="FAST threshold t (1..254)")
-    p.add_argument("--n", type=int, default=9, help="contiguous arc length (9..16)")
-    p.add_argument("--ring", default=DEFAULT_RING, choices=["auto", *sorted(RING_MODES)])
-    p.add_argument("--rc", type=float, default=None, help="ring radius at the axis, px")
-    p.add_argument("--k", type=float, default=None, help="ring growth (linear/lens)")
-    p.add_argument("--apex-shift", type=float, default=None, help="apex shift (0 = off)")
-    p.add_argument("--merge", type=float, default=None, help="merge radius in rings (0 = off)")
+def add_device_argument(p: argparse.ArgumentParser) -> None:
     p.add_argument("--device", default=None, help="cpu, cuda:0, ... (default: CUDA if present)")
-
-
-def detector_from_args(model: CameraModel, a: argparse.Namespace, **over) -> SphereFast:
-    opts = dict(threshold=a.threshold, n=a.n, ring=a.ring, rc=a.rc, k=a.k,
-                apex_shift=a.apex_shift, merge=a.merge, device=a.device)  # fmt: skip
-    opts.update(over)
-    return SphereFast(model, **opts)
 
 
 def opencv_fast(image: np.ndarray, threshold: int) -> np.ndarray:
@@ -58,11 +36,12 @@ def opencv_fast(image: np.ndarray, threshold: int) -> np.ndarray:
 # detect ------------------------------------------------------------------------------
 
 
-def _add_detect(sub: argparse._SubParsersAction) -> None:
-    p = sub.add_parser("detect", help="detect corners in one image")
+def add_detect_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("image", help="image file (any format OpenCV reads)")
-    p.add_argument("--calib", required=True, help="calibration file (OCamCalib, ...)")
-    add_detector_options(p)
+    p.add_argument(
+        "--calib", required=True, help="calibration file (OCamCalib, OpenCV, ROS, Kalibr, ...)"
+    )
+    add_device_argument(p)
     p.add_argument("-o", "--output", help="write an overlay PNG of the detections")
     p.add_argument("--json", help="write the keypoints as JSON")
     p.add_argument("--mask", metavar="PNG", help="detection mask image (non-zero = detect)")
@@ -70,10 +49,11 @@ def _add_detect(sub: argparse._SubParsersAction) -> None:
                    help="estimate the image circle from the image, detect inside")  # fmt: skip
     p.add_argument("--compare", action="store_true",
                    help="overlay OpenCV FAST and ours side by side with counts")  # fmt: skip
+    DetectorConfig.add_arguments(p)
 
 
-def _run_detect(a: argparse.Namespace) -> int:
-    model = load_model(a.calib)
+def run_detect(a: argparse.Namespace) -> int:
+    model = load(a.calib)
     image = cv2.imread(a.image, cv2.IMREAD_UNCHANGED)
     if image is None:
         raise SphereFastError(f"cannot read image {a.image}")
@@ -82,12 +62,12 @@ def _run_detect(a: argparse.Namespace) -> int:
         mask = load_mask(a.mask, model.size_hw)
     elif a.auto_mask:
         mask = image_circle_mask(to_gray_u8(image, model.size_hw))
-    det = detector_from_args(model, a, mask=mask)
-    gray = det.detect  # validated inside detect
+    det = SphereFast(model, DetectorConfig.from_args(a), mask=mask, device=a.device)
     t0 = time.perf_counter()
-    kps = gray(image)
+    kps = det.detect(image)  # validated inside detect
     dt = time.perf_counter() - t0
-    print(f"{len(kps)} keypoints ({det.ring}, t={det.threshold}, n={det.n}, {det.device}) "
+    s = det.settings
+    print(f"{len(kps)} keypoints ({s['ring']}, t={s['threshold']}, n={s['n']}, {s['device']}) "
           f"in {dt * 1e3:.1f} ms{' [truncated]' if kps.truncated else ''}")  # fmt: skip
     if a.json:
         Path(a.json).write_text(json.dumps({
@@ -96,9 +76,9 @@ def _run_detect(a: argparse.Namespace) -> int:
         }))  # fmt: skip
     if a.output:
         g = image if image.ndim == 2 else cv2.cvtColor(image[..., :3], cv2.COLOR_BGR2GRAY)
-        ours = draw_keypoints(g, kps.xy, label=f"spherefast {det.ring}: {len(kps)}")
+        ours = draw_keypoints(g, kps.xy, label=f"spherefast {s['ring']}: {len(kps)}")
         if a.compare:
-            ocv = opencv_fast(g, det.threshold)
+            ocv = opencv_fast(g, s["threshold"])
             left = draw_keypoints(g, ocv, label=f"OpenCV FAST: {len(ocv)}")
             ours = side_by_side(left, ours)
             print(f"OpenCV FAST: {len(ocv)} keypoints")
@@ -110,15 +90,14 @@ def _run_detect(a: argparse.Namespace) -> int:
 # demo --------------------------------------------------------------------------------
 
 
-def _add_demo(sub: argparse._SubParsersAction) -> None:
-    p = sub.add_parser("demo", help="render a synthetic 190-degree fisheye scene and compare")
+def add_demo_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("-o", "--output", default="spherefast_demo.png", help="side-by-side PNG")
     p.add_argument("--size", type=int, default=640, help="image size (square), px")
-    p.add_argument("--device", default=None)
-    p.add_argument("--threshold", type=int, default=20)
+    add_device_argument(p)
+    DetectorConfig.add_arguments(p, title="detector (ours; planar FAST shares the per-frame ones)")
 
 
-def _run_demo(a: argparse.Namespace) -> int:
+def run_demo(a: argparse.Namespace) -> int:
     from .evaluation.render import render
     from .evaluation.scenes import checkerboard_room
 
@@ -127,8 +106,11 @@ def _run_demo(a: argparse.Namespace) -> int:
     view = render(model, checkerboard_room(seed=1), supersample=4, blur_sigma=0.6,
                   noise_sigma=1.0, seed=1)  # fmt: skip
     truth = view.corners_xy[view.corners_visible]
-    planar = SphereFast(model, threshold=a.threshold, ring="planar", device=a.device)
-    ours = SphereFast(model, threshold=a.threshold, device=a.device)
+    config = DetectorConfig.from_args(a)
+    # the baseline: OpenCV's circle with our per-frame options, none of our ring's own
+    flat = config.replace(ring="planar", rc=None, k=None, apex_shift=None, merge=None)
+    planar = SphereFast(model, flat, device=a.device)
+    ours = SphereFast(model, config, device=a.device)
     kp_planar, kp_ours = planar.detect(view.image), ours.detect(view.image)
 
     def near(xy: np.ndarray, tol: float = 3.0) -> int:
@@ -137,7 +119,8 @@ def _run_demo(a: argparse.Namespace) -> int:
         d = np.linalg.norm(truth[:, None, :] - xy[None, :, :], axis=2)
         return int((d.min(axis=1) <= tol).sum())
 
-    rows = [("planar FAST (OpenCV-equivalent)", kp_planar), (f"spherefast ({ours.ring})", kp_ours)]
+    rows = [("planar FAST (OpenCV-equivalent)", kp_planar),
+            (f"spherefast ({ours.settings['ring']})", kp_ours)]  # fmt: skip
     print(f"{len(truth)} true corners visible")
     for name, k in rows:
         print(f"  {name:34s} {len(k):5d} keypoints, {near(k.xy):4d} true corners within 3 px")
@@ -190,37 +173,45 @@ def zoom_panel(
     return draw_keypoints(big, inside(xy), truth_xy=inside(truth), radius=4, label=label)
 
 
-COMMANDS["detect"] = (_add_detect, _run_detect)
-COMMANDS["demo"] = (_add_demo, _run_demo)
+#: Every sub-command: name -> where it lives (imported only when chosen).
+COMMANDS: dict[str, Subcommand] = {
+    "detect": Subcommand("detect corners in one image", __name__, "add_detect_arguments",
+                         "run_detect"),
+    "demo": Subcommand("render a synthetic 190-degree fisheye scene and compare", __name__,
+                       "add_demo_arguments", "run_demo"),
+    "eval": Subcommand("measure detection quality: ours vs planar FAST",
+                       "spherefast_warp.evaluation.cli"),
+    "bench": Subcommand("speed and LUT memory against OpenCV FAST", "spherefast_warp.bench"),
+}  # fmt: skip
 
 
-def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(
-        prog="spherefast", description="FAST corners on the sphere for fisheye cameras"
-    )
-    sub = parser.add_subparsers(dest="command", required=True)
-    _register_optional()
-    for add, _ in COMMANDS.values():
+def _register_optional(sub: argparse._SubParsersAction) -> dict[str, Any]:
+    """Bridge for sub-command modules still written as ``register(commands)`` with
+    ``(add(subparsers), run(args))`` entries; new commands are :data:`COMMANDS` entries.
+
+    Returns:
+        name -> ``run(args)`` of the bridged commands.
+    """
+    bridged: dict[str, tuple[Any, Any]] = {}
+    for module in ("spherefast_warp.ring.cache_cli",):
+        if Subcommand("", module).available():
+            importlib.import_module(module).register(bridged)
+    for add, _ in bridged.values():
         add(sub)
-    return parser
-
-
-def _register_optional() -> None:
-    """Subcommands defined in their own modules (evaluation, benchmarks)."""
-    for module in ("spherefast_warp.evaluation.cli", "spherefast_warp.bench"):
-        try:
-            mod = __import__(module, fromlist=["register"])
-        except ModuleNotFoundError as exc:
-            if exc.name != module:
-                raise
-            continue
-        mod.register(COMMANDS)
+    return {name: fn for name, (_, fn) in bridged.items()}
 
 
 def main(argv: list[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
+    argv = list(sys.argv[1:] if argv is None else argv)
+    parser = argparse.ArgumentParser(
+        prog="spherefast", description="FAST corners on the sphere for fisheye cameras"
+    )
+    bridged = _register_optional(add_subcommands(parser, COMMANDS, argv))
+    args = parser.parse_args(argv)
     try:
-        return COMMANDS[args.command][1](args)
+        if args.command in bridged:
+            return bridged[args.command](args)
+        return run(COMMANDS, args)
     except SphereFastError as exc:
         print(f"spherefast: error: {exc}", file=sys.stderr)
         return 2

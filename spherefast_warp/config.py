@@ -30,7 +30,7 @@ from dataclasses import dataclass
 from typing import Any
 
 from .errors import ParameterError
-from .rings import RING_MODES
+from .ring import RING_MODES
 
 #: ``ring="auto"``: (ring, rc) for n < 12 and for n >= 12. fast9 gains most from the
 #: lens-shaped ring of fixed size; fast12 from a wider interpolated circle (it fires on
@@ -42,8 +42,6 @@ DEFAULT_RC = 3.0
 DEFAULT_APEX_SHIFT = 0.7
 #: Merge radius in ring radii (rc) of every ring but "planar".
 DEFAULT_MERGE = 1.3
-#: LUT layouts (see :mod:`spherefast_warp.lut`).
-LAYOUTS = ("auto", "uniform", "affine", "radial", "exact")
 
 
 def auto_ring(n: int) -> tuple[str, float]:

@@ -1,5 +1,14 @@
 """The detector API: FAST on the sphere for calibrated wide-angle cameras.
 
+One detection runs entirely on the detector's Warp device, CPU or CUDA, from one kernel
+source: the segment test and score (:mod:`~spherefast_warp.kernels.fast`), 3x3 NMS with
+the apex shift (:mod:`~spherefast_warp.kernels.nms`), the merge of duplicates
+(:mod:`~spherefast_warp.kernels.merge`), the deterministic order, truncation, clipping
+and bearings (:mod:`~spherefast_warp.kernels.order`). The host receives only the final
+keypoints. On CUDA a detection is one captured graph (upload, kernels, the count's
+download) per ring and thread, replayed for every frame; per-frame options are device
+scalars read at replay, so no option change recaptures a graph or compiles a kernel.
+
 References:
     E. Rosten and T. Drummond, "Machine learning for high-speed corner detection",
     ECCV 2006 (FAST); D. Scaramuzza's OCamCalib model; the 2010 ETH ASL report
@@ -8,58 +17,121 @@ References:
 
 from __future__ import annotations
 
+import math
 import os
 import threading
 from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
 import warp as wp
 
 from .camera.base import CameraModel
-from .config import OPTIONS, DetectorConfig
+from .config import OPTIONS, DetectorConfig, RingSpec
 from .device import ensure_loaded, resolve_device
-from .errors import ParameterError
+from .errors import ImageShapeError, ParameterError
 from .images import to_gray_u8
-from .kernels import nms_kernel, score_kernel
+from .kernels import (
+    ROW,
+    SCORE_BINS,
+    FrameParams,
+    RingTable,
+    bearing_func,
+    bin_fill,
+    cell_count,
+    cell_fill,
+    device_model,
+    merge,
+    nms_kernel,
+    output_kernel,
+    score_kernel,
+)
 from .keypoints import Keypoints
-from .lut import RingLUT, build_lut
-from .suppression import merge_positions
+from .ring import RingLUT, build_lut
 
 #: The default ring (see :data:`spherefast_warp.config.AUTO_RINGS`).
 DEFAULT_RING = OPTIONS["ring"].default
+#: Grid cell of the merge's neighbour search, pixels.
+MERGE_CELL_PX = 4
+#: Threads of each post-processing launch on CUDA (each walks the candidates by stride).
+CUDA_POST_THREADS = 16384
+
+
+@dataclass(frozen=True)
+class _Stage:
+    """One ring table on the device, with its kernels (two for ``ring="auto"``)."""
+
+    spec: RingSpec
+    lut: RingLUT
+    ring: RingTable
+    mask: wp.array
+    score: wp.Kernel
+    nms: wp.Kernel
 
 
 class _Workspace:
     """Per-thread device buffers, so concurrent ``detect`` calls never share state.
 
-    Everything a detection touches is allocated here once; on CUDA that includes pinned
-    host staging buffers, a stream and one captured CUDA graph per (threshold, n).
+    Everything a detection touches is allocated here once: candidates for every pixel
+    (so nothing can overflow, whatever the per-call options), the merge grid, the score
+    bins, the output rows and the frame params. On CUDA also pinned staging buffers, a
+    stream and one captured graph per ring stage.
     """
 
-    def __init__(self, device: str, size_hw: tuple[int, int], bands: list[tuple[int, int]],
-                 nonmax: bool, prefetch: int) -> None:  # fmt: skip
-        h, w = size_hw
-        self.scores = wp.zeros((h, w), dtype=wp.int32, device=device)
-        self.arcs = wp.zeros((h, w), dtype=wp.int32, device=device)
-        rows = max(r1 - r0 for r0, r1 in bands)
-        # With strict 3x3 NMS no two survivors touch, so a band of R rows holds at most
-        # ceil(R/2) * ceil(W/2) of them: the buffers can never overflow.
-        self.cap = ((rows + 1) // 2) * ((w + 1) // 2) if nonmax else rows * w
-        self.count = wp.zeros(len(bands), dtype=wp.int32, device=device)
-        self.out_int = [wp.zeros((self.cap, 3), dtype=wp.int32, device=device) for _ in bands]
-        self.out_xy = [wp.zeros((self.cap, 2), dtype=wp.float32, device=device) for _ in bands]
-        self.cuda = device != "cpu"
+    def __init__(self, det: SphereFast) -> None:
+        h, w = det.model.size_hw
+        dev = det.device
+        cap = h * w
+        self.cuda = dev != "cpu"
+        self.scores = wp.zeros((h, w), dtype=wp.int32, device=dev)
+        self.arcs = wp.zeros((h, w), dtype=wp.int32, device=dev)
+        self.cand_pix = wp.empty(cap, dtype=wp.vec3i, device=dev)
+        self.cand_xy = wp.empty(cap, dtype=wp.vec2, device=dev)
+        self.merged_xy = wp.empty(cap, dtype=wp.vec2, device=dev)
+        self.cand_cell = wp.empty(cap, dtype=wp.int32, device=dev)
+        self.cand_round = wp.empty(cap, dtype=wp.vec2i, device=dev)
+        self.keep = wp.empty(cap, dtype=wp.int32, device=dev)
+        self.cell_items = wp.empty(cap, dtype=wp.int32, device=dev)
+        self.bin_items = wp.empty(cap, dtype=wp.int32, device=dev)
+        nb, cells = len(det._bands), det._grid[0] * det._grid[1]
+        self.base = wp.array([w * r0 for r0, _ in det._bands], dtype=wp.int32, device=dev)
+        # every counter in one array, zeroed by one memset per frame
+        sizes = {"count": nb, "total": 1, "cells": cells, "cell_cursor": cells,
+                 "bins": SCORE_BINS, "bin_cursor": SCORE_BINS}  # fmt: skip
+        self.counters = wp.zeros(sum(sizes.values()), dtype=wp.int32, device=dev)
+        at = 0
+        for name, size in sizes.items():
+            setattr(self, name, self.counters[at : at + size])
+            at += size
+        self.cell_start = wp.zeros(cells, dtype=wp.int32, device=dev)
+        self.bin_start = wp.zeros(SCORE_BINS, dtype=wp.int32, device=dev)
+        self.params = wp.zeros(1, dtype=FrameParams, device=dev)
+        self.no_mask = wp.zeros((1, 1), dtype=wp.uint8, device=dev)
+        self.graphs: dict[int, Any] = {}
+        self.rows_cap = 0
         if self.cuda:
-            self.image = wp.zeros((h, w), dtype=wp.uint8, device=device)
-            self.stream = wp.Stream(device)
-            self.prefetch = min(prefetch, self.cap)
             pin = {"device": "cpu", "pinned": True}
+            self.stream = wp.Stream(dev)
+            self.image = wp.zeros((h, w), dtype=wp.uint8, device=dev)
+            self.frame_mask = wp.zeros((h, w), dtype=wp.uint8, device=dev)
             self.host_image = wp.zeros((h, w), dtype=wp.uint8, **pin)
-            self.host_count = wp.zeros(1, dtype=wp.int32, **pin)
-            self.host_int = wp.zeros((self.cap, 3), dtype=wp.int32, **pin)
-            self.host_xy = wp.zeros((self.cap, 2), dtype=wp.float32, **pin)
-            self.graphs: dict[tuple[int, int], Any] = {}
+            self.host_params = wp.zeros(1, dtype=FrameParams, **pin)
+            self.host_total = wp.zeros(1, dtype=wp.int32, **pin)
+        self.ensure_rows(det, det.config.max_keypoints)
+
+    def ensure_rows(self, det: SphereFast, max_keypoints: int) -> None:
+        """Output rows for ``max_keypoints`` (at most one per pixel); growing them drops
+        the captured graphs, which hold the old buffers."""
+        h, w = det.model.size_hw
+        need = min(h * w, max(int(max_keypoints), 4096))
+        if need <= self.rows_cap:
+            return
+        self.rows_cap = need
+        self.rows = wp.zeros((need, ROW), dtype=wp.float32, device=det.device)
+        if self.cuda:
+            self.host_rows = wp.zeros((need, ROW), dtype=wp.float32, device="cpu", pinned=True)
+        self.graphs.clear()
 
 
 class SphereFast:
@@ -67,27 +139,17 @@ class SphereFast:
 
     Args:
         model: the camera model (any :class:`~spherefast_warp.camera.CameraModel`).
-        threshold: FAST intensity threshold t, 1..254.
-        n: contiguous arc length, 9..16 (fast9 .. fast16).
-        ring: ring geometry: "auto" (the default: "shape" for n < 12, "circle" with
-            rc = 3.75 for n >= 12, as measured best), "planar" (OpenCV's circle),
-            "circle" (bilinear radius-rc circle), "constant", "linear", "lens" (the 2010
-            report's sphere rings), "shape" (sphere ring of fixed mean image radius).
-        rc: ring radius at the optical axis, pixels (None: 3, or the "auto" choice).
-        k: growth coefficient of "linear" / "lens" (None: the mode's default).
-        apex_shift: move each corner towards the middle of its passing arc by this
-            fraction of the ring offset (None: 0 for "planar", else 0.7).
-        merge: after the apex shift, drop a corner when a better one lies within
-            ``merge * rc`` pixels, and move each survivor to the mean position of itself
-            and the duplicates it dropped (None: 0 for "planar", else 1.3); 0 disables it.
-        nonmax: 3x3 non-maximum suppression on the score.
-        max_keypoints: keep at most this many (the best by score).
-        mask: optional ``[H, W]`` mask, non-zero where detection is allowed.
+        config: every detector option (:class:`~spherefast_warp.config.DetectorConfig`;
+            None: the defaults). Keyword ``overrides`` replace single options
+            (``SphereFast(model, threshold=30, ring="planar")``).
+        mask: optional ``[H, W]`` mask, non-zero where detection is allowed (built into
+            the ring table; a per-call mask is an argument of :meth:`detect`).
         device: Warp device ("cpu", "cuda:0", ...); None picks CUDA when present.
         threads: CPU row bands run in parallel on this many threads (None: all cores).
+        lut: a prebuilt ring table (its ring and rc then replace the config's).
 
     Raises:
-        ParameterError: an option out of range.
+        ParameterError: an option out of range, or a mask of the wrong shape.
         DeviceError: the device does not exist.
 
     Example:
@@ -96,8 +158,8 @@ class SphereFast:
         >>> cam = EquidistantModel.from_fov(190.0, size_hw=(120, 160))
         >>> img = np.zeros((120, 160), np.uint8); img[40:80, 60:100] = 200
         >>> kps = SphereFast(cam, threshold=40, ring="planar", device="cpu").detect(img)
-        >>> len(kps) > 0
-        True
+        >>> len(kps), kps.pixels.tolist()
+        (4, [[60, 40], [60, 79], [99, 40], [99, 79]])
     """
 
     def __init__(
@@ -117,24 +179,14 @@ class SphereFast:
             raise ParameterError(f"config must be a DetectorConfig, got {type(config).__name__}")
         config = (config or DetectorConfig()).replace(**overrides)
         if lut is not None:
+            if lut.size_hw != model.size_hw:
+                raise ParameterError(
+                    f"the LUT was built for {lut.size_hw}, model is {model.size_hw}"
+                )
             config = config.replace(ring=lut.ring, rc=lut.rc)
         self.config = config
-        res = config.resolved()
-        self.threshold = res.threshold
-        self.n = res.n
-        self.max_keypoints = res.max_keypoints
-        ring, rc, k, apex_shift, merge = res.ring, res.rc, config.k, res.apex_shift, res.merge
-        self.merge = float(merge)
         self.model = model
-        self.apex_shift = float(apex_shift)
-        self.nonmax = bool(res.nonmax)
         self.device = resolve_device(device)
-        if lut is None:
-            lut = build_lut(model, ring=ring, rc=rc, k=k, mask=mask)
-        elif lut.size_hw != model.size_hw:
-            raise ParameterError(f"the LUT was built for {lut.size_hw}, model is {model.size_hw}")
-        self.lut = lut
-        self.merge_radius_px = self.merge * lut.rc
         h, w = model.size_hw
         if threads is None:
             threads = os.cpu_count() or 1
@@ -142,94 +194,64 @@ class SphereFast:
         edges = np.linspace(0, h, nb + 1).round().astype(int)
         self._bands = [(int(a), int(b)) for a, b in zip(edges[:-1], edges[1:]) if b > a]
         self._pool = ThreadPoolExecutor(len(self._bands)) if len(self._bands) > 1 else None
+        self._grid = ((w - 1) // MERGE_CELL_PX + 1, (h - 1) // MERGE_CELL_PX + 1)
+        self._stages: list[_Stage] = []
+        for spec in config.ring_specs():
+            table = lut if lut is not None else build_lut(
+                model, ring=spec.ring, rc=spec.rc, k=spec.k, mask=mask, layout=spec.layout
+            )  # fmt: skip
+            self._stages.append(self._upload(spec, table))
+        self._bearing = _device_bearing(model, self.device)
+        self._output = output_kernel(self._bearing[0])
+        for kernel in (cell_count, cell_fill, merge, bin_fill, self._output):
+            ensure_loaded(kernel, self.device)
+        self._local = threading.local()
+        self._frame_cache: dict[tuple, tuple[DetectorConfig, int]] = {}
+        self._default = self._frame(())
+
+    def _upload(self, spec: RingSpec, lut: RingLUT) -> _Stage:
         dev = self.device
-        self._lut_dev = wp.array(lut.packed, dtype=wp.int32, device=dev)
-        self._mask_dev = wp.array(lut.mask, dtype=wp.uint8, device=dev)
+        ring = RingTable()
+        ring.lut = wp.array(lut.packed, dtype=wp.int32, device=dev)
         radial = lut.radial if lut.layout == "radial" else None
         table = radial.kernel_table() if radial is not None else np.zeros((2, 6), np.float32)
         frame = radial.frame() if radial is not None else np.zeros(12, np.float32)
-        self._table_dev = wp.array(table, dtype=wp.float32, device=dev)
-        self._frame_dev = wp.array(frame, dtype=wp.float32, device=dev)
-        self._local = threading.local()
+        ring.table = wp.array(table, dtype=wp.float32, device=dev)
+        ring.frame = wp.array(frame, dtype=wp.float32, device=dev)
+        score, nms = score_kernel(lut.layout), nms_kernel(lut.layout)
+        ensure_loaded(score, dev)
+        ensure_loaded(nms, dev)
+        mask = wp.array(lut.mask, dtype=wp.uint8, device=dev)
+        return _Stage(spec, lut, ring, mask, score, nms)
 
-    # ------------------------------------------------------------------------------
+    # -- the public surface --------------------------------------------------------------
+
+    @property
+    def lut(self) -> RingLUT:
+        """The ring table of the configured ``n``."""
+        return self._stages[self._default[1]].lut
 
     @property
     def ring(self) -> str:
         return self.lut.ring
 
     @property
+    def threshold(self) -> int:
+        return self.config.threshold
+
+    @property
+    def n(self) -> int:
+        return self.config.n
+
+    @property
     def settings(self) -> dict[str, Any]:
-        """The detector's settings as a JSON-serialisable dict."""
+        """The detector's resolved settings as a JSON-serialisable dict."""
         return {
-            "ring": self.lut.ring,
-            "threshold": self.threshold,
-            "n": self.n,
-            "rc": self.lut.rc,
-            "k": self.lut.k,
-            "apex_shift": self.apex_shift,
-            "merge": self.merge,
-            "nonmax": self.nonmax,
-            "max_keypoints": self.max_keypoints,
+            **self.config.resolved().to_dict(),
             "device": self.device,
+            "layout": self.lut.layout,
             "lut_bytes_per_pixel": self.lut.bytes_per_pixel,
         }
-
-    def _workspace(self) -> _Workspace:
-        ws = getattr(self._local, "ws", None)
-        if ws is None:
-            ws = _Workspace(self.device, self.model.size_hw, self._bands, self.nonmax,
-                            prefetch=max(4096, min(self.max_keypoints, 65536)))  # fmt: skip
-            self._local.ws = ws
-        return ws
-
-    def _kernels(self, n: int) -> tuple[wp.Kernel, wp.Kernel]:
-        score, nms = score_kernel(n, self.lut.layout), nms_kernel(self.lut.layout)
-        ensure_loaded(score, self.device)
-        ensure_loaded(nms, self.device)
-        return score, nms
-
-    def _launch_band(self, ws: _Workspace, img: wp.array, t: int, n: int, b: int,
-                     stream: Any = None) -> None:  # fmt: skip
-        """Score and suppress band ``b`` (its rows plus a 1-row halo of scores).
-
-        The halo rows are scored by both neighbouring bands, with identical values, so a
-        band's NMS never waits for another band: one launch pair per band and call.
-        """
-        score, nms = self._kernels(n)
-        h, w = self.model.size_hw
-        r0, r1 = self._bands[b]
-        s0, s1 = max(r0 - 1, 0), min(r1 + 1, h)
-        span, cols = (w, 1) if self.device == "cpu" else (1, w)
-        dev = self.device
-        common = [self._lut_dev, self._table_dev, self._frame_dev]
-        wp.launch(
-            score,
-            dim=(s1 - s0, cols),
-            device=dev,
-            stream=stream,
-            inputs=[img, self._mask_dev, *common, t, s0, span, ws.scores, ws.arcs],
-        )
-        wp.launch(nms, dim=(r1 - r0, cols), device=dev, stream=stream,
-                  inputs=[ws.scores, ws.arcs, *common, int(self.nonmax), self.apex_shift,
-                          r0, span, ws.count[b : b + 1], ws.out_int[b], ws.out_xy[b]])  # fmt: skip
-
-    def _graph(self, ws: _Workspace, t: int, n: int) -> Any:
-        """The captured CUDA graph of one detection: upload, zero, score, NMS, download."""
-        graph = ws.graphs.get((t, n))
-        if graph is None:
-            self._kernels(n)
-            with wp.ScopedDevice(self.device), wp.ScopedStream(ws.stream):
-                with wp.ScopedCapture(device=self.device, stream=ws.stream) as cap:
-                    st = ws.stream
-                    wp.copy(ws.image, ws.host_image, stream=st)
-                    ws.count.zero_()
-                    self._launch_band(ws, ws.image, t, n, 0, stream=st)
-                    wp.copy(ws.host_count, ws.count, stream=st)
-                    wp.copy(ws.host_int, ws.out_int[0], count=ws.prefetch * 3, stream=st)
-                    wp.copy(ws.host_xy, ws.out_xy[0], count=ws.prefetch * 2, stream=st)
-            graph = ws.graphs[(t, n)] = cap.graph
-        return graph
 
     def detect(self, image: Any, mask: Any = None, **overrides: Any) -> Keypoints:
         """Detect corners in one image.
@@ -237,40 +259,28 @@ class SphereFast:
         Args:
             image: ``[H, W]`` uint8 gray (or BGR/BGRA, or 0..255 numbers), the
                 calibration's size.
-            threshold: per-call override of the FAST threshold.
-            n: per-call override of the arc length.
+            mask: optional ``[H, W]`` array for this call only, non-zero where detection is
+                allowed (on top of the detector's own mask).
+            overrides: per-call values of the per-frame options (threshold, n, nonmax,
+                apex_shift, merge, max_keypoints; see
+                :class:`~spherefast_warp.config.DetectorConfig`). With ``ring="auto"`` a
+                per-call ``n`` uses the ring that ``ring="auto"`` gives for that ``n``.
 
         Returns:
             :class:`~spherefast_warp.keypoints.Keypoints`, best score first.
 
         Raises:
-            ImageShapeError: wrong size, channels or dtype.
-            ParameterError: threshold or n out of range.
+            ImageShapeError: wrong size, channels or dtype of the image or the mask.
+            ParameterError: an unknown, build-time or out-of-range option.
         """
-        cfg = self.config.with_frame(**overrides).resolved()
-        t, arc_n = cfg.threshold, cfg.n
+        cfg, stage = self._frame(tuple(sorted(overrides.items())))
         gray = to_gray_u8(image, self.model.size_hw)
+        fmask = None if mask is None else self._check_mask(mask)
         ws = self._workspace()
         if ws.cuda:
-            self._submit_cuda(ws, gray, t, arc_n)
-            return self._finish_cuda(ws)
-        self._run_cpu(ws, gray, t, arc_n)
-        counts = np.minimum(ws.count.numpy(), ws.cap)
-        ints = [ws.out_int[b].numpy()[: counts[b]] for b in range(len(self._bands))]
-        xys = [ws.out_xy[b].numpy()[: counts[b]] for b in range(len(self._bands))]
-        return self._collect(np.concatenate(ints), np.concatenate(xys))
-
-    def _run_cpu(self, ws: _Workspace, gray: np.ndarray, t: int, n: int) -> None:
-        """The kernels of one CPU detection: row bands in parallel on the thread pool."""
-        img = wp.array(gray, dtype=wp.uint8, device="cpu", copy=False)
-        ws.count.zero_()
-        self._kernels(n)
-        if self._pool is None:
-            for b in range(len(self._bands)):
-                self._launch_band(ws, img, t, n, b)
-        else:
-            list(self._pool.map(lambda b: self._launch_band(ws, img, t, n, b),
-                                range(len(self._bands))))  # fmt: skip
+            self._submit_cuda(ws, gray, fmask, cfg, stage)
+            return self._finish_cuda(ws, cfg)
+        return self._run_cpu(ws, gray, fmask, cfg, stage)
 
     def detect_batch(self, frames: Any, **overrides: Any) -> list[Keypoints]:
         """Detect corners in many frames (offline throughput); results in frame order.
@@ -282,80 +292,31 @@ class SphereFast:
         Args:
             frames: an iterable of images (each as for :meth:`detect`) or an
                 ``[F, H, W]`` array.
+            overrides: per-frame options, as for :meth:`detect`.
 
         Raises:
             ImageShapeError, ParameterError: as :meth:`detect`.
         """
-        cfg = self.config.with_frame(**overrides).resolved()
-        t, arc_n = cfg.threshold, cfg.n
+        cfg, stage = self._frame(tuple(sorted(overrides.items())))
         if self.device == "cpu":
             return [self.detect(f, **overrides) for f in frames]
         pool = getattr(self._local, "batch_ws", None)
         if pool is None:
-            pool = self._local.batch_ws = [self._workspace()] + [
-                _Workspace(self.device, self.model.size_hw, self._bands, self.nonmax,
-                           prefetch=max(4096, min(self.max_keypoints, 65536)))
-                for _ in range(2)
-            ]  # fmt: skip
+            pool = self._local.batch_ws = [self._workspace(), _Workspace(self), _Workspace(self)]
         out: list[Keypoints] = []
-        pending: list[_Workspace | None] = [None] * len(pool)
-        i = 0
+        pending: list[bool] = [False] * len(pool)
+        count = 0
         for i, frame in enumerate(frames):
             slot = i % len(pool)
-            if pending[slot] is not None:
-                out.append(self._finish_cuda(pool[slot]))
+            if pending[slot]:
+                out.append(self._finish_cuda(pool[slot], cfg))
             gray = to_gray_u8(frame, self.model.size_hw)
-            self._submit_cuda(pool[slot], gray, t, arc_n)
-            pending[slot] = pool[slot]
-        count = len(out) + sum(p is not None for p in pending)
+            self._submit_cuda(pool[slot], gray, None, cfg, stage)
+            pending[slot] = True
+            count = i + 1
         for j in range(len(out), count):
-            slot = j % len(pool)
-            out.append(self._finish_cuda(pool[slot]))
-            pending[slot] = None
+            out.append(self._finish_cuda(pool[j % len(pool)], cfg))
         return out
-
-    def _submit_cuda(self, ws: _Workspace, gray: np.ndarray, t: int, n: int) -> None:
-        graph = self._graph(ws, t, n)
-        wp.synchronize_stream(ws.stream)  # the staging buffer may still be uploading
-        np.copyto(ws.host_image.numpy(), gray)
-        wp.capture_launch(graph, stream=ws.stream)
-
-    def _finish_cuda(self, ws: _Workspace) -> Keypoints:
-        wp.synchronize_stream(ws.stream)
-        count = min(int(ws.host_count.numpy()[0]), ws.cap)
-        if count > ws.prefetch:
-            wp.copy(ws.host_int, ws.out_int[0], count=count * 3, stream=ws.stream)
-            wp.copy(ws.host_xy, ws.out_xy[0], count=count * 2, stream=ws.stream)
-            wp.synchronize_stream(ws.stream)
-        # copies: the pinned buffers are reused by the next frame
-        return self._collect(ws.host_int.numpy()[:count].copy(), ws.host_xy.numpy()[:count].copy())
-
-    def _collect(self, ints_all: np.ndarray, xy_all: np.ndarray) -> Keypoints:
-        size_hw = self.model.size_hw
-        if len(ints_all) == 0:
-            return Keypoints.empty(tuple(size_hw))
-        order = np.lexsort((ints_all[:, 0], ints_all[:, 1], -ints_all[:, 2]))
-        xy = xy_all[order]
-        if self.merge_radius_px > 0:
-            keep, xy = merge_positions(xy, self.merge_radius_px, size_hw)
-            order, xy = order[keep], xy[keep]
-        total = len(order)
-        order = order[: self.max_keypoints]
-        ints_all = ints_all[order]
-        xy = xy[: self.max_keypoints].astype(np.float32)
-        h, w = size_hw
-        np.clip(xy[:, 0], 0, w - 1, out=xy[:, 0])
-        np.clip(xy[:, 1], 0, h - 1, out=xy[:, 1])
-        bearings, _ = self.model.unproject(xy.astype(np.float64))
-        return Keypoints(
-            xy=xy,
-            bearings=bearings.astype(np.float32),
-            scores=(ints_all[:, 2] / 256.0 - 1.0).astype(np.float32),
-            pixels=ints_all[:, :2].astype(np.int32),
-            truncated=total > self.max_keypoints,
-            total=total,
-            image_size_hw=(int(h), int(w)),
-        )
 
     def close(self) -> None:
         """Release the worker threads (device buffers go with the object)."""
@@ -367,3 +328,194 @@ class SphereFast:
         s = self.settings
         return (f"SphereFast(ring={s['ring']!r}, threshold={s['threshold']}, n={s['n']}, "
                 f"device={s['device']!r}, {self.model!r})")  # fmt: skip
+
+    # -- per-frame options ---------------------------------------------------------------
+
+    def _frame(self, overrides: tuple) -> tuple[DetectorConfig, int]:
+        """(resolved per-frame config, stage index) for a call's overrides (memoised:
+        validation is done once per distinct set of overrides)."""
+        hit = self._frame_cache.get(overrides)
+        if hit is not None:
+            return hit
+        cfg = self.config.with_frame(**dict(overrides))
+        spec = cfg.ring_spec()
+        index = [s.spec for s in self._stages].index(spec) if len(self._stages) > 1 else 0
+        entry = (cfg.resolved(), index)
+        if len(self._frame_cache) < 256:
+            self._frame_cache[overrides] = entry
+        return entry
+
+    def _write_params(self, target: Any, cfg: DetectorConfig, stage: int, fmask: bool) -> None:
+        radius = float(cfg.merge) * float(self._stages[stage].lut.rc)  # type: ignore[arg-type]
+        r2 = int(math.floor(radius * radius + 1e-9)) if radius > 0 else -1
+        reach = (max(r2, 0) and int(math.floor(radius)) + MERGE_CELL_PX - 1) // MERGE_CELL_PX
+        p = target.numpy()
+        p["threshold"], p["n"], p["nonmax"] = cfg.threshold, cfg.n, int(cfg.nonmax)
+        p["max_keypoints"], p["merge_r2"], p["merge_reach"] = cfg.max_keypoints, r2, reach
+        p["use_frame_mask"], p["apex_shift"] = int(fmask), cfg.apex_shift
+
+    def _check_mask(self, mask: Any) -> np.ndarray:
+        arr = np.asarray(mask)
+        h, w = self.model.size_hw
+        if arr.ndim != 2:
+            raise ImageShapeError(f"mask must be a 2-D [H, W] array, got shape {arr.shape}")
+        if arr.shape != (h, w):
+            raise ImageShapeError(
+                f"mask is {arr.shape[1]}x{arr.shape[0]} but the camera is {w}x{h} (w x h)"
+            )
+        if arr.dtype == np.uint8:
+            return np.ascontiguousarray(arr)
+        return (arr != 0).astype(np.uint8)
+
+    # -- launches ------------------------------------------------------------------------
+
+    def _workspace(self) -> _Workspace:
+        ws = getattr(self._local, "ws", None)
+        if ws is None:
+            ws = self._local.ws = _Workspace(self)
+        return ws
+
+    def _launch_band(self, ws: _Workspace, img: wp.array, fmask: wp.array, stage: _Stage,
+                     b: int, stream: Any = None) -> None:  # fmt: skip
+        """Score and suppress band ``b`` (its rows plus a 1-row halo of scores).
+
+        The halo rows are scored by both neighbouring bands, with identical values, so a
+        band's NMS never waits for another band: one launch pair per band and call.
+        """
+        h, w = self.model.size_hw
+        r0, r1 = self._bands[b]
+        s0, s1 = max(r0 - 1, 0), min(r1 + 1, h)
+        span, cols = (w, 1) if self.device == "cpu" else (1, w)
+        dev = self.device
+        wp.launch(stage.score, dim=(s1 - s0, cols), device=dev, stream=stream,
+                  inputs=[img, stage.mask, fmask, stage.ring, ws.params, s0, span,
+                          ws.scores, ws.arcs])  # fmt: skip
+        wp.launch(stage.nms, dim=(r1 - r0, cols), device=dev, stream=stream,
+                  inputs=[ws.scores, ws.arcs, stage.ring, ws.params, r0, span, b, ws.base,
+                          ws.count, ws.cand_pix, ws.cand_xy])  # fmt: skip
+
+    def _launch_post(self, ws: _Workspace, threads: int, stream: Any = None) -> None:
+        """Merge, order, truncate and write the output rows (any number of candidates:
+        each of ``threads`` threads walks them by stride)."""
+        h, w = self.model.size_hw
+        dev = self.device
+        size, grid = wp.vec2i(w, h), wp.vec2i(*self._grid)
+        common = {"dim": threads, "device": dev, "stream": stream}
+        cands = [ws.params, ws.base, ws.count]
+        wp.launch(cell_count, **common,
+                  inputs=[*cands, ws.cand_xy, size, MERGE_CELL_PX, self._grid[0], threads,
+                          ws.cand_cell, ws.cand_round, ws.cells])  # fmt: skip
+        wp.utils.array_scan(ws.cells, ws.cell_start, inclusive=False)
+        wp.launch(cell_fill, **common,
+                  inputs=[*cands, ws.cand_cell, ws.cell_start, threads, ws.cell_cursor,
+                          ws.cell_items])  # fmt: skip
+        wp.launch(merge, **common,
+                  inputs=[*cands, ws.cand_pix, ws.cand_xy, ws.cand_cell, ws.cand_round,
+                          ws.cells, ws.cell_start, ws.cell_items, grid, threads,
+                          ws.merged_xy, ws.keep, ws.bins, ws.total])  # fmt: skip
+        wp.utils.array_scan(ws.bins, ws.bin_start, inclusive=False)
+        wp.launch(bin_fill, **common,
+                  inputs=[ws.base, ws.count, ws.cand_pix, ws.keep, ws.bin_start, threads,
+                          ws.bin_cursor, ws.bin_items])  # fmt: skip
+        wp.launch(self._output, **common,
+                  inputs=[*cands, ws.cand_pix, ws.merged_xy, ws.keep, ws.bins, ws.bin_start,
+                          ws.bin_items, size, self._bearing[1], threads, ws.rows])  # fmt: skip
+
+    def _run_cpu(self, ws: _Workspace, gray: np.ndarray, fmask: np.ndarray | None,
+                 cfg: DetectorConfig, stage: int) -> Keypoints:  # fmt: skip
+        """One CPU detection: row bands in parallel on the thread pool, then the
+        post-processing kernels over exactly the candidates found."""
+        ws.ensure_rows(self, cfg.max_keypoints)
+        self._write_params(ws.params, cfg, stage, fmask is not None)
+        img = wp.array(gray, dtype=wp.uint8, device="cpu", copy=False)
+        fm = ws.no_mask if fmask is None else wp.array(fmask, dtype=wp.uint8, copy=False)
+        ws.counters.zero_()
+        st = self._stages[stage]
+        if self._pool is None:
+            for b in range(len(self._bands)):
+                self._launch_band(ws, img, fm, st, b)
+        else:
+            list(self._pool.map(lambda b: self._launch_band(ws, img, fm, st, b),
+                                range(len(self._bands))))  # fmt: skip
+        found = int(ws.count.numpy().sum())
+        if found:
+            self._launch_post(ws, 1)
+        total = int(ws.total.numpy()[0])
+        return self._keypoints(ws.rows.numpy(), total, cfg)
+
+    def _graph(self, ws: _Workspace, stage: int) -> Any:
+        """The captured CUDA graph of one detection with ring ``stage``: upload of the
+        frame and the params, every kernel, and the download of the survivor count."""
+        graph = ws.graphs.get(stage)
+        if graph is None:
+            graph = ws.graphs[stage] = self._capture(ws, stage, copies=True)
+        return graph
+
+    def _capture(self, ws: _Workspace, stage: int, *, copies: bool) -> Any:
+        """Capture one detection on ``ws.stream`` (``copies=False``: the kernels alone,
+        reading the frame and params already on the device; for benchmarks)."""
+        st = ws.stream
+        with wp.ScopedDevice(self.device), wp.ScopedStream(st):
+            with wp.ScopedCapture(device=self.device, stream=st) as cap:
+                if copies:
+                    wp.copy(ws.image, ws.host_image, stream=st)
+                    wp.copy(ws.params, ws.host_params, stream=st)
+                ws.counters.zero_()
+                self._launch_band(ws, ws.image, ws.frame_mask, self._stages[stage], 0, stream=st)
+                self._launch_post(ws, CUDA_POST_THREADS, stream=st)
+                if copies:
+                    wp.copy(ws.host_total, ws.total, stream=st)
+        return cap.graph
+
+    def _submit_cuda(self, ws: _Workspace, gray: np.ndarray, fmask: np.ndarray | None,
+                     cfg: DetectorConfig, stage: int) -> None:  # fmt: skip
+        ws.ensure_rows(self, cfg.max_keypoints)
+        graph = self._graph(ws, stage)
+        wp.synchronize_stream(ws.stream)  # the staging buffers may still be uploading
+        np.copyto(ws.host_image.numpy(), gray)
+        self._write_params(ws.host_params, cfg, stage, fmask is not None)
+        if fmask is not None:
+            wp.copy(ws.frame_mask, wp.array(fmask, dtype=wp.uint8, device="cpu"),
+                    stream=ws.stream)  # fmt: skip
+        wp.capture_launch(graph, stream=ws.stream)
+
+    def _finish_cuda(self, ws: _Workspace, cfg: DetectorConfig) -> Keypoints:
+        wp.synchronize_stream(ws.stream)
+        total = int(ws.host_total.numpy()[0])
+        kept = min(total, cfg.max_keypoints)
+        if kept:
+            wp.copy(ws.host_rows, ws.rows, count=kept * ROW, stream=ws.stream)
+            wp.synchronize_stream(ws.stream)
+        return self._keypoints(ws.host_rows.numpy(), total, cfg)
+
+    def _keypoints(self, rows: np.ndarray, total: int, cfg: DetectorConfig) -> Keypoints:
+        """Keypoints from the first output rows (copied: the buffers are reused)."""
+        kept = min(total, cfg.max_keypoints)
+        r = rows[:kept]
+        xy = r[:, 0:2].copy()
+        if self._bearing[0] is None:
+            bearings = self.model.unproject(xy.astype(np.float64))[0].astype(np.float32)
+        else:
+            bearings = r[:, 2:5].copy()
+        return Keypoints(
+            xy=xy,
+            bearings=bearings,
+            scores=r[:, 5].copy(),
+            pixels=r[:, 6:8].astype(np.int32),
+            truncated=total > cfg.max_keypoints,
+            total=total,
+            image_size_hw=tuple(self.model.size_hw),
+        )
+
+
+def _device_bearing(model: CameraModel, device: str) -> tuple[Any, wp.array]:
+    """(the model's device unprojection ``wp.func``, or None, and its params on ``device``).
+
+    A model without a device unprojection (:func:`~spherefast_warp.kernels.device_model`
+    returns None for any class it does not know, subclasses included) gets its bearings on
+    the host, in float64, after the download.
+    """
+    dm = device_model(model)
+    if dm is None:
+        return None, wp.zeros(1, dtype=wp.float64, device=device)
+    return bearing_func(dm.kind), wp.array(dm.params, dtype=wp.float64, device=device)

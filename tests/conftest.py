@@ -2,15 +2,19 @@
 
 from __future__ import annotations
 
+from collections.abc import Iterator
 from pathlib import Path
 
 import numpy as np
 import pytest
 
 from spherefast_warp.device import init_warp
+from spherefast_warp.evaluation.datasets import shared_datasets_dir
 
 REPO = Path(__file__).resolve().parents[1]
-SHARED = REPO.parent / "shared" / "datasets"
+#: The real third-party data sets by the library's rule (``$SPHEREFAST_DATASETS``, else
+#: ``../shared/datasets`` beside the repository); None when absent.
+SHARED = shared_datasets_dir()
 
 
 def _devices() -> list[str]:
@@ -18,6 +22,18 @@ def _devices() -> list[str]:
 
     init_warp()
     return ["cpu"] + (["cuda:0"] if wp.is_cuda_available() else [])
+
+
+@pytest.fixture(scope="session", autouse=True)
+def hermetic_lut_cache(tmp_path_factory) -> Iterator[Path]:
+    """Point the LUT cache at a temporary folder for the whole run, never ~/.cache.
+
+    An environment variable, so that subprocesses (the service, the CLI) inherit it.
+    """
+    folder = tmp_path_factory.mktemp("lut-cache")
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setenv("SPHEREFAST_CACHE_DIR", str(folder))
+        yield folder
 
 
 @pytest.fixture(params=_devices())
@@ -28,15 +44,17 @@ def device(request) -> str:
 
 @pytest.fixture(scope="session")
 def shared_datasets() -> Path:
-    """``../shared/datasets`` beside the repo; tests that need it skip when it is absent."""
-    if not SHARED.is_dir():
-        pytest.skip(f"real third-party data not found at {SHARED} (only in the dev sandbox)")
+    """The shared data sets (``$SPHEREFAST_DATASETS`` or ``../shared/datasets``); tests
+    that need them skip when they are absent."""
+    if SHARED is None:
+        pytest.skip("real third-party data not found: set SPHEREFAST_DATASETS or put them in "
+                    "../shared/datasets (only in the dev sandbox)")  # fmt: skip
     return SHARED
 
 
 def real_calibration_files() -> list[Path]:
-    """Every OCamCalib ``calib_results*.txt`` under ../shared/datasets (empty if absent)."""
-    if not SHARED.is_dir():
+    """Every OCamCalib ``calib_results*.txt`` of the shared data sets (empty if absent)."""
+    if SHARED is None:
         return []
     files = sorted(SHARED.glob("*/calib_results*.txt")) + sorted(SHARED.glob("calib-files/*.txt"))
     return files

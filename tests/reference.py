@@ -1,7 +1,7 @@
 """A deliberately naive NumPy reference of ring sampling, segment test, score and NMS.
 
 Used only by the tests: the Warp kernels must reproduce it exactly. It follows the
-definitions (module docstrings of spherefast_warp.lut and kernels) literally, with Python
+definitions (module docstrings of spherefast_warp.ring.layouts and kernels) literally, with Python
 loops over ring points and arcs and no bit tricks.
 """
 
@@ -9,8 +9,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from spherefast_warp.lut import RingLUT, unpack_offsets
-from spherefast_warp.rings import RING_ANGLES
+from spherefast_warp.ring import RING_ANGLES, RingLUT, unpack_offsets
 
 
 def _signed16(v: np.ndarray) -> np.ndarray:

@@ -13,17 +13,17 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-
-from service.client import DetectorClient
-from service.config import load_config
-from service.loopback import (  # noqa: F401  (re-exported for the test modules)
+from loopback import (  # noqa: F401  (re-exported for the test modules)
     DEMO_CAMERAS_HW,
     endpoint,
     free_port,
     router_session,
 )
-from service.loopback import noise_frame as noise_image  # noqa: F401
-from service.loopback import write_demo_cameras as write_calibrations  # noqa: F401
+from loopback import noise_frame as noise_image  # noqa: F401
+from loopback import write_demo_cameras as write_calibrations  # noqa: F401
+
+from service.client import DetectorClient
+from service.config import load_config
 from service.node import DetectionService, build_detector
 
 SIZE_HW = DEMO_CAMERAS_HW["front"]

@@ -63,7 +63,10 @@ def test_detect_reports_bad_input_without_a_traceback(scene_files, tmp_path, cap
     assert main(["detect", str(wrong), "--calib", str(calib), "--device", "cpu"]) == 2
     assert "image is 60x50 but the detector was built for 200x160" in capsys.readouterr().err
     assert main(["detect", str(image), "--calib", str(tmp_path / "nope.txt")]) == 2
-    assert main(["detect", str(image), "--calib", str(calib), "--threshold", "0"]) == 2
+    with pytest.raises(SystemExit) as bad_flag:  # argparse, with the option table's check
+        main(["detect", str(image), "--calib", str(calib), "--threshold", "0"])
+    assert bad_flag.value.code == 2
+    assert "threshold must be in 1..254, got 0" in capsys.readouterr().err
 
 
 def test_demo_writes_a_side_by_side_png(tmp_path, capsys):

@@ -133,11 +133,15 @@ def test_single_thread_and_banded_cpu_agree(lens):
         ({"threshold": 0}, "threshold must be in 1..254"),
         ({"threshold": 255}, "threshold must be in 1..254"),
         ({"threshold": 2.5}, "threshold must be an integer"),
-        ({"n": 8}, r"n \(arc length\) must be an integer in 9..16"),
-        ({"n": 17}, r"n \(arc length\)"),
-        ({"ring": "hexagon"}, "unknown ring 'hexagon'; known rings: "),
+        ({"n": 8}, r"n must be in 9..16, got 8"),
+        ({"n": 9.0}, r"n must be an integer"),
+        ({"n": 17}, r"n must be in 9..16"),
+        ({"ring": "hexagon"}, "ring must be one of auto, .*planar.*, got 'hexagon'"),
+        ({"nonmax": 1}, "nonmax must be true or false"),
+        ({"treshold": 20}, "unknown detector option.*'treshold'"),
         ({"rc": 0.5}, "rc must be in 1..32"),
-        ({"k": -1.0}, "k must be a finite number >= 0"),
+        ({"k": -1.0}, "k must be in 0..1e"),
+        ({"merge": float("nan")}, "merge must be in 0..4"),
         ({"max_keypoints": 0}, "max_keypoints must be in 1..10000000"),
         ({"apex_shift": 3.0}, "apex_shift must be in 0..1.5"),
         ({"mask": np.ones((10, 10))}, r"mask is 10x10 but the camera is 160x120"),
@@ -181,8 +185,10 @@ def test_per_call_overrides_are_validated(lens):
     img = smooth_noise(lens.size_hw, 0)
     with pytest.raises(ParameterError, match="threshold"):
         det.detect(img, threshold=0)
-    with pytest.raises(ParameterError, match="arc length"):
+    with pytest.raises(ParameterError, match="n must be in 9..16"):
         det.detect(img, n=20)
+    with pytest.raises(ParameterError, match="ring cannot change per call"):
+        det.detect(img, ring="circle")
     assert len(det.detect(img, threshold=60)) < len(det.detect(img, threshold=10))
 
 

@@ -35,9 +35,9 @@ from service_testing import (
 import spherefast_warp
 from service.client import ServiceError
 from service.codec import decode_keypoints
-from service.config import load_camera_model
 from service.node import build_detector
 from spherefast_warp import SphereFast
+from spherefast_warp.camera import load as load_camera
 from spherefast_warp.errors import DeviceError
 
 REPO = Path(__file__).resolve().parents[1]
@@ -56,7 +56,7 @@ def calibs(tmp_path_factory):
 
 @pytest.fixture(scope="module")
 def reference(calibs):
-    return SphereFast(load_camera_model(calibs["front"]), device="cpu")
+    return SphereFast(load_camera(calibs["front"]), device="cpu")
 
 
 def serve(calibs, port, *extra, log_level="ERROR"):

@@ -2,7 +2,7 @@
 
 Decoders fuzzed (hypothesis, seeded with ``derandomize`` so CI runs the same inputs):
 frames (``decode_frame``), keypoints (``decode_keypoints``), error replies
-(``decode_error``), calibration files (``load_camera_model``: OCamCalib text, model JSON,
+(``decode_error``), calibration files (``spherefast_warp.camera.load``: OCamCalib text, model JSON,
 YAML), MCAP inputs (``McapImageReader``) and service config files (``load_config``).
 Inputs are random bytes, truncations, bit flips, headers whose fields are overwritten with
 extreme values (a frame claiming 100000 x 100000 pixels, a keypoint count of 2^32 - 1, an
@@ -51,10 +51,11 @@ from service.codec import (
     encode_raw_frame,
     wrap_frame_message,
 )
-from service.config import ConfigError, load_camera_model, load_config
+from service.config import ConfigError, load_config
 from service.mcap_input import ImageMessage, McapImageReader, McapInputError, RawMessage
 from service.ros_images import ImageDecodeError, compressed_to_array
 from spherefast_warp.camera import CameraModel
+from spherefast_warp.camera import load as load_camera
 from spherefast_warp.errors import CalibrationError
 
 pytestmark = pytest.mark.slow
@@ -163,7 +164,23 @@ RAW_FIELDS = st.fixed_dictionaries(
         "width": st.one_of(st.integers(0, 40), st.sampled_from([100000, 2**32 - 1])),
         "height": st.one_of(st.integers(0, 40), st.sampled_from([100000, 2**32 - 1])),
         "step": st.one_of(st.integers(0, 200), st.sampled_from([2**32 - 1])),
-        "encoding": st.sampled_from(["mono8", "rgb8", "bgr8", "mono16", "16UC1", "yuv422", ""]),
+        "encoding": st.sampled_from(
+            [
+                "mono8",
+                "rgb8",
+                "bgr8",
+                "mono16",
+                "16UC1",
+                "yuv422",
+                "yuyv",
+                "bayer_rggb8",
+                "bayer_gbrg16",
+                "rgba16",
+                "32FC1",
+                "nv21",
+                "",
+            ]
+        ),
         "data": st.binary(max_size=2048),
     }
 )
@@ -303,7 +320,7 @@ PARAM_SEEDS = [
 
 def check_model_file(path: Path) -> None:
     try:
-        model = bounded("calibration files", load_camera_model, path)
+        model = bounded("calibration files", load_camera, path)
     except CalibrationError as exc:
         assert str(exc)  # a message, not an empty error
         return
@@ -390,11 +407,11 @@ def test_calibration_with_bad_coefficients_is_rejected_with_a_message(tmp_path, 
     )
     (tmp_path / "c.txt").write_text(text)
     with pytest.raises(CalibrationError, match=match) as info:
-        load_camera_model(tmp_path / "c.txt")
+        load_camera(tmp_path / "c.txt")
     assert len(str(info.value)) > 10
     (tmp_path / "empty.txt").write_text("")
     with pytest.raises(CalibrationError, match="empty|no |not"):
-        load_camera_model(tmp_path / "empty.txt")
+        load_camera(tmp_path / "empty.txt")
 
 
 # MCAP inputs -----------------------------------------------------------------------------

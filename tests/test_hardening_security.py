@@ -24,8 +24,9 @@ from service_testing import (
 )
 
 from service.client import DetectorClient, DetectTimeoutError
-from service.config import load_camera_model, load_config
+from service.config import load_config
 from spherefast_warp import SphereFast
+from spherefast_warp.camera import load as load_camera
 
 DOCS = Path(__file__).resolve().parents[1] / "docs" / "security"
 USERS = {"camera": "camera-secret", "client": "client-secret"}
@@ -92,7 +93,7 @@ def connect(port: int, config: Path, **kwargs) -> DetectorClient:
 def test_authorised_client_detects_over_tls(secured):
     svc, port, render, calibs = secured
     img = noise_image(SIZE_HW, 1)
-    want = SphereFast(load_camera_model(calibs["front"]), device="cpu").detect(img)
+    want = SphereFast(load_camera(calibs["front"]), device="cpu").detect(img)
     with connect(port, render("client.json5")) as c:
         got = c.detect("front", img, timeout=10)
         assert len(got) == len(want.scores) > 0

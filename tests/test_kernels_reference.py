@@ -9,7 +9,7 @@ import reference
 from conftest import smooth_noise
 
 from spherefast_warp import EquidistantModel, OCamModel, SphereFast, build_lut
-from spherefast_warp.rings import RING_MODES
+from spherefast_warp.ring import RING_MODES
 
 RINGS = sorted(RING_MODES)
 

@@ -1,4 +1,4 @@
-"""Ring-table layouts: memory, the radial table against the per-pixel table, the cache."""
+"""Ring-table layouts: memory, the radial table against the per-pixel table (cache: test_ring_cache)."""
 
 from __future__ import annotations
 
@@ -8,8 +8,7 @@ import reference
 from conftest import smooth_noise
 
 from spherefast_warp import EquidistantModel, OCamModel, ParameterError, SphereFast, build_lut
-from spherefast_warp.lut import AFFINE_TOL_PX
-from spherefast_warp.lut_cache import cache_dir
+from spherefast_warp.ring import AFFINE_TOL_PX
 
 
 @pytest.fixture(scope="module")
@@ -88,21 +87,6 @@ def test_uniform_ring_refuses_per_pixel_layouts(lens):
         build_lut(lens, ring="constant", layout="packed", cache=False)
     with pytest.raises(ParameterError, match="ring 'constant' is not uniform"):
         build_lut(lens, ring="constant", layout="uniform", cache=False)
-
-
-def test_cache_round_trip_and_location(lens, tmp_path, monkeypatch):
-    built = build_lut(lens, ring="linear", cache=str(tmp_path))
-    assert built.build_s > 0 and len(list(tmp_path.glob("*.npz"))) == 1
-    again = build_lut(lens, ring="linear", cache=str(tmp_path))
-    assert again.build_s == 0.0 and again.layout == built.layout
-    np.testing.assert_array_equal(again.packed, built.packed)
-    np.testing.assert_array_equal(again.mask, built.mask)
-    other = build_lut(lens, ring="linear", k=0.01, cache=str(tmp_path))
-    assert other.build_s > 0 and len(list(tmp_path.glob("*.npz"))) == 2
-    monkeypatch.setenv("SPHEREFAST_CACHE_DIR", "off")
-    assert cache_dir(None) is None
-    monkeypatch.setenv("SPHEREFAST_CACHE_DIR", str(tmp_path / "x"))
-    assert cache_dir(None) == tmp_path / "x"
 
 
 def test_affine_fit_tolerance_is_documented():

@@ -7,9 +7,9 @@ import numpy as np
 import pytest
 
 from service.process import ProcessOptions, run_process
-from spherefast_warp import EquidistantModel, ImageShapeError, ParameterError, SphereFast
+from spherefast_warp import EquidistantModel, ParameterError, SphereFast
 from spherefast_warp.cli import main
-from spherefast_warp.masks import image_circle_mask, load_mask
+from spherefast_warp.masks import check_mask, image_circle_mask, load_mask
 
 REC = __import__("pathlib").Path(__file__).resolve().parents[1] / "recordings"
 
@@ -44,10 +44,46 @@ def test_load_mask_checks_the_file_and_its_size(tmp_path):
     cv2.imwrite(str(path), np.where(_disk_image()[1], 255, 0).astype(np.uint8))
     mask = load_mask(path, (120, 160))
     assert mask.dtype == bool and mask.sum() == _disk_image()[1].sum()
-    with pytest.raises(ImageShapeError, match="mask .* is 160x120 but the camera is 80x60"):
+    with pytest.raises(ParameterError, match="mask .* is 160x120 but the camera is 80x60"):
         load_mask(path, (60, 80))
     with pytest.raises(ParameterError, match="cannot read mask"):
         load_mask(tmp_path / "none.png")
+
+
+@pytest.mark.parametrize(
+    ("mask", "match"),
+    [
+        (np.uint8(1), r"mask must be 2-D \[H, W\] = \[120, 160\], got 0-D shape \(\)"),
+        ("mask.png", "mask must be an \\[H, W\\] array, got str"),
+        (None, "got NoneType"),
+        ([1, 0, 1], r"got 1-D shape \(3,\)"),
+        (
+            np.ones((120, 160, 3), np.uint8),
+            "mask has 3 channels; a mask is a single channel .* 160x120",
+        ),
+        (np.ones((60, 80), bool), "mask is 80x60 but the camera is 160x120"),
+        (np.array([["a"] * 160] * 120), "must hold numbers or booleans, got dtype <U1"),
+        (np.full((120, 160), np.nan), "non-finite"),
+    ],
+)
+def test_check_mask_gives_a_typed_error_for_every_wrong_mask(mask, match):
+    with pytest.raises(ParameterError, match=match):
+        check_mask(mask, (120, 160))
+
+
+def test_check_mask_accepts_any_numeric_2d_mask():
+    mask = np.zeros((120, 160), np.float32)
+    mask[10:20, 30:40] = 0.5
+    got = check_mask(mask[..., None], (120, 160))  # [H, W, 1] is one channel too
+    assert got.dtype == bool and got.shape == (120, 160) and got.sum() == 100
+
+
+def test_a_colour_mask_file_is_read_as_grey(tmp_path):
+    path = tmp_path / "c.png"
+    colour = np.zeros((120, 160, 3), np.uint8)
+    colour[:, :80] = (0, 0, 255)
+    cv2.imwrite(str(path), colour)
+    assert load_mask(path, (120, 160)).sum() == 120 * 80
 
 
 def test_a_mask_keeps_detections_off_the_circle_border():

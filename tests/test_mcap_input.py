@@ -21,6 +21,7 @@ from test_mcap_fixtures import (
     write_ros2,
 )
 
+from service.codec import ImageDecodeError, decode_raw_image
 from service.mcap_input import (
     ImageMessage,
     McapImageReader,
@@ -28,12 +29,7 @@ from service.mcap_input import (
     RawMessage,
     summary_image_topics,
 )
-from service.ros_images import (
-    ImageDecodeError,
-    compressed_to_array,
-    foxglove_json_to_array,
-    raw_to_array,
-)
+from service.ros_images import compressed_to_array, foxglove_json_to_array
 
 # Pixel conversions ---------------------------------------------------------------------
 
@@ -42,33 +38,35 @@ def test_raw_encodings_convert_to_mono_or_bgr() -> None:
     rng = np.random.default_rng(1)
     bgr = rng.integers(0, 256, (3, 4, 3), dtype=np.uint8)
     kw = {"width": 4, "height": 3}
-    np.testing.assert_array_equal(raw_to_array(bgr.tobytes(), encoding="bgr8", **kw), bgr)
+    np.testing.assert_array_equal(decode_raw_image(bgr.tobytes(), encoding="bgr8", **kw), bgr)
     rgb = bgr[:, :, ::-1].tobytes()
-    np.testing.assert_array_equal(raw_to_array(rgb, encoding="rgb8", **kw), bgr)
+    np.testing.assert_array_equal(decode_raw_image(rgb, encoding="rgb8", **kw), bgr)
     rgba = np.concatenate([bgr[:, :, ::-1], np.full((3, 4, 1), 9, np.uint8)], axis=2)
-    np.testing.assert_array_equal(raw_to_array(rgba.tobytes(), encoding="rgba8", **kw), bgr)
+    np.testing.assert_array_equal(decode_raw_image(rgba.tobytes(), encoding="rgba8", **kw), bgr)
     bgra = np.concatenate([bgr, np.full((3, 4, 1), 9, np.uint8)], axis=2)
-    np.testing.assert_array_equal(raw_to_array(bgra.tobytes(), encoding="bgra8", **kw), bgr)
+    np.testing.assert_array_equal(decode_raw_image(bgra.tobytes(), encoding="bgra8", **kw), bgr)
     mono = bgr[:, :, 0]
     padded = np.zeros((3, 6), np.uint8)
     padded[:, :4] = mono
-    got = raw_to_array(padded.tobytes(), encoding="mono8", step=6, **kw)
+    got = decode_raw_image(padded.tobytes(), encoding="mono8", step=6, **kw)
     np.testing.assert_array_equal(got, mono)
 
 
 @pytest.mark.parametrize("bigendian", [False, True])
 def test_mono16_is_scaled_to_8_bits(bigendian: bool) -> None:
     v = np.array([[0, 255, 256, 65535]], dtype=">u2" if bigendian else "<u2")
-    got = raw_to_array(v.tobytes(), width=4, height=1, encoding="mono16", is_bigendian=bigendian)
+    got = decode_raw_image(
+        v.tobytes(), width=4, height=1, encoding="mono16", is_bigendian=bigendian
+    )
     assert got.tolist() == [[0, 0, 1, 255]]
 
 
 def test_unknown_encoding_and_short_data_are_typed_errors() -> None:
-    with pytest.raises(ImageDecodeError, match="unknown image encoding 'yuv422'") as exc:
-        raw_to_array(b"\0" * 16, width=4, height=2, encoding="yuv422")
+    with pytest.raises(ImageDecodeError, match="raw encoding 'nv21' is not one of") as exc:
+        decode_raw_image(b"\0" * 16, width=4, height=2, encoding="nv21")
     assert exc.value.reason == "unknown-encoding"
-    with pytest.raises(ImageDecodeError, match="needs 4 bytes per row") as exc:
-        raw_to_array(b"\0" * 7, width=4, height=2, encoding="mono8")
+    with pytest.raises(ImageDecodeError, match="data is 7 bytes but mono8 4x2 .* needs 8") as exc:
+        decode_raw_image(b"\0" * 7, width=4, height=2, encoding="mono8")
     assert exc.value.reason == "bad-size"
 
 

@@ -109,7 +109,7 @@ def test_copy_input_keeps_input_channels_byte_for_byte(tmp_path: Path, calib: Pa
 def test_bad_frames_are_counted_not_fatal(tmp_path: Path, calib: Path) -> None:
     big = np.zeros((SIZE_HW[0] + 2, SIZE_HW[1]), np.uint8)
     src = write_foxglove_json(tmp_path / "in.mcap", [frames(1)[0], big], extra=[
-        b'{"width": 2, "height": 1, "encoding": "yuv422", "data": "AAAA"}',
+        b'{"width": 2, "height": 1, "encoding": "nv21", "data": "AAAA"}',
         b"{broken json",
     ])  # fmt: skip
     summary = run_process(_opts(src, tmp_path / "o.mcap", calib), log=None)

@@ -8,11 +8,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 import zenoh
+from loopback import free_port
 from mcap_ros2.writer import Writer as Ros2Writer
 from test_mcap_fixtures import KINDS, PERIOD, T0, frames, write_kind, write_ros2
 
 from service.codec import decode_frame, split_frame
-from service.loopback import free_port
 from service.mcap_input import McapImageReader
 from service.replay import ReplayError, camera_name, frame_payload, run_replay
 from service.ros_images import ROS_IMAGE_MSGDEF, array_to_ros_image

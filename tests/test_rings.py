@@ -2,11 +2,17 @@
 
 from __future__ import annotations
 
+import subprocess
+import sys
+from pathlib import Path
+
 import numpy as np
 import pytest
 
 from spherefast_warp import EquidistantModel, OCamModel
-from spherefast_warp.rings import PLANAR_OFFSETS, RING_ANGLES, RING_MODES, sphere_ring
+from spherefast_warp.ring import PLANAR_OFFSETS, RING_ANGLES, RING_MODES, sphere_ring
+
+REPO = Path(__file__).resolve().parents[1]
 
 
 @pytest.fixture(scope="module")
@@ -77,3 +83,19 @@ def test_growing_rings_grow_off_axis(lens):
         ring, ok = mode.fn(lens, pts, 3.0, mode.default_k)
         r = np.linalg.norm(ring - pts[:, None, :], axis=2).mean(axis=1)
         assert ok.all() and r[1] > r[0] * 1.05, name
+
+
+def test_the_ring_package_imports_no_warp():
+    """The NumPy table builder stands left of the kernels: importing it never loads Warp."""
+    code = (
+        "import pathlib, sys, types\n"
+        "sys.modules['warp'] = None  # any 'import warp' now raises ImportError\n"
+        "pkg = types.ModuleType('spherefast_warp')  # skip the package __init__ (detector)\n"
+        f"pkg.__path__ = [{str(REPO / 'spherefast_warp')!r}]\n"
+        "sys.modules['spherefast_warp'] = pkg\n"
+        "import spherefast_warp.ring, spherefast_warp.ring.cache_cli\n"
+        "print(sorted(m for m in sys.modules if m.startswith('spherefast_warp.ring')))\n"
+    )
+    res = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert res.returncode == 0, res.stderr
+    assert "'spherefast_warp.ring.build'" in res.stdout and "kernels" not in res.stdout

@@ -186,8 +186,8 @@ def test_inconsistent_raw_images(fields, match):
 
 
 def test_unsupported_raw_encoding():
-    with pytest.raises(CodecError, match="'yuv422' is not one of") as info:
-        decode_frame(raw_payload(encoding="yuv422"))
+    with pytest.raises(CodecError, match="'nv21' is not one of") as info:
+        decode_frame(raw_payload(encoding="nv21"))
     assert info.value.code is ErrorCode.UNSUPPORTED_ENCODING
 
 

@@ -4,21 +4,12 @@ from __future__ import annotations
 
 import json
 
-import numpy as np
 import pytest
-from service_testing import SIZE_HW, write_calibrations
+from service_testing import write_calibrations
 
-from service.cli import COMMANDS, config_from_args, main
-from service.config import (
-    CameraConfig,
-    ConfigError,
-    ZenohSettings,
-    load_camera_model,
-    load_config,
-    load_mask,
-)
-from spherefast_warp import EquidistantModel, OCamModel
-from spherefast_warp.errors import CalibrationError
+from service.cli import add_serve_arguments, config_from_args, main
+from service.config import CameraConfig, ConfigError, ZenohSettings, load_config
+from spherefast_warp import DetectorConfig
 
 
 @pytest.fixture
@@ -58,14 +49,16 @@ calibration = "rear.json"
     )
     cfg = load_config(path, overrides={"detector.n": 12, "zenoh.connect": ["tcp/10.0.0.1:7447"]})
     front, rear = cfg.cameras
-    assert front == CameraConfig("front", calibs["front"], ring="lens", threshold=25, n=12)
-    assert rear == CameraConfig("rear", calibs["rear"], threshold=30, n=12)
+    assert front == CameraConfig(
+        "front", calibs["front"], DetectorConfig(ring="lens", threshold=25, n=12)
+    )
+    assert rear == CameraConfig("rear", calibs["rear"], DetectorConfig(threshold=30, n=12))
     assert (cfg.device, cfg.record, cfg.stream_queue) == ("cpu", tmp_path / "out.mcap", 3)
     assert cfg.zenoh.listen == ("tcp/127.0.0.1:7999",)
     assert cfg.zenoh.connect == ("tcp/10.0.0.1:7447",)
     assert cfg.zenoh.options == (("transport/shared_memory/enabled", False),)
     flagged = load_config(path, overrides={"detector.threshold": 40})
-    assert [c.threshold for c in flagged.cameras] == [40, 40]
+    assert [c.detector.threshold for c in flagged.cameras] == [40, 40]
 
 
 def test_camera_flags_add_or_replace_calibration(tmp_path, calibs):
@@ -87,11 +80,19 @@ def test_camera_flags_add_or_replace_calibration(tmp_path, calibs):
         ('[[cameras]]\nid = "a/b"\ncalibration = "front.txt"\n', "must match"),
         (
             '[[cameras]]\nid = "a"\ncalibration = "front.txt"\nthreshold = "x"\n',
-            "threshold must be int",
+            "camera 'a': threshold must be an integer, got 'x'",
         ),
         (
             '[[cameras]]\nid = "a"\ncalibration = "front.txt"\nthreshold = true\n',
-            "threshold must be int",
+            "camera 'a': threshold must be an integer, got True",
+        ),
+        (
+            '[detector]\nn = 17\n[[cameras]]\nid = "a"\ncalibration = "front.txt"\n',
+            r"\[detector\] n must be in 9..16, got 17",
+        ),
+        (
+            '[detector]\nnms = true\n[[cameras]]\nid = "a"\ncalibration = "front.txt"\n',
+            r"unknown key\(s\) \['nms'\] in \[detector\]",
         ),
         ('[[cameras]]\nid = "a"\ncalibration = "nope.txt"\n', "does not exist"),
         ('[[cameras]]\nid = "a"\n', "no calibration file"),
@@ -143,37 +144,11 @@ def test_zenoh_rejects_bad_values():
         ZenohSettings(options=(("scouting/multicast/enabled", "maybe"),)).to_zenoh()
 
 
-def test_load_camera_models(calibs, tmp_path):
-    ocam = load_camera_model(calibs["front"])
-    assert isinstance(ocam, OCamModel) and ocam.size_hw == SIZE_HW
-    equi = load_camera_model(calibs["rear"])
-    assert isinstance(equi, EquidistantModel) and equi.size_hw == (256, 288)
-    (tmp_path / "bad.json").write_text('{"type": "pinhole-of-doom", "size_hw": [4, 4]}')
-    with pytest.raises(CalibrationError, match="type 'pinhole-of-doom'"):
-        load_camera_model(tmp_path / "bad.json")
-    (tmp_path / "broken.json").write_text('{"type": "equidistant", "size_hw": [4, 4], "f": 1}')
-    with pytest.raises(CalibrationError, match="lack"):
-        load_camera_model(tmp_path / "broken.json")
-
-
-def test_load_mask(tmp_path):
-    import cv2
-
-    mask = np.zeros(SIZE_HW, np.uint8)
-    mask[10:20, 30:40] = 255
-    cv2.imwrite(str(tmp_path / "m.png"), mask)
-    np.testing.assert_array_equal(load_mask(tmp_path / "m.png", SIZE_HW), mask > 0)
-    with pytest.raises(ConfigError, match="mask .* is 320x240, camera is 10x10"):
-        load_mask(tmp_path / "m.png", (10, 10))
-    with pytest.raises(ConfigError, match="cannot read mask"):
-        load_mask(tmp_path / "none.png", SIZE_HW)
-
-
 def test_serve_flags_map_onto_the_config(calibs):
     import argparse
 
     parser = argparse.ArgumentParser()
-    COMMANDS["serve"][1](parser)
+    add_serve_arguments(parser)
     args = parser.parse_args([
         "--camera", f"front={calibs['front']}", "--camera", f"rear={calibs['rear']}",
         "--listen", "tcp/127.0.0.1:7100", "--connect", "tcp/127.0.0.1:7200",
@@ -183,7 +158,7 @@ def test_serve_flags_map_onto_the_config(calibs):
     ])  # fmt: skip
     cfg = config_from_args(args)
     assert [c.id for c in cfg.cameras] == ["front", "rear"]
-    assert all(c.threshold == 33 for c in cfg.cameras)
+    assert all(c.detector.threshold == 33 for c in cfg.cameras)
     assert (cfg.zenoh.listen, cfg.zenoh.connect) == (
         ("tcp/127.0.0.1:7100",),
         ("tcp/127.0.0.1:7200",),
@@ -203,3 +178,61 @@ def test_serve_exits_2_on_a_bad_config(tmp_path, capsys):
     with pytest.raises(SystemExit):
         main(["serve", "--camera", "no-equals-sign"])
     assert "expected NAME=VALUE" in capsys.readouterr().err
+
+
+def test_every_detector_option_goes_through_detector_config(tmp_path, calibs):
+    path = write_toml(
+        tmp_path,
+        """
+[detector]
+nonmax = false
+apex_shift = 0.5
+layout = "affine"
+[[cameras]]
+id = "front"
+calibration = "front.txt"
+merge = 0.0
+max_keypoints = 700
+k = 0.25
+ring = "linear"
+""",
+    )
+    (cam,) = load_config(path).cameras
+    assert cam.detector == DetectorConfig(nonmax=False, apex_shift=0.5, layout="affine",
+                                          merge=0.0, max_keypoints=700, k=0.25, ring="linear")  # fmt: skip
+    # the same keys, names and ranges as DetectorConfig.from_mapping
+    assert cam.detector == DetectorConfig.from_mapping(
+        {"nonmax": False, "apex_shift": 0.5, "layout": "affine", "merge": 0.0,
+         "max_keypoints": 700, "k": 0.25, "ring": "linear"}
+    )  # fmt: skip
+
+
+def test_flags_of_every_detector_option_beat_the_file(tmp_path, calibs):
+    import argparse
+
+    path = write_toml(tmp_path, '[[cameras]]\nid = "front"\ncalibration = "front.txt"\n'
+                                'nonmax = true\nmerge = 1.0\n')  # fmt: skip
+    parser = argparse.ArgumentParser()
+    add_serve_arguments(parser)
+    args = parser.parse_args(["--config", str(path), "--no-nonmax", "--merge", "0.5",
+                              "--layout", "exact", "--max-keypoints", "9"])  # fmt: skip
+    (cam,) = config_from_args(args).cameras
+    assert cam.detector == DetectorConfig(nonmax=False, merge=0.5, layout="exact",
+                                          max_keypoints=9)  # fmt: skip
+    with pytest.raises(SystemExit):  # the flag's own validation, from the option table
+        parser.parse_args(["--threshold", "0"])
+
+
+def test_mask_precedence_flag_over_camera_over_detector(tmp_path, calibs):
+    for name in ("d.png", "c.png", "f.png"):
+        (tmp_path / name).write_bytes(b"")
+    path = write_toml(tmp_path, '[detector]\nmask = "d.png"\n'
+                                '[[cameras]]\nid = "front"\ncalibration = "front.txt"\n'
+                                'mask = "c.png"\n[[cameras]]\nid = "rear"\n'
+                                'calibration = "rear.json"\n')  # fmt: skip
+    front, rear = load_config(path).cameras
+    assert (front.mask, rear.mask) == (tmp_path / "c.png", tmp_path / "d.png")
+    flagged = load_config(path, overrides={"detector.mask": str(tmp_path / "f.png")})
+    assert {c.mask for c in flagged.cameras} == {tmp_path / "f.png"}
+    with pytest.raises(ConfigError, match=r"unknown key\(s\) \['colour'\] in the detector"):
+        load_config(path, overrides={"detector.colour": "red"})

@@ -36,8 +36,8 @@ from service.client import (
     UnsupportedEncodingError,
 )
 from service.codec import RAW_SCHEMA, wrap_frame_message
-from service.config import load_camera_model
 from spherefast_warp import SphereFast
+from spherefast_warp.camera import load as load_camera
 
 REAR_HW = (256, 288)
 
@@ -60,7 +60,7 @@ def running(calibs):
 @pytest.fixture(scope="module")
 def references(calibs):
     """In-process detectors with the service's defaults, on the same device."""
-    return {cam: SphereFast(load_camera_model(path), device="cpu") for cam, path in calibs.items()}
+    return {cam: SphereFast(load_camera(path), device="cpu") for cam, path in calibs.items()}
 
 
 def answers_good_request(c, references) -> None:
@@ -167,8 +167,8 @@ def test_unsupported_encoding(running, references):
     from foxglove_schemas_protobuf.RawImage_pb2 import RawImage
 
     _, c, _ = running
-    msg = RawImage(width=320, height=240, encoding="yuv422", step=640, data=bytes(640 * 240))
-    with pytest.raises(UnsupportedEncodingError, match="yuv422"):
+    msg = RawImage(width=320, height=240, encoding="nv21", step=320, data=bytes(320 * 360))
+    with pytest.raises(UnsupportedEncodingError, match="nv21"):
         c.detect("front", wrap_frame_message(RAW_SCHEMA, msg.SerializeToString()), timeout=10)
     answers_good_request(c, references)
 
@@ -211,7 +211,12 @@ def test_bad_request_values(running, references, kwargs, match):
 
 @pytest.mark.parametrize(
     ("selector", "match"),
-    [("threshold=abc", "'abc' is not an integer"), ("colour=red", "unknown parameter 'colour'")],
+    [
+        ("threshold=abc", "threshold must be an integer, got 'abc'"),
+        ("colour=red", "unknown per-call option.* 'colour'"),
+        ("ring=lens", "ring cannot change per call"),
+        ("nonmax=maybe", "nonmax must be true or false"),
+    ],
 )
 def test_bad_request_parameters(running, references, selector, match):
     import zenoh

@@ -25,8 +25,9 @@ from service_testing import (
 
 from service.client import DetectorClient, UnknownCameraError
 from service.codec import decode_keypoints
-from service.config import load_camera_model, load_config
+from service.config import load_config
 from spherefast_warp import SphereFast
+from spherefast_warp.camera import load as load_camera
 
 
 @pytest.fixture(scope="module")
@@ -36,7 +37,7 @@ def calibs(tmp_path_factory):
 
 @pytest.fixture(scope="module")
 def reference(calibs):
-    return SphereFast(load_camera_model(calibs["front"]), device="cpu")
+    return SphereFast(load_camera(calibs["front"]), device="cpu")
 
 
 def test_published_frames_come_back_as_keypoints(calibs, reference, tmp_path):

@@ -3,8 +3,7 @@
 from __future__ import annotations
 
 import numpy as np
-
-from spherefast_warp.suppression import merge_mask, merge_positions
+from merge_reference import merge_mask, merge_positions
 
 
 def test_keeps_the_best_of_a_cluster_and_isolated_points():

@@ -11,13 +11,14 @@ README.md, "Wire format"):
 * **error replies**: a small JSON object ``{"code": ..., "message": ...}``.
 
 Every decoder validates its input before it allocates for it and raises
-:class:`CodecError` with a machine-readable :class:`ErrorCode`.
+:class:`CodecError` with a machine-readable :class:`ErrorCode` (an image that does not
+decode: :class:`ImageDecodeError`, which also carries a skip ``reason``). Raw pixels of
+every encoding go through the one decoder, :func:`decode_raw_image`.
 """
 
-from .errors import CodecError, ErrorCode, decode_error, encode_error
+from .errors import CodecError, ErrorCode, ImageDecodeError, decode_error, encode_error
 from .frames import (
     COMPRESSED_SCHEMA,
-    DEFAULT_MAX_PIXELS,
     RAW_SCHEMA,
     Frame,
     compressed_size_wh,
@@ -34,21 +35,25 @@ from .keypoints import (
     decode_keypoints,
     encode_keypoints,
 )
+from .raw_image import DEFAULT_MAX_PIXELS, RAW_ENCODINGS, decode_raw_image
 
 __all__ = [
     "COMPRESSED_SCHEMA",
     "DEFAULT_MAX_PIXELS",
     "KEYPOINT_FIELDS",
+    "RAW_ENCODINGS",
     "RAW_SCHEMA",
     "TIMING_FIELDS",
     "CodecError",
     "ErrorCode",
     "Frame",
+    "ImageDecodeError",
     "KeypointsMessage",
     "compressed_size_wh",
     "decode_error",
     "decode_frame",
     "decode_keypoints",
+    "decode_raw_image",
     "encode_compressed_frame",
     "encode_error",
     "encode_keypoints",

@@ -35,6 +35,28 @@ class CodecError(ValueError):
         self.message = message
 
 
+class ImageDecodeError(CodecError):
+    """An image (raw or compressed) that cannot be turned into an array.
+
+    Attributes:
+        reason: a short, stable key for counting skipped messages: ``"unknown-encoding"``,
+            ``"unknown-format"``, ``"bad-size"``, ``"too-large"``, ``"undecodable"`` or
+            ``"bad-message"``.
+        code: the wire's :class:`ErrorCode` for it (``unsupported_encoding`` for an
+            unknown encoding or format, ``too_large``, else ``bad_frame``).
+    """
+
+    _CODES = {
+        "unknown-encoding": ErrorCode.UNSUPPORTED_ENCODING,
+        "unknown-format": ErrorCode.UNSUPPORTED_ENCODING,
+        "too-large": ErrorCode.TOO_LARGE,
+    }
+
+    def __init__(self, reason: str, message: str) -> None:
+        super().__init__(self._CODES.get(reason, ErrorCode.BAD_FRAME), message)
+        self.reason = reason
+
+
 def encode_error(code: ErrorCode, message: str) -> bytes:
     """The payload of an error reply: ``{"code": "...", "message": "..."}`` (UTF-8 JSON)."""
     return json.dumps({"code": ErrorCode(code).value, "message": message}).encode()

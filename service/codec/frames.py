@@ -17,10 +17,13 @@ from foxglove_schemas_protobuf.RawImage_pb2 import RawImage
 from google.protobuf.message import DecodeError
 
 from .errors import CodecError, ErrorCode
-
-# Pixel cap for a decoded frame (a 8192 x 8192 image): a PNG of a few KB can claim
-# gigapixels, so compressed headers are checked against it before anything is decoded.
-DEFAULT_MAX_PIXELS = 1 << 26
+from .raw_image import (
+    DEFAULT_MAX_PIXELS,
+    RAW_ENCODINGS,
+    RawEncoding,
+    decode_raw_image,
+    raw_encoding,
+)
 
 FRAME_MAGIC = b"SFFR"
 FRAME_VERSION = 1
@@ -30,16 +33,6 @@ COMPRESSED_SCHEMA = "foxglove.CompressedImage"
 _KIND_TO_SCHEMA = {1: RAW_SCHEMA, 2: COMPRESSED_SCHEMA}
 _SCHEMA_TO_KIND = {v: k for k, v in _KIND_TO_SCHEMA.items()}
 
-# Raw encodings -> (channels, bytes per channel); rgb8 is swapped to the detector's BGR.
-_RAW_ENCODINGS = {
-    "mono8": (1, 1),
-    "8UC1": (1, 1),
-    "bgr8": (3, 1),
-    "rgb8": (3, 1),
-    "8UC3": (3, 1),
-    "mono16": (1, 2),
-    "16UC1": (1, 2),
-}
 _COMPRESSED_FORMATS = {"png": "png", "jpeg": "jpeg", "jpg": "jpeg"}
 _JPEG_SOF = {0xC0, 0xC1, 0xC2, 0xC3, 0xC5, 0xC6, 0xC7, 0xC9, 0xCA, 0xCB, 0xCD, 0xCE, 0xCF}
 
@@ -115,8 +108,10 @@ def encode_raw_frame(
     """Serialise an image as an enveloped ``foxglove.RawImage``.
 
     Args:
-        image: uint8 ``[H, W]`` (mono8), uint8 ``[H, W, 3]`` (BGR, or RGB with
-            ``encoding="rgb8"``) or uint16 ``[H, W]`` (mono16, little-endian).
+        image: uint8 ``[H, W]`` (mono8), uint8 ``[H, W, 3]`` (BGR) or uint16 ``[H, W]``
+            (mono16, little-endian); with ``encoding``, any layout of
+            :data:`~service.codec.raw_image.RAW_ENCODINGS` (``[H, W]`` for one sample per
+            pixel, ``[H, W, C]`` for C), e.g. ``rgb8`` or ``bayer_rggb8``.
         frame_id, sequence, stamp_ns: metadata echoed in the keypoints.
         encoding: override of the encoding inferred from the shape and dtype.
 
@@ -131,17 +126,26 @@ def encode_raw_frame(
     image = np.asarray(image)
     inferred = {(2, "uint8"): "mono8", (3, "uint8"): "bgr8", (2, "uint16"): "mono16"}
     enc = encoding or inferred.get((image.ndim, image.dtype.name))
-    if enc not in _RAW_ENCODINGS or (image.ndim == 3 and image.shape[2] != 3):
+    layout = raw_encoding(enc) if enc and enc.lower() in RAW_ENCODINGS else None
+    if layout is None or not _fits(image, layout):
         raise CodecError(
             ErrorCode.UNSUPPORTED_ENCODING,
             f"cannot send a {image.dtype} image of shape {image.shape} as {enc or 'raw'}",
         )
-    data = np.ascontiguousarray(image, dtype="<u2" if _RAW_ENCODINGS[enc][1] == 2 else np.uint8)
+    data = np.ascontiguousarray(image, dtype="<" + layout.dtype)
     msg = RawImage(frame_id=frame_id, width=image.shape[1], height=image.shape[0], encoding=enc)
     msg.step = data.strides[0]
     msg.data = data.tobytes()
     msg.timestamp.FromNanoseconds(int(stamp_ns))
     return wrap_frame_message(RAW_SCHEMA, msg.SerializeToString(), sequence=sequence)
+
+
+def _fits(image: np.ndarray, layout: RawEncoding) -> bool:
+    """Whether ``image``'s shape and dtype are ``layout``'s (the bytes need no conversion)."""
+    sample = np.dtype(layout.dtype)
+    if (image.dtype.kind, image.dtype.itemsize) != (sample.kind, sample.itemsize):
+        return False
+    return image.ndim == 2 if layout.samples == 1 else image.shape[2:] == (layout.samples,)
 
 
 def encode_compressed_frame(
@@ -176,7 +180,8 @@ def encode_compressed_frame(
 def decode_frame(payload: bytes, *, max_pixels: int = DEFAULT_MAX_PIXELS) -> Frame:
     """Decode an enveloped Foxglove image into a detector-ready uint8 image.
 
-    mono16 is scaled to 8 bits (``v >> 8``), rgb8 swapped to BGR, an alpha channel dropped.
+    Raw images go through :func:`~service.codec.raw_image.decode_raw_image` (every
+    encoding a camera driver emits); 16-bit PNGs are scaled to 8 bits (``v >> 8``).
 
     Args:
         payload: envelope + protobuf bytes, as published on ``spherefast/<camera>/image``.
@@ -195,7 +200,15 @@ def decode_frame(payload: bytes, *, max_pixels: int = DEFAULT_MAX_PIXELS) -> Fra
     except DecodeError as exc:
         raise CodecError(ErrorCode.BAD_FRAME, f"{schema} protobuf does not parse: {exc}") from exc
     if schema == RAW_SCHEMA:
-        image, encoding = _decode_raw(msg, max_pixels), msg.encoding
+        image = decode_raw_image(
+            msg.data,
+            width=msg.width,
+            height=msg.height,
+            encoding=msg.encoding,
+            step=msg.step,
+            max_pixels=max_pixels,
+        )
+        encoding = msg.encoding
     else:
         image, encoding = _decode_compressed(msg, max_pixels)
     return Frame(
@@ -216,35 +229,6 @@ def _check_pixels(width: int, height: int, max_pixels: int) -> None:
         raise CodecError(
             ErrorCode.TOO_LARGE, f"image is {width}x{height}, more than {max_pixels} pixels"
         )
-
-
-def _decode_raw(msg: RawImage, max_pixels: int) -> np.ndarray:
-    if msg.encoding not in _RAW_ENCODINGS:
-        raise CodecError(
-            ErrorCode.UNSUPPORTED_ENCODING,
-            f"raw encoding {msg.encoding!r} is not one of {sorted(_RAW_ENCODINGS)}",
-        )
-    w, h, step = msg.width, msg.height, msg.step
-    _check_pixels(w, h, max_pixels)
-    channels, depth = _RAW_ENCODINGS[msg.encoding]
-    row = w * channels * depth
-    if step < row:
-        raise CodecError(
-            ErrorCode.BAD_FRAME,
-            f"step {step} is less than a {msg.encoding} row of {w} px ({row} bytes)",
-        )
-    if len(msg.data) != step * h:
-        raise CodecError(
-            ErrorCode.BAD_FRAME,
-            f"data is {len(msg.data)} bytes but step x height is {step} x {h} = {step * h}",
-        )
-    rows = np.frombuffer(msg.data, np.uint8).reshape(h, step)[:, :row]
-    if depth == 2:
-        return (np.ascontiguousarray(rows).view("<u2") >> 8).astype(np.uint8)
-    image = rows.reshape(h, w, channels) if channels == 3 else rows
-    if msg.encoding == "rgb8":
-        image = image[..., ::-1]
-    return np.ascontiguousarray(image)
 
 
 def compressed_size_wh(data: bytes, fmt: str) -> tuple[int, int]:

@@ -1,4 +1,4 @@
-"""The camera-model interface every lens model implements.
+"""The camera-model interface every lens model implements, and the K-matrix base class.
 
 The sampling-ring LUT needs only two maps from a model: pixel -> unit bearing
 (:meth:`CameraModel.unproject`) and bearing -> pixel (:meth:`CameraModel.project`), each
@@ -11,6 +11,13 @@ Conventions shared by every model:
 * bearings are unit vectors ``[N, 3]`` in the OpenCV camera frame: x right, y down,
   z forward along the optical axis;
 * the incidence of a ray is its angle from the optical axis, in radians.
+
+Every parametric lens model (Kannala-Brandt, unified, double sphere, extended unified,
+pinhole) maps a unit bearing to a point ``m`` of a normalised plane and then applies the
+camera matrix ``K = [[fx, skew, cx], [0, fy, cy], [0, 0, 1]]``. The common part lives in
+:class:`KMatrixModel`: checks of K and the image size, the pixel <-> normalised maps, and
+the angular range (the model's closed-form limit, cut to the incidence of the image
+border, the widest angle a calibration can have data for).
 """
 
 from __future__ import annotations
@@ -143,3 +150,177 @@ class CameraModel(abc.ABC):
         p = self.params()
         kind = p.get("type", type(self).__name__)
         return f"<{type(self).__name__} {kind} {self.width}x{self.height}>"
+
+
+#: Largest |normalised residual| accepted from an iterative inverse (about 1e-8 px).
+INVERSE_TOLERANCE = 1e-11
+
+
+def check_finite(name: str, value: Any, low: float = -np.inf, high: float = np.inf) -> float:
+    """``value`` as a float in ``[low, high]``, or raise ``CalibrationError`` naming it."""
+    try:
+        v = float(value)
+    except (TypeError, ValueError) as exc:
+        raise CalibrationError(f"{name} must be a number, got {value!r}") from exc
+    if not np.isfinite(v):
+        raise CalibrationError(f"{name} must be finite, got {v}")
+    if not low <= v <= high:
+        raise CalibrationError(f"{name} = {v} is outside the plausible range [{low}, {high}]")
+    return v
+
+
+def smallest_positive_root(coeffs_ascending: list[float]) -> float:
+    """Smallest real root > 0 of a polynomial (ascending coefficients); inf if none."""
+    c = np.trim_zeros(np.asarray(coeffs_ascending, dtype=np.float64), "b")
+    if c.size < 2:
+        return float("inf")
+    roots = np.roots(c[::-1])
+    real = roots[np.abs(roots.imag) <= 1e-9 * np.maximum(1.0, np.abs(roots.real))].real
+    real = real[real > 0]
+    return float(real.min()) if real.size else float("inf")
+
+
+class KMatrixModel(CameraModel):
+    """A central lens model followed by the camera matrix K (base of the parametric models).
+
+    Subclasses implement the lens part in normalised coordinates: :meth:`_lift`,
+    :meth:`_project_unit`, :meth:`_incidence_limit`, :meth:`_axis_gain` and
+    :meth:`_lens_params`.
+
+    Args:
+        fx, fy: focal lengths, pixels (per unit of the normalised plane).
+        cx, cy: principal point (x = column, y = row), pixels.
+        size_hw: image (height, width) in pixels.
+        skew: ``K[0, 1]`` in pixels (0 for nearly every camera).
+
+    Raises:
+        CalibrationError: non-finite or implausible K, or a bad image size.
+    """
+
+    model_type: str = "kmatrix"
+
+    def __init__(
+        self,
+        fx: float,
+        fy: float,
+        cx: float,
+        cy: float,
+        size_hw: tuple[int, int],
+        skew: float = 0.0,
+    ) -> None:
+        try:
+            h, w = (int(v) for v in size_hw)
+            exact = all(float(v) == int(v) for v in size_hw)
+        except (TypeError, ValueError) as exc:
+            raise CalibrationError(f"size_hw must be two integers, got {size_hw!r}") from exc
+        if not exact or not (0 < h <= 65535 and 0 < w <= 65535):
+            raise CalibrationError(f"image size must be integers in 1..65535, got {size_hw}")
+        side = float(max(h, w))
+        self.fx = check_finite("fx", fx, 1e-3 * side, 1e3 * side)
+        self.fy = check_finite("fy", fy, 1e-3 * side, 1e3 * side)
+        if not 0.2 <= self.fx / self.fy <= 5.0:
+            raise CalibrationError(f"fx / fy = {self.fx / self.fy:.3f} is not a real camera")
+        self.cx = check_finite("cx", cx, -w, 2.0 * w)
+        self.cy = check_finite("cy", cy, -h, 2.0 * h)
+        self.skew = check_finite("skew", skew, -0.5 * self.fx, 0.5 * self.fx)
+        self.size_hw = (h, w)
+        self._max_incidence: float | None = None
+
+    # Lens hooks, in the normalised plane -------------------------------------------
+
+    @abc.abstractmethod
+    def _lift(self, m: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Normalised points ``[N, 2]`` -> (unit bearings ``[N, 3]``, model-valid ``[N]``)."""
+
+    @abc.abstractmethod
+    def _project_unit(self, b: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Unit bearings ``[N, 3]`` -> (normalised points ``[N, 2]``, model-valid ``[N]``)."""
+
+    @abc.abstractmethod
+    def _incidence_limit(self) -> float:
+        """The model's own largest valid incidence (radians), from its closed form."""
+
+    @abc.abstractmethod
+    def _axis_gain(self) -> float:
+        """d|m|/d(incidence) at the optical axis (1 for KB, 1 / (1 + xi) for unified)."""
+
+    @abc.abstractmethod
+    def _lens_params(self) -> dict[str, Any]:
+        """The lens parameters (everything but K and the size), JSON-serialisable."""
+
+    # Shared maps ---------------------------------------------------------------------
+
+    def _to_normalised(self, p: np.ndarray) -> np.ndarray:
+        my = (p[:, 1] - self.cy) / self.fy
+        mx = (p[:, 0] - self.cx - self.skew * my) / self.fx
+        return np.stack([mx, my], axis=1)
+
+    def _to_pixels(self, m: np.ndarray) -> np.ndarray:
+        x = self.fx * m[:, 0] + self.skew * m[:, 1] + self.cx
+        y = self.fy * m[:, 1] + self.cy
+        return np.stack([x, y], axis=1)
+
+    @property
+    def principal_point_xy(self) -> tuple[float, float]:
+        return (self.cx, self.cy)
+
+    @property
+    def focal_px(self) -> float:
+        return float(np.sqrt(self.fx * self.fy) * self._axis_gain())
+
+    @property
+    def max_incidence(self) -> float:
+        """The model's limit, cut to the widest incidence seen on the image border."""
+        if self._max_incidence is None:
+            limit = float(self._incidence_limit())
+            h, w = self.size_hw
+            n = max(h, w) + 1
+            xs, ys = np.linspace(-0.5, w - 0.5, n), np.linspace(-0.5, h - 0.5, n)
+            border = np.concatenate(
+                [
+                    np.stack([xs, np.full(n, -0.5)], 1),
+                    np.stack([xs, np.full(n, h - 0.5)], 1),
+                    np.stack([np.full(n, -0.5), ys], 1),
+                    np.stack([np.full(n, w - 0.5), ys], 1),
+                ]
+            )
+            b, ok = self._lift(self._to_normalised(border))
+            theta = np.arctan2(np.hypot(b[:, 0], b[:, 1]), b[:, 2])
+            ok &= np.isfinite(theta)
+            self._max_incidence = limit if not ok.all() else min(limit, float(theta.max()))
+        return self._max_incidence
+
+    def unproject(self, pixels_xy: Any) -> tuple[np.ndarray, np.ndarray]:
+        """Pixels (x = column, y = row) -> unit bearings (OpenCV frame), validity mask."""
+        p = as_points(pixels_xy, 2, "pixels_xy")
+        with np.errstate(invalid="ignore", divide="ignore", over="ignore"):
+            b, ok = self._lift(self._to_normalised(p))
+            theta = np.arctan2(np.hypot(b[:, 0], b[:, 1]), b[:, 2])
+        ok = ok & np.isfinite(theta) & (theta <= self.max_incidence + 1e-12)
+        return b, ok
+
+    def project(self, bearings: Any) -> tuple[np.ndarray, np.ndarray]:
+        """Bearings (OpenCV frame, any length > 0) -> pixels (x, y), validity mask."""
+        b = as_points(bearings, 3, "bearings")
+        norm = np.linalg.norm(b, axis=1)
+        good = np.isfinite(norm) & (norm > 0)
+        unit = b / np.where(good, norm, 1.0)[:, None]
+        unit[~good] = (0.0, 0.0, 1.0)
+        with np.errstate(invalid="ignore", divide="ignore", over="ignore"):
+            m, ok = self._project_unit(unit)
+            pixels = self._to_pixels(m)
+        theta = np.arctan2(np.hypot(unit[:, 0], unit[:, 1]), unit[:, 2])
+        ok = ok & good & (theta <= self.max_incidence + 1e-12) & np.isfinite(pixels).all(1)
+        return pixels, ok
+
+    def params(self) -> dict[str, Any]:
+        return {
+            "type": self.model_type,
+            "fx": self.fx,
+            "fy": self.fy,
+            "cx": self.cx,
+            "cy": self.cy,
+            "skew": self.skew,
+            **self._lens_params(),
+            "size_hw": list(self.size_hw),
+        }

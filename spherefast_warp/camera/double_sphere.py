@@ -22,7 +22,7 @@ from typing import Any
 
 import numpy as np
 
-from .pinhole_radtan import KMatrixModel, check_finite
+from .base import KMatrixModel, check_finite
 
 
 class DoubleSphereModel(KMatrixModel):

@@ -18,7 +18,7 @@ from typing import Any
 import numpy as np
 
 from ..errors import CalibrationError
-from .pinhole_radtan import INVERSE_TOLERANCE, KMatrixModel, check_finite, smallest_positive_root
+from .base import INVERSE_TOLERANCE, KMatrixModel, check_finite, smallest_positive_root
 
 
 class KannalaBrandtModel(KMatrixModel):

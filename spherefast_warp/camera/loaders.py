@@ -11,7 +11,9 @@ Formats (detected by extension and content, see :data:`KNOWN_FORMATS`):
 * Kalibr camchain YAML (``cam0``...: pinhole-radtan, pinhole-equidistant, pinhole-none,
   omni-none, omni-radtan, ds-none, eucm-none).
 * Basalt calibration JSON (``value0.intrinsics``: ds, kb4, eucm, ucm, pinhole).
-* OCamCalib ``calib_results.txt``.
+* OCamCalib ``calib_results.txt``, and the toolbox's MATLAB calibration exported as JSON
+  (``calibration_and_corners.json`` of the OCamCalib sample sets: ``calibrations`` ->
+  ``ocam_model_matlab`` with ``ss``, 1-based ``xc`` / ``yc``, ``c d e``, the size).
 * spherefast's own JSON: a model's :meth:`~CameraModel.params` (``type``, ``size_hw``...),
   as the MCAP metadata and the service store it.
 
@@ -47,9 +49,13 @@ KNOWN_FORMATS = (
     "omni-radtan, ds-none, eucm-none)",
     "Basalt calibration JSON (ds, kb4, eucm, ucm, pinhole)",
     "OCamCalib calib_results.txt",
+    "OCamCalib toolbox JSON (calibrations -> ocam_model_matlab)",
     "spherefast params() JSON (type, size_hw, ...)",
 )
 _MAX_BYTES = 4 << 20
+#: The calibration of a toolbox JSON file read by default: the one with the toolbox's
+#: sub-pixel corners (the README's results and the evaluation use it).
+TOOLBOX_CALIBRATION = "CalibData_ALL2"
 _ALIASES = {
     "K": ("K", "camera_matrix", "cameraMatrix", "intrinsic_matrix", "mtx"),
     "D": ("D", "distortion_coefficients", "dist_coeffs", "distCoeffs", "dist", "distortion"),
@@ -69,7 +75,8 @@ def load(path: str | os.PathLike[str], *, camera: int | str = 0) -> CameraModel:
     Args:
         path: the calibration file.
         camera: which camera of a multi-camera file (Kalibr camchain, Basalt): an index,
-            or a Kalibr key such as ``"cam1"``.
+            or a Kalibr key such as ``"cam1"``; in an OCamCalib toolbox JSON, the start of
+            a calibration's name (default: :data:`TOOLBOX_CALIBRATION`).
 
     Returns:
         The camera model the file describes.
@@ -234,6 +241,8 @@ def _from_mapping(data: Any, camera: int | str) -> CameraModel:
         raise CalibrationError(f"the top level is a {type(data).__name__}, not a mapping")
     if "type" in data and "size_hw" in data:
         return from_params(data)
+    if isinstance(data.get("calibrations"), dict):
+        return _toolbox(data["calibrations"], camera)
     if isinstance(data.get("value0"), dict) and "intrinsics" in data["value0"]:
         return _basalt(data["value0"], camera)
     if any(isinstance(v, dict) and "camera_model" in v for v in data.values()):
@@ -356,6 +365,32 @@ def _kalibr(data: dict[str, Any], camera: int | str) -> CameraModel:
         alpha, beta = intr[:2]
         return EUCMModel(*intr[2:], alpha, beta, size)
     raise CalibrationError(f"Kalibr model {combo!r} of {key} is not supported; {KNOWN_FORMATS[2]}")
+
+
+def _toolbox(calibrations: dict[str, Any], camera: int | str) -> CameraModel:
+    """An OCamCalib toolbox JSON export: one camera, possibly several calibrations of it."""
+    prefix = camera if isinstance(camera, str) else TOOLBOX_CALIBRATION
+    if isinstance(camera, int) and camera != 0:
+        raise CalibrationError(f"a toolbox JSON holds one camera; camera {camera} asked")
+    names = sorted(calibrations)
+    found = [n for n in names if n.startswith(prefix)]
+    if not found and len(names) == 1 and isinstance(camera, int):
+        found = names
+    if len(found) != 1:
+        raise CalibrationError(
+            f"{len(found)} calibrations named {prefix!r}...; the file has {names}"
+        )
+    entry = calibrations[found[0]]
+    m = entry.get("ocam_model_matlab") if isinstance(entry, dict) else None
+    if not isinstance(m, dict):
+        raise CalibrationError(f"calibration {found[0]!r} has no ocam_model_matlab")
+    try:
+        w, h = _integers([m["width"], m["height"]], "width/height")
+        ss = _floats(m["ss"], "ss")
+        xc, yc, c, d, e = _floats([m[k] for k in ("xc", "yc", "c", "d", "e")], "xc/yc/c/d/e")
+    except KeyError as exc:
+        raise CalibrationError(f"ocam_model_matlab of {found[0]!r} lacks {exc}") from exc
+    return OCamModel.from_matlab(ss, xc, yc, c, d, e, w, h)
 
 
 def _basalt(value0: dict[str, Any], camera: int | str) -> CameraModel:

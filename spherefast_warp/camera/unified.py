@@ -21,9 +21,8 @@ from typing import Any
 import numpy as np
 
 from ..errors import CalibrationError
+from .base import KMatrixModel, check_finite
 from .pinhole_radtan import (
-    KMatrixModel,
-    check_finite,
     check_radtan,
     radtan_distort,
     radtan_monotonic_radius,

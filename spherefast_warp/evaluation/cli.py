@@ -34,8 +34,13 @@ FULL_DETECTORS = (
 )
 
 
-def _add(sub: argparse._SubParsersAction) -> None:
-    p = sub.add_parser("eval", help="measure detection quality: ours vs planar FAST")
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    """Flags of ``spherefast eval`` (registered in :data:`spherefast_warp.cli.COMMANDS`).
+
+    The detectors are fixed configurations (:data:`QUICK_DETECTORS`,
+    :data:`FULL_DETECTORS`) swept over thresholds and arc lengths, so the single-detector
+    flags of ``DetectorConfig`` do not apply here.
+    """
     p.add_argument("--quick", action="store_true", help="the < 2 minute subset")
     p.add_argument("--out", default="eval_out", help="output folder (tables, CSV, plots)")
     p.add_argument("--thresholds", type=int, nargs="+", default=[25])
@@ -47,7 +52,7 @@ def _add(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--lenses", nargs="+", help="only these lenses or lens classes")
 
 
-def _run(a: argparse.Namespace) -> int:
+def run(a: argparse.Namespace) -> int:
     out = Path(a.out)
     out.mkdir(parents=True, exist_ok=True)
     specs = QUICK_DETECTORS if a.quick else FULL_DETECTORS
@@ -86,7 +91,3 @@ def _run(a: argparse.Namespace) -> int:
         f"in {time.perf_counter() - t0:.0f} s; targets {'all met' if ok else 'NOT all met'}"
     )
     return 0
-
-
-def register(commands: dict) -> None:
-    commands["eval"] = (_add, _run)

@@ -22,12 +22,13 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from ..camera import CameraModel, EquidistantModel, OCamModel
+from ..camera import CameraModel, EquidistantModel, OCamModel, load
+from ..camera.loaders import TOOLBOX_CALIBRATION
 from ..errors import ParameterError
 
 #: The toolbox sets and their lens class.
 TOOLBOX_SETS: dict[str, str] = {"Fisheye2": "fisheye", "KaidanOmni": "catadioptric"}
-_CALIBRATION = "CalibData_ALL2"
+_CALIBRATION = TOOLBOX_CALIBRATION
 
 
 def shared_datasets_dir() -> Path | None:
@@ -154,9 +155,9 @@ class ToolboxSet:
 def load_toolbox_set(name: str, root: Path | None = None) -> ToolboxSet:
     """Load ``ocamcalib-toolbox-samples/<name>`` (``"Fisheye2"`` or ``"KaidanOmni"``).
 
-    Uses calibration ``CalibData_ALL2`` (sub-pixel corners): the model is built with
-    :meth:`OCamModel.from_matlab` (its 1-based centre made 0-based) and corners become
-    0-based on iteration.
+    Uses calibration ``CalibData_ALL2`` (sub-pixel corners): the model is read by
+    :func:`spherefast_warp.camera.load` (:meth:`OCamModel.from_matlab`: the 1-based centre
+    made 0-based) and corners become 0-based on iteration.
 
     Raises:
         ParameterError: an unknown set name.
@@ -173,12 +174,11 @@ def load_toolbox_set(name: str, root: Path | None = None) -> ToolboxSet:
     folder = None if root is None else root / "ocamcalib-toolbox-samples" / name
     if folder is None or not (folder / "calibration_and_corners.json").is_file():
         raise FileNotFoundError(f"toolbox set {name} not found (looked in {folder})")
-    data = json.loads((folder / "calibration_and_corners.json").read_text())
+    path = folder / "calibration_and_corners.json"
+    model = load(path, camera=_CALIBRATION)
+    assert isinstance(model, OCamModel)  # what the loader makes of a toolbox file
+    data = json.loads(path.read_text())
     calib = next(v for k, v in data["calibrations"].items() if k.startswith(_CALIBRATION))
-    m = calib["ocam_model_matlab"]
-    model = OCamModel.from_matlab(
-        m["ss"], m["xc"], m["yc"], m["c"], m["d"], m["e"], int(m["width"]), int(m["height"])
-    )
     board = np.stack(
         [np.asarray(calib["board_points_Xt"], float), np.asarray(calib["board_points_Yt"], float)],
         axis=1,

@@ -13,20 +13,23 @@ import cv2
 import numpy as np
 
 from ..camera.base import CameraModel
-from ..config import auto_ring
+from ..config import DetectorConfig, RingSpec
 from ..detector import SphereFast
-from ..lut import RingLUT, build_lut
+from ..ring import RingLUT, build_lut
 
 # Ring tables are shared by every configuration of a comparison that uses the same
-# camera, ring, radius and mask: building them dominates the suite's run time otherwise.
-# The entry keeps the model and mask alive, so their ids cannot be reused by others.
+# camera, ring table (DetectorConfig.ring_spec) and mask: building them dominates the
+# suite's run time otherwise. The entry keeps the model and mask alive, so their ids
+# cannot be reused by others.
 _LUTS: dict[tuple, tuple[CameraModel, np.ndarray | None, RingLUT]] = {}
 
 
-def shared_lut(model: CameraModel, ring: str, rc: float, mask: np.ndarray | None) -> RingLUT:
-    key = (id(model), ring, float(rc), None if mask is None else id(mask))
+def shared_lut(model: CameraModel, spec: RingSpec, mask: np.ndarray | None) -> RingLUT:
+    key = (id(model), spec, None if mask is None else id(mask))
     if key not in _LUTS:
-        _LUTS[key] = (model, mask, build_lut(model, ring=ring, rc=rc, mask=mask))
+        lut = build_lut(model, ring=spec.ring, rc=spec.rc, k=spec.k, mask=mask,
+                        layout=spec.layout)  # fmt: skip
+        _LUTS[key] = (model, mask, lut)
     return _LUTS[key][2]
 
 
@@ -90,31 +93,15 @@ class DetectorSpec:
 
             opencv.radius_px = np.asarray(3.0)  # type: ignore[attr-defined]
             return opencv
-        if self.ring == "default":
-            ring, rc = auto_ring(n)
-            det = SphereFast(
-                model,
-                threshold=threshold,
-                n=n,
-                mask=mask,
-                max_keypoints=1_000_000,
-                lut=shared_lut(model, ring, rc, mask),
-            )  # the default's own ring
+        if self.ring == "default":  # the detector's own ring, rc, apex shift and merge
+            config = DetectorConfig(threshold=threshold, n=n, max_keypoints=1_000_000)
         else:
             ring = self.ring or "planar"
-            rc = self.rc(n) if ring != "planar" else 3.0
-            det = SphereFast(
-                model,
-                threshold=threshold,
-                n=n,
-                ring=ring,
-                rc=rc,
-                apex_shift=self.apex_shift,
-                merge=self.merge,
-                mask=mask,
-                max_keypoints=1_000_000,
-                lut=shared_lut(model, ring, rc, mask),
-            )
+            config = DetectorConfig(ring=ring, rc=self.rc(n) if ring != "planar" else None,
+                                    threshold=threshold, n=n, apex_shift=self.apex_shift,
+                                    merge=self.merge, max_keypoints=1_000_000)  # fmt: skip
+        lut = shared_lut(model, config.ring_spec(), mask)
+        det = SphereFast(model, config, mask=mask, lut=lut)
 
         def ours(image: np.ndarray) -> Detections:
             k = det.detect(image)

@@ -1,10 +1,11 @@
-"""3x3 non-maximum suppression and compaction of surviving corners.
+"""3x3 non-maximum suppression, apex shift and compaction of surviving corners.
 
 Suppression is OpenCV's: a corner survives when its score is strictly greater than all
 8 neighbours' (non-corners count as 0), so equal-score plateaus vanish as in OpenCV.
-Survivors are appended through an atomic counter; the buffer holds every possible
-survivor (with NMS no two are adjacent), and ordering is made deterministic on the host.
-Like the score kernel, a thread scans ``span`` pixels of a row.
+Survivors are appended to their row band's slots of the candidate list (see
+:mod:`spherefast_warp.kernels.frame`); their order there is arbitrary: every later step
+orders by (score, row, column), never by slot. Like the score kernel, a thread scans
+``span`` pixels of a row.
 """
 
 from __future__ import annotations
@@ -13,12 +14,29 @@ import functools
 
 import warp as wp
 
-from .segment_test import LAYOUTS, longest_run, ring_point, ring_words
+from .fast import longest_run
+from .frame import FrameParams
+from .sampling import LAYOUTS, RingTable, ring_point, ring_words
+
+
+@wp.func
+def is_local_max(scores: wp.array2d(dtype=wp.int32), x: int, y: int, s: int) -> bool:
+    """True when ``s`` is strictly greater than the score of each of the 8 neighbours."""
+    h = scores.shape[0]
+    w = scores.shape[1]
+    for dy in range(-1, 2):
+        for dx in range(-1, 2):
+            yy = y + dy
+            xx = x + dx
+            if (dx != 0 or dy != 0) and yy >= 0 and yy < h and xx >= 0 and xx < w:
+                if scores[yy, xx] >= s:
+                    return False
+    return True
 
 
 @functools.cache
 def nms_kernel(layout: str) -> wp.Kernel:
-    """Keep local maxima; write (x, y, score_fp) and the apex-shifted position (x, y).
+    """Keep local maxima; append (x, y, score) and the apex-shifted position (x, y).
 
     The apex shift moves a corner from its pixel towards the ring point in the middle of
     its passing arc by ``apex_shift`` times that point's offset: FAST fires beside a
@@ -30,64 +48,49 @@ def nms_kernel(layout: str) -> wp.Kernel:
     def nms_compact(
         scores: wp.array2d(dtype=wp.int32),
         arcs: wp.array2d(dtype=wp.int32),
-        lut: wp.array2d(dtype=wp.int32),
-        table: wp.array2d(dtype=wp.float32),
-        frame: wp.array(dtype=wp.float32),
-        nonmax: int,
-        apex_shift: float,
+        ring: RingTable,
+        params: wp.array(dtype=FrameParams),
         row0: int,
         span: int,
+        band: int,
+        base: wp.array(dtype=wp.int32),
         count: wp.array(dtype=wp.int32),
-        out_int: wp.array2d(dtype=wp.int32),
-        out_xy: wp.array2d(dtype=wp.float32),
+        cand_pix: wp.array(dtype=wp.vec3i),
+        cand_xy: wp.array(dtype=wp.vec2),
     ):
         i, j = wp.tid()
         y = row0 + i
-        h = scores.shape[0]
         w = scores.shape[1]
-        xa = j * span
-        xb = wp.min(xa + span, w)
-        for x in range(xa, xb):
+        fp = params[0]
+        limit = cand_pix.shape[0]
+        if band + 1 < base.shape[0]:
+            limit = base[band + 1]
+        for x in range(j * span, wp.min(j * span + span, w)):
             s = scores[y, x]
             if s <= 0:
                 continue
-            keep = True
-            if nonmax != 0:
-                for dy in range(-1, 2):
-                    for dx in range(-1, 2):
-                        yy = y + dy
-                        xx = x + dx
-                        if (dx != 0 or dy != 0) and yy >= 0 and yy < h and xx >= 0 and xx < w:
-                            if scores[yy, xx] >= s:
-                                keep = False
-            if not keep:
+            if fp.nonmax != 0 and not is_local_max(scores, x, y, s):
                 continue
-            slot = wp.atomic_add(count, 0, 1)
-            if slot >= out_int.shape[0]:
-                continue
-            out_int[slot, 0] = x
-            out_int[slot, 1] = y
-            out_int[slot, 2] = s
-            fx = float(x)
-            fy = float(y)
+            slot = base[band] + wp.atomic_add(count, band, 1)
+            if slot >= limit:
+                continue  # cannot happen: a band's slots hold all of its pixels
+            cand_pix[slot] = wp.vec3i(x, y, s)
+            pos = wp.vec2(float(x), float(y))
             arc = wp.int32(-1)
-            if apex_shift != 0.0:
+            if fp.apex_shift != 0.0:
                 arc = longest_run(arcs[y, x])
             if arc >= 0:
-                words = ring_words(mode, lut, table, frame, x, y, w)
-                p = words[0]
-                t = words[1]
-                m0 = words[2]
-                m1 = words[3]
+                words = ring_words(wp.static(mode), ring, x, y, w)
                 k0 = (arc >> 1) & 15
                 k1 = k0
                 if (arc & 1) == 1:
                     k1 = (k0 + 1) & 15
-                a = ring_point(mode, lut, p, t, m0, m1, k0)
-                b = ring_point(mode, lut, p, t, m0, m1, k1)
-                fx = fx + apex_shift * (0.5 * float(a[0] + b[0]) / 256.0)
-                fy = fy + apex_shift * (0.5 * float(a[1] + b[1]) / 256.0)
-            out_xy[slot, 0] = fx
-            out_xy[slot, 1] = fy
+                a = ring_point(wp.static(mode), ring, words, k0)
+                b = ring_point(wp.static(mode), ring, words, k1)
+                pos = wp.vec2(
+                    pos[0] + fp.apex_shift * (0.5 * float(a[0] + b[0]) / 256.0),
+                    pos[1] + fp.apex_shift * (0.5 * float(a[1] + b[1]) / 256.0),
+                )
+            cand_xy[slot] = pos
 
     return nms_compact

@@ -1,4 +1,4 @@
-"""Fixed-point ring geometry and bilinear sampling (see :mod:`spherefast_warp.lut`).
+"""Fixed-point ring geometry and bilinear sampling (see :mod:`spherefast_warp.ring.layouts`).
 
 Every layout ends in the same integer ring offsets ``(dx_q, dy_q)`` in 1/256 pixel, so
 the bilinear sample is an exact integer on CPU, CUDA and in the NumPy reference:
@@ -13,15 +13,9 @@ the bilinear sample is an exact integer on CPU, CUDA and in the NumPy reference:
 
 from __future__ import annotations
 
-import numpy as np
 import warp as wp
 
-from ..rings import RING_ANGLES
-
-#: Q14 fixed-point cosine / sine of the 16 ring angles (exact integers, shared with the
-#: NumPy reference through :mod:`spherefast_warp.lut`).
-RING_COS_Q14 = np.rint(16384 * np.cos(RING_ANGLES)).astype(np.int64)
-RING_SIN_Q14 = np.rint(16384 * np.sin(RING_ANGLES)).astype(np.int64)
+from ..ring import RING_COS_Q14, RING_SIN_Q14
 
 vec16i = wp.types.vector(length=16, dtype=wp.int32)
 _COS = vec16i(*[int(v) for v in RING_COS_Q14])
@@ -60,7 +54,7 @@ def pack_pair(a: int, b: int) -> int:
 def radial_words(
     table: wp.array2d(dtype=wp.float32), frame: wp.array(dtype=wp.float32), x: int, y: int
 ) -> wp.vec3i:
-    """Affine words of pixel (x, y) from the radial ring table (see ``lut_radial``)."""
+    """Affine words of pixel (x, y) from the radial ring table (see :mod:`spherefast_warp.ring.radial`)."""
     px = float(x) - frame[0]
     py = float(y) - frame[1]
     u = frame[2] * px + frame[3] * py
@@ -135,3 +129,64 @@ def ring_sample(img: wp.array2d(dtype=wp.uint8), x: int, y: int, dxq: int, dyq: 
     gy = 256 - fy
     acc = gy * (gx * i00 + fx * i01) + fy * (gx * i10 + fx * i11)
     return (acc + 128) >> 8
+
+
+@wp.struct
+class RingTable:
+    """Where every pixel's ring lies, on the device: one argument for the three arrays.
+
+    ``lut`` holds the layout's packed words (``[1, 16]`` uniform, ``[H*W, 3]`` affine,
+    ``[H*W, 16]`` exact, unused for radial); ``table`` and ``frame`` are the radial table
+    and its 12 frame constants (placeholders for the other layouts).
+    """
+
+    lut: wp.array2d(dtype=wp.int32)
+    table: wp.array2d(dtype=wp.float32)
+    frame: wp.array(dtype=wp.float32)
+
+
+#: Ring layouts (see :mod:`spherefast_warp.ring`), as compile-time kernel constants.
+LAYOUTS = {"uniform": 0, "exact": 1, "affine": 2, "radial": 3}
+
+
+@wp.func
+def ring_words(layout: int, ring: RingTable, x: int, y: int, w: int) -> wp.vec4i:
+    """Where pixel (x, y)'s ring is: (table row p, affine words t, m0, m1) for ``layout``.
+
+    ``layout`` is a literal (a kernel's compile-time constant): the other branches fold away.
+    """
+    p = wp.int32(0)
+    t = wp.int32(0)
+    m0 = wp.int32(0)
+    m1 = wp.int32(0)
+    if layout == 1 or layout == 2:
+        p = y * w + x
+    if layout == 2:
+        t = ring.lut[p, 0]
+        m0 = ring.lut[p, 1]
+        m1 = ring.lut[p, 2]
+    if layout == 3:
+        words = radial_words(ring.table, ring.frame, x, y)
+        t = words[0]
+        m0 = words[1]
+        m1 = words[2]
+    return wp.vec4i(p, t, m0, m1)
+
+
+@wp.func
+def ring_point(layout: int, ring: RingTable, words: wp.vec4i, k: int) -> wp.vec2i:
+    """Fixed-point offset (dx_q, dy_q) of ring point ``k`` of the ring at ``words``."""
+    if layout < 2:
+        q = ring.lut[words[0], k]
+        return wp.vec2i(lo16(q), hi16(q))
+    return affine_point(words[1], words[2], words[3], k)
+
+
+@wp.func
+def sample_point(
+    layout: int, ring: RingTable, words: wp.vec4i, img: wp.array2d(dtype=wp.uint8),
+    x: int, y: int, k: int,
+) -> int:  # fmt: skip
+    """Bilinear sample (1/256 units) of ring point ``k`` around pixel (x, y)."""
+    q = ring_point(layout, ring, words, k)
+    return ring_sample(img, x, y, q[0], q[1])

@@ -1,4 +1,4 @@
-"""Sampling-ring geometries: where the 16 FAST samples of each pixel lie.
+"""Sampling-ring geometries: where the 16 FAST samples of each pixel lie (float64).
 
 A ring mode is a function ``(model, centres_xy[N, 2], rc, k) -> (ring_xy[N, 16, 2], ok[N])``
 that returns the 16 sample positions (absolute pixel coordinates) around each centre, in
@@ -10,6 +10,9 @@ Images": the pixel is lifted to its bearing, 16 points are placed on the cone of
 radius ``alpha`` around it, and projected back through the lens model. ``alpha = r / f0``
 with ``f0`` the lens's pixels-per-radian at the optical axis, so ``r`` is a radius in
 centre-equivalent pixels (at the image centre the ring is the classic 3-px circle).
+
+Every stored layout starts from a ring's least-squares affine form ``t + M (cos a_k,
+sin a_k)`` (:func:`fit_affine`), which lives here beside the angles ``a_k`` it uses.
 """
 
 from __future__ import annotations
@@ -19,17 +22,22 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .camera.base import CameraModel
+from ..camera.base import CameraModel
 
 #: OpenCV's radius-3 Bresenham circle (dx, dy), in OpenCV's order (Rosten & Drummond 2006).
-PLANAR_OFFSETS = np.array(
-    [[0, 3], [1, 3], [2, 2], [3, 1], [3, 0], [3, -1], [2, -2], [1, -3],
-     [0, -3], [-1, -3], [-2, -2], [-3, -1], [-3, 0], [-3, 1], [-2, 2], [-1, 3]],
-    dtype=np.float64,
-)  # fmt: skip
+PLANAR_OFFSETS = np.stack(
+    [
+        [0, 1, 2, 3, 3, 3, 2, 1, 0, -1, -2, -3, -3, -3, -2, -1],  # dx
+        [3, 3, 2, 1, 0, -1, -2, -3, -3, -3, -2, -1, 0, 1, 2, 3],  # dy
+    ],
+    axis=1,
+).astype(np.float64)
 
 #: Angle of each ring point, matching PLANAR_OFFSETS' order (x right, y down).
 RING_ANGLES = np.pi / 2 - 2 * np.pi * np.arange(16) / 16
+
+_COS = np.cos(RING_ANGLES)
+_SIN = np.sin(RING_ANGLES)
 
 RingFn = Callable[[CameraModel, np.ndarray, float, float], tuple[np.ndarray, np.ndarray]]
 
@@ -76,8 +84,8 @@ def sphere_ring(bearings: np.ndarray, alpha: np.ndarray) -> np.ndarray:
     ca = np.cos(alpha)[:, None]
     v = np.stack(
         [
-            sa * np.cos(RING_ANGLES)[None, :],
-            sa * np.sin(RING_ANGLES)[None, :],
+            sa * _COS[None, :],
+            sa * _SIN[None, :],
             np.broadcast_to(ca, (len(alpha), 16)),
         ],
         axis=-1,
@@ -88,6 +96,24 @@ def sphere_ring(bearings: np.ndarray, alpha: np.ndarray) -> np.ndarray:
     wxv = np.cross(w, v)
     out = v + wxv + np.cross(w, wxv) / np.maximum(1.0 + c, 1e-12)
     return out / np.linalg.norm(out, axis=-1, keepdims=True)
+
+
+def fit_affine(offsets: np.ndarray) -> np.ndarray:
+    """Least-squares ``t + M c_k`` fit of ``[N, 16, 2]`` ring offsets.
+
+    Returns ``[N, 6]`` float64 ``(tx, ty, m00, m10, m01, m11)``: with 16 equally spaced
+    angles the fit is the mean plus the first Fourier harmonic.
+    """
+    t = offsets.mean(axis=1)
+    m0 = (offsets * _COS[None, :, None]).sum(axis=1) / 8.0
+    m1 = (offsets * _SIN[None, :, None]).sum(axis=1) / 8.0
+    return np.concatenate([t, m0, m1], axis=1)
+
+
+def affine_ring(params: np.ndarray) -> np.ndarray:
+    """``[N, 6]`` affine parameters -> ``[N, 16, 2]`` float ring offsets."""
+    t, m0, m1 = params[:, None, 0:2], params[:, None, 2:4], params[:, None, 4:6]
+    return t + m0 * _COS[None, :, None] + m1 * _SIN[None, :, None]
 
 
 def _project_ring(model: CameraModel, centres: np.ndarray, alpha: np.ndarray):
@@ -112,7 +138,7 @@ def _planar(model, centres, rc, k):
 
 @register_ring("circle", uniform=True, doc="a perfect radius-rc image circle, bilinear")
 def _circle(model, centres, rc, k):
-    offs = rc * np.stack([np.cos(RING_ANGLES), np.sin(RING_ANGLES)], axis=1)
+    offs = rc * np.stack([_COS, _SIN], axis=1)
     return centres[:, None, :] + offs[None, :, :], np.ones(len(centres), dtype=bool)
 
 

@@ -1,8 +1,10 @@
 """The loopback rig: free ports, endpoints, a router-mode session, two demo cameras and
 seeded noise frames.
 
-Used by the tests, ``spherefast-service bench``, the load test and the scale-out benchmark,
-which all run Zenoh peers on explicit 127.0.0.1 endpoints with multicast scouting off.
+Used by the service tests, the load test and the scale-out benchmark (``benchmarks/``
+puts this folder on ``sys.path``), which all run Zenoh peers on explicit 127.0.0.1
+endpoints with multicast scouting off. Not part of the installed packages. The noise
+frames are ``spherefast-service bench``'s own (:func:`service.bench.noise_frame`).
 """
 
 from __future__ import annotations
@@ -11,11 +13,19 @@ import json
 import socket
 from pathlib import Path
 
-import cv2
-import numpy as np
 import zenoh
 
+from service.bench import noise_frame
 from spherefast_warp import EquidistantModel, OCamModel
+
+__all__ = [
+    "DEMO_CAMERAS_HW",
+    "endpoint",
+    "free_port",
+    "noise_frame",
+    "router_session",
+    "write_demo_cameras",
+]
 
 #: The demo cameras' image sizes (height, width): an OCamCalib "front", an equidistant "rear".
 DEMO_CAMERAS_HW = {"front": (240, 320), "rear": (256, 288)}
@@ -56,10 +66,3 @@ def write_demo_cameras(folder: Path) -> dict[str, Path]:
     (folder / "front.txt").write_text(ocam.to_text())
     (folder / "rear.json").write_text(json.dumps(equi.params()))
     return {"front": folder / "front.txt", "rear": folder / "rear.json"}
-
-
-def noise_frame(size_hw: tuple[int, int], seed: int) -> np.ndarray:
-    """Seeded blurred noise as ``[H, W]`` uint8: hundreds to thousands of corners."""
-    rng = np.random.default_rng(seed)
-    img = cv2.GaussianBlur(rng.uniform(0, 255, size_hw).astype(np.float32), (0, 0), 1.5)
-    return cv2.normalize(img, None, 0, 255, cv2.NORM_MINMAX).astype(np.uint8)

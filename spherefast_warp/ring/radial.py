@@ -5,7 +5,7 @@ polynomial depends only on the radius before the affine stretch (Scaramuzza's
 OCamCalib), and the equidistant, Kannala-Brandt, unified / EUCM / double-sphere models
 depend only on it after scaling by (fx, fy). The sphere rings of the 2010 ETH ASL report
 inherit the symmetry: rotating a pixel about the principal point (in the sensor plane)
-rotates its ring. So the ring's affine parameters (see :mod:`spherefast_warp.lut`) are
+rotates its ring. So the ring's affine parameters (:func:`.geometry.fit_affine`) are
 tabulated once along one radius, at ``step`` px, in sensor-plane coordinates ``uv``
 (``pixel - centre = B uv``); any pixel's ring is then
 
@@ -27,8 +27,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .camera.base import CameraModel
-from .rings import RING_ANGLES, RingMode
+from ..camera.base import CameraModel
+from .geometry import RingMode, affine_ring, fit_affine
 
 #: Radial sampling step of the table, sensor-plane pixels.
 RADIAL_STEP_PX = 0.25
@@ -36,27 +36,6 @@ RADIAL_STEP_PX = 0.25
 RADIAL_TOL_PX = 0.02
 #: Pixels at which symmetry is checked.
 CHECK_PIXELS = 1500
-
-_COS = np.cos(RING_ANGLES)
-_SIN = np.sin(RING_ANGLES)
-
-
-def fit_affine(offsets: np.ndarray) -> np.ndarray:
-    """Least-squares ``t + M c_k`` fit of ``[N, 16, 2]`` ring offsets.
-
-    Returns ``[N, 6]`` float64 ``(tx, ty, m00, m10, m01, m11)``: with 16 equally spaced
-    angles the fit is the mean plus the first Fourier harmonic.
-    """
-    t = offsets.mean(axis=1)
-    m0 = (offsets * _COS[None, :, None]).sum(axis=1) / 8.0
-    m1 = (offsets * _SIN[None, :, None]).sum(axis=1) / 8.0
-    return np.concatenate([t, m0, m1], axis=1)
-
-
-def affine_ring(params: np.ndarray) -> np.ndarray:
-    """``[N, 6]`` affine parameters -> ``[N, 16, 2]`` float ring offsets."""
-    t, m0, m1 = params[:, None, 0:2], params[:, None, 2:4], params[:, None, 4:6]
-    return t + m0 * _COS[None, :, None] + m1 * _SIN[None, :, None]
 
 
 def radial_frame(model: CameraModel) -> tuple[np.ndarray, np.ndarray]:
@@ -136,16 +115,21 @@ class RadialTable:
         n00, n01 = cp * a00 - sp * a10, cp * a01 - sp * a11
         n10, n11 = sp * a00 + cp * a10, sp * a01 + cp * a11
         (b00, b01), (b10, b11) = self.b
-        out = np.stack([b00 * tu0 + b01 * tu1, b10 * tu0 + b11 * tu1,
-                        b00 * n00 + b01 * n10, b10 * n00 + b11 * n10,
-                        b00 * n01 + b01 * n11, b10 * n01 + b11 * n11], axis=1)  # fmt: skip
+        t = (b00 * tu0 + b01 * tu1, b10 * tu0 + b11 * tu1)
+        m0 = (b00 * n00 + b01 * n10, b10 * n00 + b11 * n10)
+        m1 = (b00 * n01 + b01 * n11, b10 * n01 + b11 * n11)
+        out = np.stack([*t, *m0, *m1], axis=1)
         return out, valid
 
 
 def build_radial(
-    model: CameraModel, mode: RingMode, rc: float, k: float, check_xy: np.ndarray,
+    model: CameraModel,
+    mode: RingMode,
+    rc: float,
+    k: float,
+    check_xy: np.ndarray,
     step: float = RADIAL_STEP_PX,
-) -> RadialTable | None:  # fmt: skip
+) -> RadialTable | None:
     """Tabulate ``mode``'s ring along a radius; None where the ring is not radially symmetric.
 
     Args:
