@@ -67,8 +67,9 @@ def _post_time(det: SphereFast, img: np.ndarray, repeat: int) -> float:
     return _event_time(lambda: wp.capture_launch(cap.graph, stream=ws.stream), ws.stream, repeat)
 
 
-def bench(size_hw: tuple[int, int], device: str, repeat: int, batch: int,
-          folder: Path | None) -> list[dict[str, Any]]:  # fmt: skip
+def bench(
+    size_hw: tuple[int, int], device: str, repeat: int, batch: int, folder: Path | None
+) -> list[dict[str, Any]]:
     h, w = size_hw
     model = EquidistantModel.from_fov(190.0, size_hw=size_hw)
     img = synthetic_scene(size_hw, folder)
@@ -84,11 +85,16 @@ def bench(size_hw: tuple[int, int], device: str, repeat: int, batch: int,
         kps = det.detect(img)
         first = time.perf_counter() - t0
         row: dict[str, Any] = {
-            "size": f"{w}x{h}", "detector": name, "ring": det.ring, "keypoints": len(kps),
-            "start_s": start, "first_detect_s": first,
+            "size": f"{w}x{h}",
+            "detector": name,
+            "ring": det.ring,
+            "keypoints": len(kps),
+            "start_s": start,
+            "first_detect_s": first,
             "detect_s": _median_time(lambda d=det: d.detect(img), repeat),
-            "opencv_s": opencv, "h2d_s": h2d,
-        }  # fmt: skip
+            "opencv_s": opencv,
+            "h2d_s": h2d,
+        }
         from spherefast_warp.bench import _kernel_time
 
         row["kernels_s"] = _kernel_time(det, img, repeat)
@@ -117,24 +123,36 @@ def targets(rows: list[dict[str, Any]], device: str) -> list[str]:
         tag = f"{r['size']} {r['detector']}"
         if device == "cpu":
             if r["size"] == "640x480":
-                line(r["post_s"] <= 0.2e-3, f"{tag}: host post-processing {r['post_s'] * 1e3:.3f}"
-                     f" ms <= 0.2 ms ({r['raw_detections']} raw detections)")  # fmt: skip
+                line(
+                    r["post_s"] <= 0.2e-3,
+                    f"{tag}: host post-processing {r['post_s'] * 1e3:.3f}"
+                    f" ms <= 0.2 ms ({r['raw_detections']} raw detections)",
+                )
             continue
         if r["size"] == "640x480":
             line(us <= 150, f"{tag}: detect {us:.0f} us <= 150 us")
             line(r["kernels_s"] <= 30e-6, f"{tag}: kernels {r['kernels_s'] * 1e6:.0f} us <= 30 us")
             if "batch_fps" in r:
-                line(r["batch_fps"] >= 5000, f"{tag}: detect_batch {r['batch_fps']:.0f} frames/s"
-                     " >= 5000")  # fmt: skip
+                line(
+                    r["batch_fps"] >= 5000,
+                    f"{tag}: detect_batch {r['batch_fps']:.0f} frames/s >= 5000",
+                )
         if r["size"] == "2048x2048":
             ratio = r["detect_s"] / r["h2d_s"]
-            line(ratio <= 1.5, f"{tag}: detect {us:.0f} us = {ratio:.2f}x the pinned H2D copy "
-                 f"({r['h2d_s'] * 1e6:.0f} us) <= 1.5x")  # fmt: skip
-            line(r["kernels_s"] <= 200e-6,
-                 f"{tag}: kernels {r['kernels_s'] * 1e6:.0f} us <= 200 us")  # fmt: skip
+            line(
+                ratio <= 1.5,
+                f"{tag}: detect {us:.0f} us = {ratio:.2f}x the pinned H2D copy "
+                f"({r['h2d_s'] * 1e6:.0f} us) <= 1.5x",
+            )
+            line(
+                r["kernels_s"] <= 200e-6, f"{tag}: kernels {r['kernels_s'] * 1e6:.0f} us <= 200 us"
+            )
         speedup = r["opencv_s"] / r["detect_s"]
-        line(speedup >= 10, f"{tag}: {speedup:.1f}x OpenCV FAST-9 on this CPU "
-             f"({r['opencv_s'] * 1e3:.2f} ms) >= 10x")  # fmt: skip
+        line(
+            speedup >= 10,
+            f"{tag}: {speedup:.1f}x OpenCV FAST-9 on this CPU "
+            f"({r['opencv_s'] * 1e3:.2f} ms) >= 10x",
+        )
     return out
 
 
@@ -159,17 +177,38 @@ def main(argv: list[str] | None = None) -> int:
         rows.extend(bench((int(h), int(w)), device, a.repeat, a.batch, folder))
     info = machine(device)
     print(f"{info.get('gpu', info['cpu'])}, {info['cores']} cores, {info['date']}")
-    hdr = ["size", "detector", "ring", "kps", "detect ms", "kernels ms", "post ms", "OpenCV ms",
-           "OpenCV/ours", "H2D ms", "batch fps", "start s", "first detect s"]  # fmt: skip
+    hdr = [
+        "size",
+        "detector",
+        "ring",
+        "kps",
+        "detect ms",
+        "kernels ms",
+        "post ms",
+        "OpenCV ms",
+        "OpenCV/ours",
+        "H2D ms",
+        "batch fps",
+        "start s",
+        "first detect s",
+    ]
     print("| " + " | ".join(hdr) + " |\n|" + "---|" * len(hdr))
     for r in rows:
-        cells = [r["size"], r["detector"], r["ring"], str(r["keypoints"]),
-                 f"{r['detect_s'] * 1e3:.3f}", f"{r['kernels_s'] * 1e3:.3f}",
-                 f"{r['post_s'] * 1e3:.3f}", f"{r['opencv_s'] * 1e3:.3f}",
-                 f"{r['opencv_s'] / r['detect_s']:.2f}",
-                 "-" if r["h2d_s"] is None else f"{r['h2d_s'] * 1e3:.3f}",
-                 f"{r['batch_fps']:.0f}" if "batch_fps" in r else "-",
-                 f"{r['start_s']:.2f}", f"{r['first_detect_s']:.2f}"]  # fmt: skip
+        cells = [
+            r["size"],
+            r["detector"],
+            r["ring"],
+            str(r["keypoints"]),
+            f"{r['detect_s'] * 1e3:.3f}",
+            f"{r['kernels_s'] * 1e3:.3f}",
+            f"{r['post_s'] * 1e3:.3f}",
+            f"{r['opencv_s'] * 1e3:.3f}",
+            f"{r['opencv_s'] / r['detect_s']:.2f}",
+            "-" if r["h2d_s"] is None else f"{r['h2d_s'] * 1e3:.3f}",
+            f"{r['batch_fps']:.0f}" if "batch_fps" in r else "-",
+            f"{r['start_s']:.2f}",
+            f"{r['first_detect_s']:.2f}",
+        ]
         print("| " + " | ".join(cells) + " |")
     print("\n".join(targets(rows, device)))
     if a.json:

@@ -30,7 +30,7 @@ from dataclasses import dataclass
 from typing import Any
 
 from .errors import ParameterError
-from .ring import RING_MODES
+from .ring import LAYOUT_NAMES, RING_MODES
 
 #: ``ring="auto"``: (ring, rc) for n < 12 and for n >= 12. fast9 gains most from the
 #: lens-shaped ring of fixed size; fast12 from a wider interpolated circle (it fires on
@@ -136,7 +136,7 @@ OPTIONS: dict[str, Option] = {
             "sampling ring: auto (shape for n < 12, circle r3.75 for "
             "n >= 12), planar (OpenCV's circle), circle, constant, linear, lens, shape",
             choices=("auto", *RING_MODES),
-        ),  # fmt: skip
+        ),
         Option(
             "rc",
             float,
@@ -145,7 +145,7 @@ OPTIONS: dict[str, Option] = {
             lo=1.0,
             hi=32.0,
             nullable=True,
-        ),  # fmt: skip
+        ),
         Option(
             "k",
             float,
@@ -154,14 +154,14 @@ OPTIONS: dict[str, Option] = {
             lo=0.0,
             hi=1e6,
             nullable=True,
-        ),  # fmt: skip
+        ),
         Option(
             "layout",
             str,
             "auto",
             "LUT layout: auto, uniform, affine, radial, exact",
-            choices=LAYOUTS,
-        ),  # fmt: skip
+            choices=LAYOUT_NAMES,
+        ),
         Option("threshold", int, 20, "FAST intensity threshold t", lo=1, hi=254),
         Option("n", int, 9, "contiguous arc length (fast9 .. fast16)", lo=9, hi=16),
         Option("nonmax", bool, True, "3x3 non-maximum suppression on the score"),
@@ -174,7 +174,7 @@ OPTIONS: dict[str, Option] = {
             lo=0.0,
             hi=1.5,
             nullable=True,
-        ),  # fmt: skip
+        ),
         Option(
             "merge",
             float,
@@ -184,7 +184,7 @@ OPTIONS: dict[str, Option] = {
             lo=0.0,
             hi=4.0,
             nullable=True,
-        ),  # fmt: skip
+        ),
         Option(
             "max_keypoints",
             int,
@@ -192,7 +192,7 @@ OPTIONS: dict[str, Option] = {
             "keep at most this many, best score first",
             lo=1,
             hi=10_000_000,
-        ),  # fmt: skip
+        ),
     )
 }
 #: Options that decide the ring table (a change needs a new LUT, hence a new detector).
@@ -357,13 +357,15 @@ class DetectorConfig:
             default = "the ring's own" if opt.default is None else opt.default
             text = f"{opt.help} [default: {default}]"
             if opt.kind is bool:
-                group.add_argument(opt.flag, action=argparse.BooleanOptionalAction,
-                                   default=None, help=text)  # fmt: skip
+                group.add_argument(
+                    opt.flag, action=argparse.BooleanOptionalAction, default=None, help=text
+                )
                 continue
             kind: Callable[[str], Any] = (lambda o: lambda s: _flag_value(o, s))(opt)
             metavar = None if opt.choices else opt.name.upper()
-            group.add_argument(opt.flag, type=kind, default=None, metavar=metavar,
-                               choices=opt.choices, help=text)  # fmt: skip
+            group.add_argument(
+                opt.flag, type=kind, default=None, metavar=metavar, choices=opt.choices, help=text
+            )
 
     @classmethod
     def from_args(

@@ -93,12 +93,21 @@ class _Workspace:
         self.cand_round = wp.empty(cap, dtype=wp.vec2i, device=dev)
         self.keep = wp.empty(cap, dtype=wp.int32, device=dev)
         self.cell_items = wp.empty(cap, dtype=wp.int32, device=dev)
+        self.cell_pix = wp.empty(cap, dtype=wp.vec3i, device=dev)
+        self.cell_xy = wp.empty(cap, dtype=wp.vec2, device=dev)
+        self.cell_round = wp.empty(cap, dtype=wp.vec2i, device=dev)
         self.bin_items = wp.empty(cap, dtype=wp.int32, device=dev)
         nb, cells = len(det._bands), det._grid[0] * det._grid[1]
         self.base = wp.array([w * r0 for r0, _ in det._bands], dtype=wp.int32, device=dev)
         # every counter in one array, zeroed by one memset per frame
-        sizes = {"count": nb, "total": 1, "cells": cells, "cell_cursor": cells,
-                 "bins": SCORE_BINS, "bin_cursor": SCORE_BINS}  # fmt: skip
+        sizes = {
+            "count": nb,
+            "total": 1,
+            "cells": cells,
+            "cell_cursor": cells,
+            "bins": SCORE_BINS,
+            "bin_cursor": SCORE_BINS,
+        }
         self.counters = wp.zeros(sum(sizes.values()), dtype=wp.int32, device=dev)
         at = 0
         for name, size in sizes.items():
@@ -197,9 +206,13 @@ class SphereFast:
         self._grid = ((w - 1) // MERGE_CELL_PX + 1, (h - 1) // MERGE_CELL_PX + 1)
         self._stages: list[_Stage] = []
         for spec in config.ring_specs():
-            table = lut if lut is not None else build_lut(
-                model, ring=spec.ring, rc=spec.rc, k=spec.k, mask=mask, layout=spec.layout
-            )  # fmt: skip
+            table = (
+                lut
+                if lut is not None
+                else build_lut(
+                    model, ring=spec.ring, rc=spec.rc, k=spec.k, mask=mask, layout=spec.layout
+                )
+            )
             self._stages.append(self._upload(spec, table))
         self._bearing = _device_bearing(model, self.device)
         self._output = output_kernel(self._bearing[0])
@@ -326,8 +339,10 @@ class SphereFast:
 
     def __repr__(self) -> str:
         s = self.settings
-        return (f"SphereFast(ring={s['ring']!r}, threshold={s['threshold']}, n={s['n']}, "
-                f"device={s['device']!r}, {self.model!r})")  # fmt: skip
+        return (
+            f"SphereFast(ring={s['ring']!r}, threshold={s['threshold']}, n={s['n']}, "
+            f"device={s['device']!r}, {self.model!r})"
+        )
 
     # -- per-frame options ---------------------------------------------------------------
 
@@ -375,8 +390,15 @@ class SphereFast:
             ws = self._local.ws = _Workspace(self)
         return ws
 
-    def _launch_band(self, ws: _Workspace, img: wp.array, fmask: wp.array, stage: _Stage,
-                     b: int, stream: Any = None) -> None:  # fmt: skip
+    def _launch_band(
+        self,
+        ws: _Workspace,
+        img: wp.array,
+        fmask: wp.array,
+        stage: _Stage,
+        b: int,
+        stream: Any = None,
+    ) -> None:
         """Score and suppress band ``b`` (its rows plus a 1-row halo of scores).
 
         The halo rows are scored by both neighbouring bands, with identical values, so a
@@ -387,12 +409,32 @@ class SphereFast:
         s0, s1 = max(r0 - 1, 0), min(r1 + 1, h)
         span, cols = (w, 1) if self.device == "cpu" else (1, w)
         dev = self.device
-        wp.launch(stage.score, dim=(s1 - s0, cols), device=dev, stream=stream,
-                  inputs=[img, stage.mask, fmask, stage.ring, ws.params, s0, span,
-                          ws.scores, ws.arcs])  # fmt: skip
-        wp.launch(stage.nms, dim=(r1 - r0, cols), device=dev, stream=stream,
-                  inputs=[ws.scores, ws.arcs, stage.ring, ws.params, r0, span, b, ws.base,
-                          ws.count, ws.cand_pix, ws.cand_xy])  # fmt: skip
+        wp.launch(
+            stage.score,
+            dim=(s1 - s0, cols),
+            device=dev,
+            stream=stream,
+            inputs=[img, stage.mask, fmask, stage.ring, ws.params, s0, span, ws.scores, ws.arcs],
+        )
+        wp.launch(
+            stage.nms,
+            dim=(r1 - r0, cols),
+            device=dev,
+            stream=stream,
+            inputs=[
+                ws.scores,
+                ws.arcs,
+                stage.ring,
+                ws.params,
+                r0,
+                span,
+                b,
+                ws.base,
+                ws.count,
+                ws.cand_pix,
+                ws.cand_xy,
+            ],
+        )
 
     def _launch_post(self, ws: _Workspace, threads: int, stream: Any = None) -> None:
         """Merge, order, truncate and write the output rows (any number of candidates:
@@ -402,27 +444,104 @@ class SphereFast:
         size, grid = wp.vec2i(w, h), wp.vec2i(*self._grid)
         common = {"dim": threads, "device": dev, "stream": stream}
         cands = [ws.params, ws.base, ws.count]
-        wp.launch(cell_count, **common,
-                  inputs=[*cands, ws.cand_xy, size, MERGE_CELL_PX, self._grid[0], threads,
-                          ws.cand_cell, ws.cand_round, ws.cells])  # fmt: skip
+        wp.launch(
+            cell_count,
+            **common,
+            inputs=[
+                *cands,
+                ws.cand_xy,
+                size,
+                MERGE_CELL_PX,
+                self._grid[0],
+                threads,
+                ws.cand_cell,
+                ws.cand_round,
+                ws.cells,
+            ],
+        )
         wp.utils.array_scan(ws.cells, ws.cell_start, inclusive=False)
-        wp.launch(cell_fill, **common,
-                  inputs=[*cands, ws.cand_cell, ws.cell_start, threads, ws.cell_cursor,
-                          ws.cell_items])  # fmt: skip
-        wp.launch(merge, **common,
-                  inputs=[*cands, ws.cand_pix, ws.cand_xy, ws.cand_cell, ws.cand_round,
-                          ws.cells, ws.cell_start, ws.cell_items, grid, threads,
-                          ws.merged_xy, ws.keep, ws.bins, ws.total])  # fmt: skip
+        wp.launch(
+            cell_fill,
+            **common,
+            inputs=[
+                *cands,
+                ws.cand_pix,
+                ws.cand_xy,
+                ws.cand_cell,
+                ws.cand_round,
+                ws.cell_start,
+                threads,
+                ws.cell_cursor,
+                ws.cell_items,
+                ws.cell_pix,
+                ws.cell_xy,
+                ws.cell_round,
+            ],
+        )
+        wp.launch(
+            merge,
+            **common,
+            inputs=[
+                *cands,
+                ws.cand_pix,
+                ws.cand_xy,
+                ws.cand_cell,
+                ws.cand_round,
+                ws.cells,
+                ws.cell_start,
+                ws.cell_items,
+                ws.cell_pix,
+                ws.cell_xy,
+                ws.cell_round,
+                grid,
+                threads,
+                ws.merged_xy,
+                ws.keep,
+                ws.bins,
+                ws.total,
+            ],
+        )
         wp.utils.array_scan(ws.bins, ws.bin_start, inclusive=False)
-        wp.launch(bin_fill, **common,
-                  inputs=[ws.base, ws.count, ws.cand_pix, ws.keep, ws.bin_start, threads,
-                          ws.bin_cursor, ws.bin_items])  # fmt: skip
-        wp.launch(self._output, **common,
-                  inputs=[*cands, ws.cand_pix, ws.merged_xy, ws.keep, ws.bins, ws.bin_start,
-                          ws.bin_items, size, self._bearing[1], threads, ws.rows])  # fmt: skip
+        wp.launch(
+            bin_fill,
+            **common,
+            inputs=[
+                ws.base,
+                ws.count,
+                ws.cand_pix,
+                ws.keep,
+                ws.bin_start,
+                threads,
+                ws.bin_cursor,
+                ws.bin_items,
+            ],
+        )
+        wp.launch(
+            self._output,
+            **common,
+            inputs=[
+                *cands,
+                ws.cand_pix,
+                ws.merged_xy,
+                ws.keep,
+                ws.bins,
+                ws.bin_start,
+                ws.bin_items,
+                size,
+                self._bearing[1],
+                threads,
+                ws.rows,
+            ],
+        )
 
-    def _run_cpu(self, ws: _Workspace, gray: np.ndarray, fmask: np.ndarray | None,
-                 cfg: DetectorConfig, stage: int) -> Keypoints:  # fmt: skip
+    def _run_cpu(
+        self,
+        ws: _Workspace,
+        gray: np.ndarray,
+        fmask: np.ndarray | None,
+        cfg: DetectorConfig,
+        stage: int,
+    ) -> Keypoints:
         """One CPU detection: row bands in parallel on the thread pool, then the
         post-processing kernels over exactly the candidates found."""
         ws.ensure_rows(self, cfg.max_keypoints)
@@ -435,8 +554,11 @@ class SphereFast:
             for b in range(len(self._bands)):
                 self._launch_band(ws, img, fm, st, b)
         else:
-            list(self._pool.map(lambda b: self._launch_band(ws, img, fm, st, b),
-                                range(len(self._bands))))  # fmt: skip
+            list(
+                self._pool.map(
+                    lambda b: self._launch_band(ws, img, fm, st, b), range(len(self._bands))
+                )
+            )
         found = int(ws.count.numpy().sum())
         if found:
             self._launch_post(ws, 1)
@@ -467,16 +589,21 @@ class SphereFast:
                     wp.copy(ws.host_total, ws.total, stream=st)
         return cap.graph
 
-    def _submit_cuda(self, ws: _Workspace, gray: np.ndarray, fmask: np.ndarray | None,
-                     cfg: DetectorConfig, stage: int) -> None:  # fmt: skip
+    def _submit_cuda(
+        self,
+        ws: _Workspace,
+        gray: np.ndarray,
+        fmask: np.ndarray | None,
+        cfg: DetectorConfig,
+        stage: int,
+    ) -> None:
         ws.ensure_rows(self, cfg.max_keypoints)
         graph = self._graph(ws, stage)
         wp.synchronize_stream(ws.stream)  # the staging buffers may still be uploading
         np.copyto(ws.host_image.numpy(), gray)
         self._write_params(ws.host_params, cfg, stage, fmask is not None)
         if fmask is not None:
-            wp.copy(ws.frame_mask, wp.array(fmask, dtype=wp.uint8, device="cpu"),
-                    stream=ws.stream)  # fmt: skip
+            wp.copy(ws.frame_mask, wp.array(fmask, dtype=wp.uint8, device="cpu"), stream=ws.stream)
         wp.capture_launch(graph, stream=ws.stream)
 
     def _finish_cuda(self, ws: _Workspace, cfg: DetectorConfig) -> Keypoints:

@@ -22,7 +22,7 @@ def ring_offsets(lut: RingLUT) -> np.ndarray:
 
     For the "affine" layout (3 words per pixel: t, m0 = (m00, m10), m1 = (m01, m11), int16
     halves in 1/256 px), point k is ``t + floor((m0 * C_k + m1 * S_k + 8192) / 16384)`` with
-    ``C_k = round(16384 cos a_k)``, ``S_k = round(16384 sin a_k)`` (spherefast_warp.lut).
+    ``C_k = round(16384 cos a_k)``, ``S_k = round(16384 sin a_k)`` (spherefast_warp.ring.fixed_point).
     """
     if lut.layout != "affine":
         return unpack_offsets(lut.packed).astype(np.int64)

@@ -58,6 +58,7 @@ class GatedDetector:
     def __init__(self, inner: Any) -> None:
         self.inner = inner
         self.model = inner.model
+        self.config = inner.config
         self.settings = inner.settings
         self.gate = threading.Event()
         self.gate.set()

@@ -289,6 +289,60 @@ def test_real_ocamcalib_files(shared_datasets: Path) -> None:
         assert load(path).params() == OCamModel.from_file(path).params()
 
 
+def _toolbox_json(path: Path, calibrations: dict) -> Path:
+    """An OCamCalib toolbox export as the sample sets ship it (calibration_and_corners.json)."""
+    path.write_text(
+        json.dumps({"camera_set": "X", "image_files": [], "calibrations": calibrations})
+    )
+    return path
+
+
+MATLAB = {"ss": [-200.0, 0.0, 1e-3], "xc": 240.5, "yc": 320.5, "c": 1.0, "d": 0.0, "e": 0.0,
+          "width": 640.0, "height": 480.0}  # fmt: skip
+
+
+def test_ocamcalib_toolbox_json(tmp_path: Path) -> None:
+    shifted = {**MATLAB, "xc": 250.5}
+    path = _toolbox_json(tmp_path / "calibration_and_corners.json", {
+        "CalibData_ALL1 (plain corners)": {"ocam_model_matlab": shifted, "images": []},
+        "CalibData_ALL2 (sub-pixel corners)": {"ocam_model_matlab": MATLAB, "images": []},
+    })  # fmt: skip
+    cam = load(path)  # the sub-pixel calibration, MATLAB's 1-based centre made 0-based
+    assert isinstance(cam, OCamModel) and cam.size_hw == (480, 640)
+    assert cam.center_rc == (239.5, 319.5)
+    assert cam.params() == OCamModel(MATLAB["ss"], (239.5, 319.5), (1.0, 0.0, 0.0),
+                                     (480, 640)).params()  # fmt: skip
+    assert load(path, camera="CalibData_ALL1").center_rc == (249.5, 319.5)
+    with pytest.raises(CalibrationError, match=r"0 calibrations named 'Calib3'"):
+        load(path, camera="Calib3")
+    with pytest.raises(CalibrationError, match="holds one camera; camera 1 asked"):
+        load(path, camera=1)
+    broken = {
+        "CalibData_ALL2": {"ocam_model_matlab": {k: v for k, v in MATLAB.items() if k != "ss"}}
+    }
+    with pytest.raises(
+        CalibrationError, match=r"b.json: ocam_model_matlab of 'CalibData_ALL2' lacks 'ss'"
+    ):
+        load(_toolbox_json(tmp_path / "b.json", broken))
+
+
+@pytest.mark.parametrize("name", ["Fisheye2", "KaidanOmni"])
+def test_real_toolbox_json_is_the_evaluation_model(shared_datasets: Path, name: str) -> None:
+    from spherefast_warp.evaluation.datasets import load_toolbox_set
+
+    path = shared_datasets / "ocamcalib-toolbox-samples" / name / "calibration_and_corners.json"
+    assert load(path).params() == load_toolbox_set(name, shared_datasets).model.params()
+
+
+def test_params_json_errors(tmp_path: Path) -> None:
+    (tmp_path / "bad.json").write_text('{"type": "pinhole-of-doom", "size_hw": [4, 4]}')
+    with pytest.raises(CalibrationError, match="type 'pinhole-of-doom'"):
+        load(tmp_path / "bad.json")
+    (tmp_path / "broken.json").write_text('{"type": "equidistant", "size_hw": [4, 4], "f": 1}')
+    with pytest.raises(CalibrationError, match="broken.json: model parameters .* lack"):
+        load(tmp_path / "broken.json")
+
+
 # Every loaded model survives params() -> from_params() ------------------------------------
 
 

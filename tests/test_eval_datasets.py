@@ -11,7 +11,9 @@ from spherefast_warp import CalibrationWarning, EquidistantModel, OCamModel, Par
 from spherefast_warp.evaluation import datasets as ds
 
 DATA = ds.shared_datasets_dir()
-needs_data = pytest.mark.skipif(DATA is None, reason="../shared/datasets is absent")
+needs_data = pytest.mark.skipif(
+    DATA is None, reason="no shared data sets (SPHEREFAST_DATASETS or ../shared/datasets)"
+)
 
 
 def test_ideal_lenses():
@@ -35,9 +37,25 @@ def test_missing_data_folder(tmp_path):
         ds.load_toolbox_set("Fisheye2", tmp_path)
 
 
+def test_dataset_location_rule(monkeypatch, tmp_path):
+    monkeypatch.setenv("SPHEREFAST_DATASETS", str(tmp_path))
+    assert ds.shared_datasets_dir() == tmp_path
+    monkeypatch.setenv("SPHEREFAST_DATASETS", str(tmp_path / "absent"))
+    assert ds.shared_datasets_dir() is None
+    monkeypatch.delenv("SPHEREFAST_DATASETS")
+    default = ds.shared_datasets_dir()
+    assert default is None or (default.name, default.parent.name) == ("datasets", "shared")
+
+
+def test_the_tests_find_data_by_the_library_rule():
+    """tests/conftest.py honours SPHEREFAST_DATASETS as the README promises: same function."""
+    import conftest
+
+    assert conftest.SHARED == ds.shared_datasets_dir()
+
+
 @needs_data
-def test_shared_dir_is_next_to_the_repo():
-    assert DATA.name == "datasets" and DATA.parent.name == "shared"
+def test_shared_dir_holds_the_toolbox_sets():
     assert (DATA / "ocamcalib-toolbox-samples").is_dir()
 
 

@@ -242,9 +242,9 @@ def test_missing_gpu_falls_back_to_cpu_when_allowed(calibs, reference):
 class FailingGpuDetector(SphereFast):
     """Builds on the CPU, but pretends a non-CPU device fails on its first launch."""
 
-    def __init__(self, model, *, device=None, **kwargs):
+    def __init__(self, model, config=None, *, device=None, **kwargs):
         self.broken = device != "cpu"
-        super().__init__(model, device="cpu", **kwargs)
+        super().__init__(model, config, device="cpu", **kwargs)
 
     def detect(self, image, **kwargs):
         if self.broken:

@@ -38,8 +38,9 @@ def _reference(pix, xy, score_fp, radius, size_hw, max_keypoints):
     return pix[:max_keypoints], xy, score_fp[:max_keypoints], total
 
 
-def _run_post(det: SphereFast, pix: np.ndarray, xy: np.ndarray, score_fp: np.ndarray,
-              max_keypoints: int):  # fmt: skip
+def _run_post(
+    det: SphereFast, pix: np.ndarray, xy: np.ndarray, score_fp: np.ndarray, max_keypoints: int
+):
     """Feed crafted candidates straight to the post-processing kernels of ``det``."""
     ws = det._workspace()
     cfg = det.config.resolved().replace(max_keypoints=max_keypoints)

@@ -97,3 +97,28 @@ def test_serve_records_and_exits_cleanly_on_signal(tmp_path, sig):
     assert sum(t == "front/annotations" for t, _ in topics) == 3
     assert sum(t == "front" for t, _ in topics) == 3
     assert summary is not None and summary.statistics.message_count == 9
+
+
+def test_the_client_and_replay_load_neither_warp_nor_the_detector():
+    code = (
+        "import sys, service.client, service.replay\n"
+        "print(sorted(m for m in ('warp', 'spherefast_warp', 'service.node') if m in sys.modules))"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    assert out.stdout.strip() == "[]"
+
+
+def test_only_the_chosen_subcommand_module_is_imported():
+    code = (
+        "import sys\n"
+        "from service.cli import main\n"
+        "try:\n"
+        "    main(['replay', '--help'])\n"
+        "except SystemExit:\n"
+        "    pass\n"
+        "print(sorted(m for m in ('service.process', 'service.bench', 'service.node',"
+        " 'service.replay') if m in sys.modules))"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    assert "--max-rate" in out.stdout  # replay's own flags
+    assert out.stdout.strip().splitlines()[-1] == "['service.replay']"

@@ -111,6 +111,36 @@ def test_per_request_overrides(running, references):
     assert (got.settings["threshold"], got.settings["n"]) == (40, 12)
 
 
+def test_per_request_n_selects_the_ring_auto_gives_for_it(running, calibs):
+    """The camera is served with ring="auto" (shape for n < 12): a request with n=12 gets
+    what a detector built for n=12 gives (auto's circle, rc 3.75), not the start-up ring.
+
+    (The service used to keep the start-up ring: 801 keypoints against 719 in-process.)
+    """
+    _, c, _ = running
+    model = load_camera(calibs["front"])
+    img = noise_image(SIZE_HW, 5)
+    got = c.detect("front", img, n=12, timeout=10)
+    want = SphereFast(model, n=12, device="cpu")
+    assert want.settings["ring"] == "circle"
+    assert_same_keypoints(got, want.detect(img))
+    assert_same_keypoints(got, SphereFast(model, device="cpu").detect(img, n=12))
+    assert (got.settings["ring"], got.settings["rc"], got.settings["n"]) == ("circle", 3.75, 12)
+    answers_good_request(c, references={"front": SphereFast(model, device="cpu")})
+
+
+@pytest.mark.parametrize(
+    "options",
+    [{"nonmax": False}, {"max_keypoints": 25}, {"merge": 0.0, "apex_shift": 0.0}],
+)
+def test_every_per_frame_option_is_overridable_per_request(running, references, options):
+    _, c, _ = running
+    img = noise_image(SIZE_HW, 6)
+    got = c.detect("front", img, timeout=10, **options)
+    assert_same_keypoints(got, references["front"].detect(img, **options))
+    assert {k: got.settings[k] for k in options} == options
+
+
 def test_reply_echoes_frame_metadata_and_timing(running):
     _, c, _ = running
     got = c.detect(

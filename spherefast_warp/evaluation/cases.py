@@ -123,7 +123,7 @@ def outer_region(model: CameraModel, lens_class: str, annulus: tuple[float, floa
 
 
 def _load_lens(spec: str) -> tuple[str, CameraModel, tuple[float, float] | None]:
-    from ..camera.ocam import OCamModel
+    from ..camera import load
 
     root = shared_datasets_dir()
     if spec.startswith("toolbox:"):
@@ -144,7 +144,7 @@ def _load_lens(spec: str) -> tuple[str, CameraModel, tuple[float, float] | None]
         return spec.split(":", 1)[1], ts.model, _annulus(ts.model, corners)
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", CalibrationWarning)
-        return spec.split("/")[0], OCamModel.from_file(root / spec), None
+        return spec.split("/")[0], load(root / spec), None
 
 
 def lenses_for(

@@ -67,9 +67,9 @@ def lenses(size: int = 640, *, include_real: bool = False) -> dict[str, CameraMo
 def real_calibrations(root: Path | None = None) -> dict[str, CameraModel]:
     """Every real calibration in the shared data sets (empty when they are absent).
 
-    ``calib_results*.txt`` files load with :meth:`OCamModel.from_file` (named after their
-    folder, or their stem in ``calib-files``); the toolbox sets with
-    :meth:`OCamModel.from_matlab` (named ``toolbox-Fisheye2`` and ``toolbox-KaidanOmni``).
+    Every file loads with :func:`spherefast_warp.camera.load`: ``calib_results*.txt``
+    (named after their folder, or their stem in ``calib-files``) and the toolbox sets
+    (named ``toolbox-Fisheye2`` and ``toolbox-KaidanOmni``).
     A file whose inverse polynomial is poor loads with a ``CalibrationWarning``.
     """
     root = shared_datasets_dir() if root is None else Path(root)
@@ -77,9 +77,9 @@ def real_calibrations(root: Path | None = None) -> dict[str, CameraModel]:
         return {}
     out: dict[str, CameraModel] = {}
     for path in sorted(root.glob("*/calib_results*.txt")):
-        out[path.parent.name] = OCamModel.from_file(path)
+        out[path.parent.name] = load(path)
     for path in sorted(root.glob("calib-files/*.txt")):
-        out[path.stem] = OCamModel.from_file(path)
+        out[path.stem] = load(path)
     for name in TOOLBOX_SETS:
         if (root / "ocamcalib-toolbox-samples" / name).is_dir():
             out[f"toolbox-{name}"] = load_toolbox_set(name, root).model

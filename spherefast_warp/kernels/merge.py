@@ -74,13 +74,21 @@ def cell_fill(
     params: wp.array(dtype=FrameParams),
     base: wp.array(dtype=wp.int32),
     count: wp.array(dtype=wp.int32),
+    cand_pix: wp.array(dtype=wp.vec3i),
+    cand_xy: wp.array(dtype=wp.vec2),
     cand_cell: wp.array(dtype=wp.int32),
+    cand_round: wp.array(dtype=wp.vec2i),
     cell_start: wp.array(dtype=wp.int32),
     stride: int,
     cursor: wp.array(dtype=wp.int32),
     items: wp.array(dtype=wp.int32),
+    items_pix: wp.array(dtype=wp.vec3i),
+    items_xy: wp.array(dtype=wp.vec2),
+    items_round: wp.array(dtype=wp.vec2i),
 ):
-    """List each cell's detections at ``items[cell_start[c] ..]`` (in any order)."""
+    """List each cell's detections at ``items[cell_start[c] ..]`` (in any order), with
+    copies of their data in the same order: the merge then reads the neighbours of a row
+    of cells as one contiguous range."""
     if params[0].merge_r2 < 0:
         return
     t = wp.tid()
@@ -89,7 +97,11 @@ def cell_fill(
         if g < 0:
             break
         c = cand_cell[g]
-        items[cell_start[c] + wp.atomic_add(cursor, c, 1)] = g
+        slot = cell_start[c] + wp.atomic_add(cursor, c, 1)
+        items[slot] = g
+        items_pix[slot] = cand_pix[g]
+        items_xy[slot] = cand_xy[g]
+        items_round[slot] = cand_round[g]
         t += stride
 
 
@@ -105,6 +117,9 @@ def merge(
     cells: wp.array(dtype=wp.int32),
     cell_start: wp.array(dtype=wp.int32),
     items: wp.array(dtype=wp.int32),
+    items_pix: wp.array(dtype=wp.vec3i),
+    items_xy: wp.array(dtype=wp.vec2),
+    items_round: wp.array(dtype=wp.vec2i),
     grid_wh: wp.vec2i,
     stride: int,
     merged_xy: wp.array(dtype=wp.vec2),
@@ -125,34 +140,37 @@ def merge(
         pos = cand_xy[g]
         kept = bool(True)  # noqa: UP018 - a dynamic variable: the loop below assigns it
         if fp.merge_r2 >= 0:
-            r = cand_round[g]
             c = cand_cell[g]
             cx = c % grid_wh[0]
             cy = c // grid_wh[0]
             sx = wp.float64(pos[0])
             sy = wp.float64(pos[1])
             n = wp.float64(1.0)
-            y0 = wp.max(cy - fp.merge_reach, 0)
-            y1 = wp.min(cy + fp.merge_reach, grid_wh[1] - 1)
             x0 = wp.max(cx - fp.merge_reach, 0)
             x1 = wp.min(cx + fp.merge_reach, grid_wh[0] - 1)
-            for yy in range(y0, y1 + 1):
-                for xx in range(x0, x1 + 1):
-                    k = yy * grid_wh[0] + xx
-                    start = cell_start[k]
-                    for i in range(start, start + cells[k]):
-                        e = items[i]
-                        re = cand_round[e]
-                        dx = re[0] - r[0]
-                        dy = re[1] - r[1]
-                        if e != g and dx * dx + dy * dy <= fp.merge_r2:
-                            if better(cand_pix[e], me):
-                                kept = False
-                            else:
-                                other = cand_xy[e]
-                                sx += wp.float64(other[0])
-                                sy += wp.float64(other[1])
-                                n += wp.float64(1.0)
+            y1 = wp.min(cy + fp.merge_reach, grid_wh[1] - 1)
+            r = cand_round[g]
+            yy = wp.max(cy - fp.merge_reach, 0)
+            while yy <= y1 and kept:
+                # the cells x0..x1 of a row are consecutive, so are their items
+                k0 = yy * grid_wh[0] + x0
+                k1 = yy * grid_wh[0] + x1
+                i = cell_start[k0]
+                end = cell_start[k1] + cells[k1]
+                while i < end and kept:
+                    re = items_round[i]
+                    dx = re[0] - r[0]
+                    dy = re[1] - r[1]
+                    if dx * dx + dy * dy <= fp.merge_r2 and items[i] != g:
+                        if better(items_pix[i], me):
+                            kept = False
+                        else:
+                            other = items_xy[i]
+                            sx += wp.float64(other[0])
+                            sy += wp.float64(other[1])
+                            n += wp.float64(1.0)
+                    i += 1
+                yy += 1
             pos = wp.vec2(wp.float32(sx / n), wp.float32(sy / n))
         if kept:
             keep[g] = 1

@@ -54,7 +54,7 @@ def pack_pair(a: int, b: int) -> int:
 def radial_words(
     table: wp.array2d(dtype=wp.float32), frame: wp.array(dtype=wp.float32), x: int, y: int
 ) -> wp.vec3i:
-    """Affine words of pixel (x, y) from the radial ring table (see :mod:`spherefast_warp.ring.radial`)."""
+    """Affine words of pixel (x, y) from the radial table (:mod:`spherefast_warp.ring.radial`)."""
     px = float(x) - frame[0]
     py = float(y) - frame[1]
     u = frame[2] * px + frame[3] * py
@@ -184,9 +184,14 @@ def ring_point(layout: int, ring: RingTable, words: wp.vec4i, k: int) -> wp.vec2
 
 @wp.func
 def sample_point(
-    layout: int, ring: RingTable, words: wp.vec4i, img: wp.array2d(dtype=wp.uint8),
-    x: int, y: int, k: int,
-) -> int:  # fmt: skip
+    layout: int,
+    ring: RingTable,
+    words: wp.vec4i,
+    img: wp.array2d(dtype=wp.uint8),
+    x: int,
+    y: int,
+    k: int,
+) -> int:
     """Bilinear sample (1/256 units) of ring point ``k`` around pixel (x, y)."""
     q = ring_point(layout, ring, words, k)
     return ring_sample(img, x, y, q[0], q[1])
