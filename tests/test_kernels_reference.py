@@ -9,6 +9,7 @@ import reference
 from conftest import smooth_noise
 
 from spherefast_warp import EquidistantModel, OCamModel, SphereFast, build_lut
+from spherefast_warp.camera import from_params
 from spherefast_warp.ring import RING_MODES
 
 RINGS = sorted(RING_MODES)
@@ -64,21 +65,42 @@ def test_without_nonmax_every_corner_is_reported(small_lens, luts, device):
     np.testing.assert_array_equal(np.sort(kps.scores), np.sort(scores[scores > 0] / 256 - 1))
 
 
+def _crop(model: OCamModel, img: np.ndarray, rows: slice, cols: slice):
+    """The same lens seen through a crop of the sensor: the centre moves, nothing else."""
+    params = model.params()
+    xc, yc = params["center_rc"]
+    params["center_rc"] = [xc - rows.start, yc - cols.start]
+    crop = np.ascontiguousarray(img[rows, cols])
+    params["size_hw"] = list(crop.shape)
+    return from_params(params), crop
+
+
 @pytest.mark.parametrize("ring", RINGS)
 def test_real_images_match_reference(ring, shared_datasets, device):
+    # A band from the image-circle rim to the centre of two real fisheye images: the rim
+    # (strongest distortion, ring growth, masked border) and the centre are both in it,
+    # at a tenth of the pixels of the whole frames.
     cases = [
-        ("vivekmudgal-fisheye-webcam/calib_results.txt", "vivekmudgal-fisheye-webcam/calib_images/cal3.jpg"),
-        ("jingdongzhang-fisheye-752x480/calib_results.txt", "jingdongzhang-fisheye-752x480/images/m2.jpg"),
-    ]  # fmt: skip
+        (
+            "vivekmudgal-fisheye-webcam/calib_results.txt",
+            "vivekmudgal-fisheye-webcam/calib_images/cal3.jpg",
+        ),
+        (
+            "jingdongzhang-fisheye-752x480/calib_results.txt",
+            "jingdongzhang-fisheye-752x480/images/m2.jpg",
+        ),
+    ]
     for calib, image in cases:
-        model = OCamModel.from_file(shared_datasets / calib)
+        full = OCamModel.from_file(shared_datasets / calib)
         img = cv2.imread(str(shared_datasets / image), cv2.IMREAD_GRAYSCALE)
+        h, w = img.shape
+        model, img = _crop(full, img, slice(h // 2 - 48, h // 2 + 48), slice(0, w // 2 + 16))
         lut = build_lut(model, ring=ring)
         det = SphereFast(
             model, threshold=25, ring=ring, lut=lut, device=device, apex_shift=0.6, merge=0.0
         )
-        for n in (9, 12):
-            assert _check_equal(det, img, lut, 25, n, 0.6) > 0
+        found = [_check_equal(det, img, lut, t, n, 0.6) for t, n in ((25, 9), (15, 12))]
+        assert min(found) > 0, "both runs should find corners to compare"
 
 
 @pytest.mark.parametrize("ring", ["shape", "circle"])
