@@ -18,6 +18,8 @@ from typing import Any
 from spherefast_warp import DetectorConfig
 from spherefast_warp.subcommands import Subcommand, parse_args, run
 
+from .zenoh_config import MODES
+
 log = logging.getLogger("spherefast.service")
 
 
@@ -56,7 +58,7 @@ def add_serve_arguments(p: argparse.ArgumentParser) -> None:
         help="serve a camera (repeatable)",
     )
     z = p.add_argument_group("zenoh")
-    z.add_argument("--mode", choices=("peer", "client", "router"))
+    z.add_argument("--mode", choices=MODES)
     z.add_argument(
         "--listen",
         metavar="ENDPOINT",

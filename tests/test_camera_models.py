@@ -361,7 +361,7 @@ def test_kannala_brandt_fitted_to_the_real_double_sphere_agrees_to_a_hundredth_o
     "build, match",
     [
         (lambda: KannalaBrandtModel(np.nan, 200, 320, 240, (0,) * 4, SIZE), "fx must be finite"),
-        (lambda: KannalaBrandtModel(2e7, 200, 320, 240, (0,) * 4, SIZE), "fx = .* plausible"),
+        (lambda: KannalaBrandtModel(2e7, 200, 320, 240, (0,) * 4, SIZE), "fx = .* sane range"),
         (lambda: KannalaBrandtModel(200, 200, 320, 240, (0,) * 3, SIZE), "4 coefficients"),
         (lambda: KannalaBrandtModel(200, 200, 320, 240, (-50, 0, 0, 0), SIZE), "stops increasing"),
         (lambda: KannalaBrandtModel(200, 200, 320, 240, (0, np.inf, 0, 0), SIZE), "k2 must be"),

@@ -102,3 +102,39 @@ def test_detect_default_ring_follows_the_arc_length(scene_files, tmp_path):
                      "--n", str(n), "--ring", "auto", "--json", str(out)]) == 0  # fmt: skip
         settings = json.loads(out.read_text())["settings"]
         assert (settings["ring"], settings["rc"], settings["merge"]) == (ring, rc, 1.3)
+
+
+def test_one_subcommand_table_pattern_for_both_command_lines(capsys):
+    import argparse
+
+    from service.cli import COMMANDS as SERVICE_COMMANDS
+    from spherefast_warp.cli import COMMANDS
+    from spherefast_warp.subcommands import Subcommand, parse_args
+
+    assert {"detect", "demo", "eval", "bench"} <= set(COMMANDS)
+    assert set(SERVICE_COMMANDS) == {"serve", "bench", "process", "replay"}
+    for cmd in (*COMMANDS.values(), *SERVICE_COMMANDS.values()):
+        assert isinstance(cmd, Subcommand) and cmd.available()
+        assert callable(cmd.function(cmd.add)) and callable(cmd.function(cmd.run))
+    # a module that is not installed hides its command; only the chosen one gets flags
+    table = {"here": Subcommand("present", "spherefast_warp.bench"),
+             "gone": Subcommand("absent", "spherefast_warp.no_such_module")}  # fmt: skip
+    args = parse_args(argparse.ArgumentParser(prog="x"), table, ["here", "--repeat", "3"])
+    assert (args.command, args.repeat) == ("here", 3)
+    with pytest.raises(SystemExit):
+        parse_args(argparse.ArgumentParser(prog="x"), table, ["gone"])
+    assert "invalid choice: 'gone'" in capsys.readouterr().err
+
+
+def test_help_of_every_detector_command_shows_the_option_defaults(capsys):
+    from service.cli import main as service_main
+
+    for argv, prog in ((["detect", "--help"], main), (["demo", "--help"], main),
+                       (["bench", "--help"], main), (["serve", "--help"], service_main),
+                       (["process", "--help"], service_main)):  # fmt: skip
+        with pytest.raises(SystemExit):
+            prog(argv)
+        text = " ".join(capsys.readouterr().out.split())
+        for flag in ("--threshold THRESHOLD FAST intensity threshold t [default: 20]",
+                     "--max-keypoints", "--no-nonmax", "--apex-shift", "--layout"):  # fmt: skip
+            assert flag in text, (argv, flag)

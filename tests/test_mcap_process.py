@@ -37,7 +37,7 @@ from service.process import (
     run_process,
 )
 from service.progress import Progress
-from spherefast_warp import SphereFast
+from spherefast_warp import DetectorConfig, SphereFast
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -218,6 +218,26 @@ def test_cli_errors_and_quiet(tmp_path: Path, calib: Path, capsys) -> None:
     for argv, message in cases:
         assert _cli(*argv, "--device", "cpu") == EXIT_USAGE
         assert message in capsys.readouterr().err
+
+
+def test_cli_detector_flags_reach_the_detector_and_the_metadata(tmp_path: Path,
+                                                                calib: Path) -> None:  # fmt: skip
+    imgs = frames(2)
+    src = write_ros2(tmp_path / "in.mcap", imgs)
+    out = tmp_path / "out.mcap"
+    flags = ["--threshold", "35", "--no-nonmax", "--max-keypoints", "40", "--ring", "planar"]
+    assert _cli(str(src), "-o", str(out), "--calib", str(calib), "--quiet", "--device", "cpu",
+                *flags) == EXIT_OK  # fmt: skip
+    config = DetectorConfig(threshold=35, nonmax=False, max_keypoints=40, ring="planar")
+    det = SphereFast(small_model(), config, device="cpu")
+    msgs, meta = _read_output(out)
+    for (_, data), img in zip(msgs["/cam/image_raw/keypoints"], imgs, strict=True):
+        got, ref = decode_keypoints(data), det.detect(img)
+        np.testing.assert_array_equal(got.xy, ref.xy)
+        assert got.settings == det.settings
+    written = meta["spherefast.detector"][0]
+    assert {k: written[k] for k in ("threshold", "nonmax", "max_keypoints", "ring")} == {
+        "threshold": "35", "nonmax": "false", "max_keypoints": "40", "ring": "planar"}  # fmt: skip
 
 
 def test_progress_bar_on_a_terminal() -> None:

@@ -18,7 +18,7 @@ and Foxglove's ``RawImage``, matched case-insensitively):
   variants, ``>> 8`` first): demosaiced to BGR by OpenCV (bilinear), the pattern named by
   the colours of the top-left 2x2 block, read row by row;
 * ``uyvy`` (= ROS ``yuv422``) and ``yuyv`` (= ROS ``yuv422_yuy2``): YUV 4:2:2 to BGR by
-  OpenCV (ITU-R BT.601); the width must be even;
+  OpenCV (ITU-R BT.601, video range: Y in 16..235); the width must be even;
 * ``32FC1``: intensities in 0..1, scaled by 255 and clipped to 0..255 (OpenCV's own
   convention for float images, as ``cv2.imshow`` shows them); NaN and infinities become 0.
   A depth image in metres is not an intensity image: convert it before sending.

@@ -18,6 +18,10 @@ camera matrix ``K = [[fx, skew, cx], [0, fy, cy], [0, 0, 1]]``. The common part 
 :class:`KMatrixModel`: checks of K and the image size, the pixel <-> normalised maps, and
 the angular range (the model's closed-form limit, cut to the incidence of the image
 border, the widest angle a calibration can have data for).
+
+Every model validates its parameters when it is built (so every loader does too) with
+the checks here: finite numbers in sane ranges, named in the error with their range, and
+a field of view that reaches the image (:func:`check_coverage`).
 """
 
 from __future__ import annotations
@@ -25,6 +29,7 @@ from __future__ import annotations
 import abc
 import hashlib
 import json
+from collections.abc import Sequence
 from typing import Any
 
 import numpy as np
@@ -155,18 +160,134 @@ class CameraModel(abc.ABC):
 #: Largest |normalised residual| accepted from an iterative inverse (about 1e-8 px).
 INVERSE_TOLERANCE = 1e-11
 
+# Parameter checks shared by every model --------------------------------------------------
+#
+# Each check raises CalibrationError naming the field, its value and the sane range. The
+# ranges are wide: every real calibration of the shared data sets and the repository
+# (71- to 235-degree lenses, 640x400 to 1920x1208) passes with a margin of 100x or more;
+# what they refuse are numbers no lens has (NaN, 1e300, a centre 1e4 px off the image).
 
-def check_finite(name: str, value: Any, low: float = -np.inf, high: float = np.inf) -> float:
-    """``value`` as a float in ``[low, high]``, or raise ``CalibrationError`` naming it."""
+#: Largest image side, pixels.
+MAX_SIDE_PX = 65535
+#: Focal lengths (pixels per radian at the axis, or per unit of the normalised plane) are
+#: accepted in this range times the image diagonal; real calibrations have 0.09 .. 0.41.
+FOCAL_PER_DIAGONAL = (1e-3, 1e3)
+#: Points sampled per image side by :func:`check_coverage`.
+COVERAGE_GRID = 128
+
+
+def check_finite(
+    name: str,
+    value: Any,
+    low: float = -np.inf,
+    high: float = np.inf,
+    *,
+    open_low: bool = False,
+    open_high: bool = False,
+    note: str = "",
+) -> float:
+    """``value`` as a finite float in the range, or raise ``CalibrationError``.
+
+    The message names the field, the value and the range (``note``, e.g. the unit and
+    where the range comes from, follows it in parentheses).
+    """
+    span = f"{'(' if open_low else '['}{low:g}, {high:g}{')' if open_high else ']'}"
+    span += f" ({note})" if note else ""
     try:
         v = float(value)
-    except (TypeError, ValueError) as exc:
-        raise CalibrationError(f"{name} must be a number, got {value!r}") from exc
+    except (TypeError, ValueError, OverflowError) as exc:
+        raise CalibrationError(f"{name} must be a number in {span}, got {value!r:.80}") from exc
     if not np.isfinite(v):
-        raise CalibrationError(f"{name} must be finite, got {v}")
-    if not low <= v <= high:
-        raise CalibrationError(f"{name} = {v} is outside the plausible range [{low}, {high}]")
+        raise CalibrationError(f"{name} must be finite, got {v}; the sane range is {span}")
+    above = low < v if open_low else low <= v
+    below = v < high if open_high else v <= high
+    if not (above and below):
+        raise CalibrationError(f"{name} = {v} is outside the sane range {span}")
     return v
+
+
+def check_size_hw(size_hw: Any) -> tuple[int, int]:
+    """``(height, width)`` as two ints in ``1..MAX_SIDE_PX``, or raise ``CalibrationError``."""
+    want = f"image size must be two integers (height, width) in [1, {MAX_SIDE_PX}] px"
+    try:
+        h, w = (float(v) for v in size_hw)
+    except (TypeError, ValueError, OverflowError) as exc:
+        raise CalibrationError(f"{want}, got {size_hw!r:.80}") from exc
+    for side, v in (("height", h), ("width", w)):
+        if not (np.isfinite(v) and v == int(v) and 1 <= v <= MAX_SIDE_PX):
+            raise CalibrationError(f"{want}; the {side} is {v:g} (size_hw = {size_hw!r:.80})")
+    return int(h), int(w)
+
+
+def check_focal(name: str, value: Any, size_hw: tuple[int, int]) -> float:
+    """A focal length (pixels) within :data:`FOCAL_PER_DIAGONAL` times the image diagonal."""
+    diag = float(np.hypot(*size_hw))
+    lo, hi = FOCAL_PER_DIAGONAL
+    note = f"px: {lo:g} .. {hi:g} x the image diagonal of {diag:.0f} px"
+    return check_finite(name, value, lo * diag, hi * diag, note=note)
+
+
+def check_principal_point(
+    name_x: str, x: Any, name_y: str, y: Any, size_hw: tuple[int, int]
+) -> tuple[float, float]:
+    """``(x, y)`` (column, row) inside ``[-w, 2w] x [-h, 2h]``: within one image of it.
+
+    Real principal points lie near the image centre; one far outside leaves no ray of
+    the lens on the image, and makes the radial ring table span the distance.
+    """
+    h, w = size_hw
+    note = "px: within one image width / height of the image"
+    return (
+        check_finite(name_x, x, -w, 2.0 * w, note=note),
+        check_finite(name_y, y, -h, 2.0 * h, note=note),
+    )
+
+
+def as_coefficients(name: str, values: Any, sizes: Sequence[int]) -> np.ndarray:
+    """``values`` as float64 ``[N]`` with ``N`` in ``sizes``, or raise ``CalibrationError``.
+
+    Only the shape is checked here: each model bounds its own coefficients.
+    """
+    try:
+        arr = np.asarray(values, dtype=np.float64).ravel()
+    except (TypeError, ValueError, OverflowError) as exc:
+        raise CalibrationError(f"{name} must be numbers, got {values!r:.80}") from exc
+    if arr.size not in sizes:
+        want = (
+            f"{sizes[0]}..{sizes[-1]}"
+            if isinstance(sizes, range)
+            else " or ".join(str(n) for n in sizes)
+        )
+        raise CalibrationError(f"{name} needs {want} values, got {arr.size}")
+    return arr
+
+
+def check_coverage(model: CameraModel) -> None:
+    """Raise ``CalibrationError`` when no pixel of the image sees a valid ray.
+
+    Such a model (a principal point off the image, a field of view too small to reach
+    it) would give no keypoints forever. The check unprojects a grid of at most
+    :data:`COVERAGE_GRID` x :data:`COVERAGE_GRID` pixels (every pixel of a small image)
+    and the 9 x 9 pixels of the image nearest the principal point: the valid region of a
+    central lens surrounds the principal point, so when any pixel is valid those are.
+    """
+    h, w = model.size_hw
+    xs = np.unique(np.round(np.linspace(0.0, w - 1.0, min(w, COVERAGE_GRID))))
+    ys = np.unique(np.round(np.linspace(0.0, h - 1.0, min(h, COVERAGE_GRID))))
+    grid = np.stack(np.meshgrid(xs, ys), axis=-1).reshape(-1, 2)
+    near = np.clip(np.round(model.principal_point_xy), 0.0, (w - 1.0, h - 1.0))
+    patch = near + np.stack(np.meshgrid(np.arange(-4, 5), np.arange(-4, 5)), -1).reshape(-1, 2)
+    points = np.concatenate([grid, np.clip(patch, 0.0, (w - 1.0, h - 1.0))])
+    with np.errstate(all="ignore"):
+        _, ok = model.unproject(points)
+    if not ok.any():
+        cx, cy = model.principal_point_xy
+        raise CalibrationError(
+            f"no pixel of the {w}x{h} image lies inside the valid field of view of this "
+            f"{type(model).__name__} (incidence up to {np.rad2deg(model.max_incidence):.1f} "
+            f"deg about the principal point ({cx:g}, {cy:g}) px; {len(points)} pixels "
+            "checked): there would be nothing to detect"
+        )
 
 
 def smallest_positive_root(coeffs_ascending: list[float]) -> float:
@@ -188,13 +309,17 @@ class KMatrixModel(CameraModel):
     :meth:`_lens_params`.
 
     Args:
-        fx, fy: focal lengths, pixels (per unit of the normalised plane).
-        cx, cy: principal point (x = column, y = row), pixels.
-        size_hw: image (height, width) in pixels.
-        skew: ``K[0, 1]`` in pixels (0 for nearly every camera).
+        fx, fy: focal lengths, pixels (per unit of the normalised plane); each in
+            1e-3 .. 1e3 times the image diagonal, and fx / fy in [0.2, 5].
+        cx, cy: principal point (x = column, y = row), pixels; in [-w, 2w] x [-h, 2h].
+        size_hw: image (height, width) in pixels, integers in 1..65535.
+        skew: ``K[0, 1]`` in pixels (0 for nearly every camera); |skew| <= fx / 2.
+
+    Subclasses finish their constructor with :func:`check_coverage`.
 
     Raises:
-        CalibrationError: non-finite or implausible K, or a bad image size.
+        CalibrationError: a non-finite or out-of-range entry of K or of the image size
+            (the message names the field, its value and the sane range).
     """
 
     model_type: str = "kmatrix"
@@ -208,22 +333,13 @@ class KMatrixModel(CameraModel):
         size_hw: tuple[int, int],
         skew: float = 0.0,
     ) -> None:
-        try:
-            h, w = (int(v) for v in size_hw)
-            exact = all(float(v) == int(v) for v in size_hw)
-        except (TypeError, ValueError) as exc:
-            raise CalibrationError(f"size_hw must be two integers, got {size_hw!r}") from exc
-        if not exact or not (0 < h <= 65535 and 0 < w <= 65535):
-            raise CalibrationError(f"image size must be integers in 1..65535, got {size_hw}")
-        side = float(max(h, w))
-        self.fx = check_finite("fx", fx, 1e-3 * side, 1e3 * side)
-        self.fy = check_finite("fy", fy, 1e-3 * side, 1e3 * side)
-        if not 0.2 <= self.fx / self.fy <= 5.0:
-            raise CalibrationError(f"fx / fy = {self.fx / self.fy:.3f} is not a real camera")
-        self.cx = check_finite("cx", cx, -w, 2.0 * w)
-        self.cy = check_finite("cy", cy, -h, 2.0 * h)
-        self.skew = check_finite("skew", skew, -0.5 * self.fx, 0.5 * self.fx)
-        self.size_hw = (h, w)
+        self.size_hw = check_size_hw(size_hw)
+        self.fx = check_focal("fx", fx, self.size_hw)
+        self.fy = check_focal("fy", fy, self.size_hw)
+        check_finite("fx / fy", self.fx / self.fy, 0.2, 5.0, note="the pixel aspect ratio")
+        self.cx, self.cy = check_principal_point("cx", cx, "cy", cy, self.size_hw)
+        note = "px: at most half of fx either way"
+        self.skew = check_finite("skew", skew, -0.5 * self.fx, 0.5 * self.fx, note=note)
         self._max_incidence: float | None = None
 
     # Lens hooks, in the normalised plane -------------------------------------------

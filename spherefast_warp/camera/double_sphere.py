@@ -22,21 +22,24 @@ from typing import Any
 
 import numpy as np
 
-from .base import KMatrixModel, check_finite
+from .base import KMatrixModel, check_coverage, check_finite
 
 
 class DoubleSphereModel(KMatrixModel):
     """Double sphere fisheye model (six parameters: K plus ``xi`` and ``alpha``).
 
     Args:
-        fx, fy, cx, cy: camera matrix, pixels.
+        fx, fy, cx, cy: camera matrix, pixels; the ranges of :class:`~.base.KMatrixModel`
+            (focal lengths 1e-3 .. 1e3 x the image diagonal, principal point in
+            [-w, 2w] x [-h, 2h]).
         xi: distance between the two sphere centres, in (-1, 1).
-        alpha: pinhole shift, in [0, 1].
-        size_hw: image (height, width).
+        alpha: pinhole shift, in [0, 1).
+        size_hw: image (height, width), integers in 1..65535.
         skew: ``K[0, 1]`` in pixels (0 in Basalt and Kalibr files).
 
     Raises:
-        CalibrationError: non-finite or out-of-range parameters.
+        CalibrationError: a non-finite or out-of-range parameter (named, with its range),
+            or a field of view that reaches no pixel of the image.
 
     Example:
         >>> cam = DoubleSphereModel(150.0, 150.0, 319.5, 239.5, -0.2, 0.6, (480, 640))
@@ -59,11 +62,12 @@ class DoubleSphereModel(KMatrixModel):
         skew: float = 0.0,
     ) -> None:
         super().__init__(fx, fy, cx, cy, size_hw, skew)
-        self.xi = check_finite("xi", xi, -1.0 + 1e-6, 1.0 - 1e-6)
-        self.alpha = check_finite("alpha", alpha, 0.0, 1.0 - 1e-6)
+        self.xi = check_finite("xi", xi, -1.0, 1.0, open_low=True, open_high=True)
+        self.alpha = check_finite("alpha", alpha, 0.0, 1.0, open_high=True)
         a, xi_ = self.alpha, self.xi
         w1 = a / (1.0 - a) if a <= 0.5 else (1.0 - a) / a
         self._w2 = (w1 + xi_) / np.sqrt(2.0 * w1 * xi_ + xi_ * xi_ + 1.0)
+        check_coverage(self)
 
     def _lift(self, m: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         a, xi = self.alpha, self.xi

@@ -12,17 +12,36 @@ from typing import Any
 import numpy as np
 
 from ..errors import CalibrationError
-from .base import CameraModel, as_points
+from .base import (
+    CameraModel,
+    as_coefficients,
+    as_points,
+    check_coverage,
+    check_finite,
+    check_focal,
+    check_principal_point,
+    check_size_hw,
+)
+
+#: Accepted full field of view, degrees: below 1 degree a "fisheye" is a telescope; at
+#: 360 the ray opposite the axis would have no azimuth.
+FOV_RANGE_DEG = (1.0, 360.0)
 
 
 class EquidistantModel(CameraModel):
     """Ideal equidistant fisheye: image radius ``r = f * theta`` (theta = incidence).
 
     Args:
-        f: focal length in pixels per radian.
-        center_xy: principal point (x = column, y = row), pixels.
-        size_hw: image (height, width).
-        fov_deg: full field of view in degrees; rays beyond half of it are invalid.
+        f: focal length in pixels per radian, 1e-3 .. 1e3 times the image diagonal.
+        center_xy: principal point (x = column, y = row), pixels, in [-w, 2w] x [-h, 2h].
+        size_hw: image (height, width), integers in 1..65535.
+        fov_deg: full field of view in degrees, in [1, 360); rays beyond half of it are
+            invalid.
+
+    Raises:
+        CalibrationError: a parameter that is not finite or outside its range (the
+            message names it, its value and the range), or a field of view that
+            reaches no pixel of the image.
 
     Example:
         >>> cam = EquidistantModel.from_fov(190.0, size_hw=(480, 480))
@@ -38,27 +57,34 @@ class EquidistantModel(CameraModel):
         size_hw: tuple[int, int],
         fov_deg: float,
     ) -> None:
-        if not (np.isfinite(f) and f > 0):
-            raise CalibrationError(f"focal length must be a positive finite number, got {f}")
-        if not (0 < fov_deg < 360):
-            raise CalibrationError(f"fov_deg must be in (0, 360), got {fov_deg}")
-        h, w = (int(v) for v in size_hw)
-        if h <= 0 or w <= 0:
-            raise CalibrationError(f"size_hw must be positive, got {size_hw}")
-        self.f = float(f)
-        self.center_xy = (float(center_xy[0]), float(center_xy[1]))
-        self.size_hw = (h, w)
-        self.fov_deg = float(fov_deg)
+        self.size_hw = check_size_hw(size_hw)
+        self.fov_deg = _check_fov(fov_deg)
+        self.f = check_focal("f", f, self.size_hw)
+        cx, cy = as_coefficients("center_xy", center_xy, range(2, 3))
+        self.center_xy = check_principal_point("center_xy[0]", cx, "center_xy[1]", cy, self.size_hw)
+        check_coverage(self)
 
     @classmethod
     def from_fov(
         cls, fov_deg: float, size_hw: tuple[int, int], margin_px: float = 8.0
     ) -> EquidistantModel:
-        """An image circle of the given field of view inscribed in the image (minus a margin)."""
-        h, w = size_hw
-        radius = min(h, w) / 2.0 - margin_px
-        f = radius / np.deg2rad(fov_deg / 2.0)
-        return cls(f, ((w - 1) / 2.0, (h - 1) / 2.0), size_hw, fov_deg)
+        """An image circle of the given field of view inscribed in the image (minus a margin).
+
+        Raises:
+            CalibrationError: a bad field of view or size, or a margin that leaves no
+                image circle.
+        """
+        h, w = check_size_hw(size_hw)
+        fov = _check_fov(fov_deg)
+        margin = check_finite("margin_px", margin_px)
+        radius = min(h, w) / 2.0 - margin
+        if radius <= 0:
+            raise CalibrationError(
+                f"margin_px = {margin:g} leaves no image circle in a {w}x{h} image "
+                f"(it must be below {min(h, w) / 2.0:g} px)"
+            )
+        f = radius / np.deg2rad(fov / 2.0)
+        return cls(f, ((w - 1) / 2.0, (h - 1) / 2.0), (h, w), fov)
 
     @property
     def principal_point_xy(self) -> tuple[float, float]:
@@ -105,3 +131,8 @@ class EquidistantModel(CameraModel):
             "size_hw": list(self.size_hw),
             "fov_deg": self.fov_deg,
         }
+
+
+def _check_fov(fov_deg: Any) -> float:
+    lo, hi = FOV_RANGE_DEG
+    return check_finite("fov_deg", fov_deg, lo, hi, open_high=True, note="degrees")

@@ -21,7 +21,7 @@ from typing import Any
 
 import numpy as np
 
-from .base import KMatrixModel, check_finite
+from .base import KMatrixModel, check_coverage, check_finite
 
 
 class EUCMModel(KMatrixModel):
@@ -31,14 +31,17 @@ class EUCMModel(KMatrixModel):
     focal length ``f / (1 - alpha)``; with ``alpha = 0`` a pinhole.
 
     Args:
-        fx, fy, cx, cy: camera matrix, pixels.
+        fx, fy, cx, cy: camera matrix, pixels; the ranges of :class:`~.base.KMatrixModel`
+            (focal lengths 1e-3 .. 1e3 x the image diagonal, principal point in
+            [-w, 2w] x [-h, 2h]).
         alpha: in [0, 1).
-        beta: ellipsoid shape, > 0.
-        size_hw: image (height, width).
+        beta: ellipsoid shape, in [1e-6, 1000] (> 0; real lenses have about 1).
+        size_hw: image (height, width), integers in 1..65535.
         skew: ``K[0, 1]`` in pixels (0 in Basalt and Kalibr files).
 
     Raises:
-        CalibrationError: non-finite or out-of-range parameters.
+        CalibrationError: a non-finite or out-of-range parameter (named, with its range),
+            or a field of view that reaches no pixel of the image.
 
     Example:
         >>> cam = EUCMModel(150.0, 150.0, 319.5, 239.5, 0.6, 1.1, (480, 640))
@@ -61,10 +64,11 @@ class EUCMModel(KMatrixModel):
         skew: float = 0.0,
     ) -> None:
         super().__init__(fx, fy, cx, cy, size_hw, skew)
-        self.alpha = check_finite("alpha", alpha, 0.0, 1.0 - 1e-6)
+        self.alpha = check_finite("alpha", alpha, 0.0, 1.0, open_high=True)
         self.beta = check_finite("beta", beta, 1e-6, 1e3)
         a = self.alpha
         self._w = a / (1.0 - a) if a <= 0.5 else (1.0 - a) / a
+        check_coverage(self)
 
     def _lift(self, m: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         a, beta = self.alpha, self.beta

@@ -18,7 +18,13 @@ from typing import Any
 import numpy as np
 
 from ..errors import CalibrationError
-from .base import INVERSE_TOLERANCE, KMatrixModel, check_finite, smallest_positive_root
+from .base import (
+    INVERSE_TOLERANCE,
+    KMatrixModel,
+    check_coverage,
+    check_finite,
+    smallest_positive_root,
+)
 
 
 class KannalaBrandtModel(KMatrixModel):
@@ -30,15 +36,20 @@ class KannalaBrandtModel(KMatrixModel):
     polynomial was fitted over, and polynomials extrapolate badly).
 
     Args:
-        fx, fy, cx, cy: camera matrix, pixels (fx, fy = pixels per radian at the axis).
-        k: ``(k1, k2, k3, k4)``, dimensionless (per radian^2, ^4, ^6, ^8).
-        size_hw: image (height, width).
+        fx, fy, cx, cy: camera matrix, pixels (fx, fy = pixels per radian at the axis);
+            the ranges of :class:`~.base.KMatrixModel` (focal lengths 1e-3 .. 1e3 x the
+            image diagonal, principal point in [-w, 2w] x [-h, 2h]).
+        k: ``(k1, k2, k3, k4)``, dimensionless (per radian^2, ^4, ^6, ^8), each in
+            [-100, 100]; ``theta_d`` must increase up to at least 10 degrees.
+        size_hw: image (height, width), integers in 1..65535.
         skew: ``K[0, 1]`` in pixels (cv2.fisheye's ``alpha`` is ``skew / fx``).
-        max_incidence_deg: optional upper bound of the valid incidence, degrees.
+        max_incidence_deg: optional upper bound of the valid incidence, degrees, in
+            [1, 180].
 
     Raises:
-        CalibrationError: non-finite or absurd parameters, or a polynomial that is not
-            increasing near the axis.
+        CalibrationError: a non-finite or out-of-range parameter (named, with its range),
+            a polynomial that is not increasing near the axis, or a field of view that
+            reaches no pixel of the image.
 
     Example:
         >>> cam = KannalaBrandtModel(200.0, 200.0, 319.5, 239.5, (0.0,) * 4, (480, 640))
@@ -77,10 +88,11 @@ class KannalaBrandtModel(KMatrixModel):
         self.max_incidence_deg = (
             None
             if max_incidence_deg is None
-            else check_finite("max_incidence_deg", max_incidence_deg, 1.0, 180.0)
+            else check_finite("max_incidence_deg", max_incidence_deg, 1.0, 180.0, note="degrees")
         )
         theta = np.linspace(0.0, self.theta_mono, 4097)
         self._theta_tab, self._theta_d_tab = theta, self.theta_d(theta)
+        check_coverage(self)
 
     def theta_d(self, theta: np.ndarray) -> np.ndarray:
         """The distorted angle ``theta (1 + k1 theta^2 + ...)``, radians (float64)."""

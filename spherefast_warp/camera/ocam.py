@@ -26,12 +26,27 @@ from typing import Any
 import numpy as np
 
 from ..errors import CalibrationError, CalibrationWarning
-from .base import CameraModel, as_points
+from .base import (
+    FOCAL_PER_DIAGONAL,
+    CameraModel,
+    as_coefficients,
+    as_points,
+    check_coverage,
+    check_finite,
+    check_principal_point,
+    check_size_hw,
+)
 
 #: Largest acceptable error (pixels) of a file's inverse polynomial before it is refitted.
 INVPOL_TOLERANCE_PX = 0.05
 #: The toolbox's own target for a fitted inverse polynomial (findinvpoly.m).
 INVPOL_FIT_TARGET_PX = 0.01
+#: Most coefficients of either polynomial (the toolbox fits 4-5 direct, up to ~30 inverse).
+MAX_TERMS = 64
+#: Bound of each direct-polynomial term at the image diagonal D, ``|a_k| D^k <= B D`` for
+#: k >= 1; real calibrations reach 84, so a bound of 1e6 only refuses absurd numbers, and
+#: keeps ``pol(rho)`` far from float64 overflow over any radius of the image.
+TERM_BOUND = 1e6
 
 
 def _polyval(coeffs: np.ndarray, x: np.ndarray) -> np.ndarray:
@@ -46,17 +61,23 @@ class OCamModel(CameraModel):
     """OCamCalib camera: ``z = pol(rho)`` with ``rho`` the distance from the centre.
 
     Args:
-        pol: direct polynomial coefficients a0..aN, ascending (``ocam_model.ss``).
-        center_rc: ``(xc, yc)`` = (row, column) of the centre, 0-based.
-        affine: ``(c, d, e)`` of the stretch matrix ``[[c, d], [e, 1]]``.
-        size_hw: image ``(height, width)``.
-        invpol: inverse polynomial p0..pM, ascending (``ocam_model.invpol``); fitted as
-            the toolbox's ``findinvpoly`` does when None, refitted (with a
-            :class:`CalibrationWarning`) when it is more than 0.05 px wrong.
+        pol: direct polynomial coefficients a0..aN, ascending (``ocam_model.ss``), 2..64
+            of them: ``a0 < 0`` with ``|a0|`` (pixels per radian at the axis) in 1e-3 .. 1e3
+            times the image diagonal D, and each later term bounded at D,
+            ``|a_k| D^k <= 1e6 D``.
+        center_rc: ``(xc, yc)`` = (row, column) of the centre, 0-based, pixels; in
+            ``[-h, 2h] x [-w, 2w]``.
+        affine: ``(c, d, e)`` of the stretch matrix ``[[c, d], [e, 1]]``:
+            ``|c - 1|, |d|, |e| <= 0.5`` (real ones are within 0.02 of identity).
+        size_hw: image ``(height, width)``, integers in 1..65535.
+        invpol: inverse polynomial p0..pM, ascending (``ocam_model.invpol``), 1..64 finite
+            coefficients; fitted as the toolbox's ``findinvpoly`` does when None, refitted
+            (with a :class:`CalibrationWarning`) when it is more than 0.05 px wrong.
 
     Raises:
-        CalibrationError: non-finite or absurd coefficients, a0 >= 0, a singular affine,
-            or a size that is not positive.
+        CalibrationError: a non-finite or out-of-range parameter (the message names it,
+            its value and the range), a polynomial that is not monotonic near the
+            centre, or a field of view that reaches no pixel of the image.
 
     Example:
         >>> cam = OCamModel(pol=[-200.0, 0.0, 1e-3], center_rc=(239.5, 319.5),
@@ -74,42 +95,29 @@ class OCamModel(CameraModel):
         size_hw: tuple[int, int],
         invpol: Any = None,
     ) -> None:
-        pol = np.asarray(pol, dtype=np.float64).ravel()
-        if pol.size < 2:
-            raise CalibrationError(f"direct polynomial needs at least 2 terms, got {pol.size}")
-        if not np.all(np.isfinite(pol)):
-            raise CalibrationError("direct polynomial has non-finite coefficients")
-        if not pol[0] < 0:
-            raise CalibrationError(
-                f"a0 must be negative (the toolbox puts the scene at -z), got {pol[0]}"
-            )
-        center = np.asarray(center_rc, dtype=np.float64).ravel()
-        aff = np.asarray(affine, dtype=np.float64).ravel()
-        if center.size != 2 or not np.all(np.isfinite(center)):
-            raise CalibrationError(f"center_rc must be 2 finite numbers, got {center_rc}")
-        if aff.size != 3 or not np.all(np.isfinite(aff)):
-            raise CalibrationError(f"affine must be 3 finite numbers (c, d, e), got {affine}")
-        try:
-            h, w = (int(v) for v in size_hw)
-        except (TypeError, ValueError) as exc:
-            raise CalibrationError(f"size_hw must be two integers, got {size_hw}") from exc
-        if h <= 0 or w <= 0 or h > 65535 or w > 65535:
-            raise CalibrationError(f"image size must be in 1..65535, got {h}x{w} (h x w)")
-        c, d, e = aff
-        det = c - d * e
-        if abs(det) < 1e-6:
-            raise CalibrationError(f"affine [[c, d], [e, 1]] is singular (c={c}, d={d}, e={e})")
-        if abs(c - 1) > 0.5 or abs(d) > 0.5 or abs(e) > 0.5:
-            raise CalibrationError(
-                f"affine (c={c}, d={d}, e={e}) is far from identity: not a real camera"
-            )
+        self.size_hw = check_size_hw(size_hw)
+        h, w = self.size_hw
+        pol = _check_pol(pol, float(np.hypot(h, w)))
+        center = as_coefficients("center_rc", center_rc, range(2, 3))
+        col, row = check_principal_point(
+            "center_rc[1] (yc, the column)",
+            center[1],
+            "center_rc[0] (xc, the row)",
+            center[0],
+            self.size_hw,
+        )
+        aff = as_coefficients("affine (c, d, e)", affine, range(3, 4))
+        note = "far from identity is not a lens: real ones are within 0.02 of it"
+        c = check_finite("affine c", aff[0], 0.5, 1.5, note=note)
+        d = check_finite("affine d", aff[1], -0.5, 0.5, note=note)
+        e = check_finite("affine e", aff[2], -0.5, 0.5, note=note)
         self.pol = pol
-        self.center_rc = (float(center[0]), float(center[1]))
-        self.affine = (float(c), float(d), float(e))
-        self.size_hw = (h, w)
+        self.center_rc = (row, col)
+        self.affine = (c, d, e)
         self._ainv = np.linalg.inv(np.array([[c, d], [e, 1.0]]))
         self._dpol = np.array([k * pol[k] for k in range(1, pol.size)], dtype=np.float64)
         self._setup_range()
+        check_coverage(self)
         self.invpol_source = "file"
         self.invpol_error_px = math.nan
         self.invpol = self._check_invpol(invpol)
@@ -289,9 +297,9 @@ class OCamModel(CameraModel):
     def invpol_error(self, invpol: Any) -> float:
         """Largest error (pixels) of an inverse polynomial over the valid range."""
         theta = self._theta_grid()
-        return float(
-            np.max(np.abs(_polyval(np.asarray(invpol, float), theta) - self._solve_rho(theta)))
-        )
+        with np.errstate(over="ignore", invalid="ignore"):
+            err = np.abs(_polyval(np.asarray(invpol, float), theta) - self._solve_rho(theta))
+        return float(np.max(err))
 
     def _check_invpol(self, invpol: Any) -> np.ndarray:
         if invpol is None:
@@ -299,11 +307,11 @@ class OCamModel(CameraModel):
             fitted = self.fit_invpol()
             self.invpol_error_px = self.invpol_error(fitted)
             return fitted
-        arr = np.asarray(invpol, dtype=np.float64).ravel()
-        if arr.size == 0 or not np.all(np.isfinite(arr)):
+        arr = as_coefficients("invpol (the inverse polynomial)", invpol, range(1, MAX_TERMS + 1))
+        if not np.all(np.isfinite(arr)):
             raise CalibrationError("inverse polynomial is empty or has non-finite coefficients")
         err = self.invpol_error(arr)
-        if err > INVPOL_TOLERANCE_PX:
+        if not err <= INVPOL_TOLERANCE_PX:  # NaN (an overflowing polynomial) too
             warnings.warn(
                 f"the calibration's inverse polynomial is {err:.3f} px wrong "
                 f"(tolerance {INVPOL_TOLERANCE_PX} px); refitting it from the direct "
@@ -374,3 +382,21 @@ class OCamModel(CameraModel):
             "affine": list(self.affine),
             "size_hw": list(self.size_hw),
         }
+
+
+def _check_pol(pol: Any, diag: float) -> np.ndarray:
+    """The direct polynomial, checked term by term against the image diagonal ``diag``."""
+    pol = as_coefficients("pol (the direct polynomial a0..aN)", pol, range(2, MAX_TERMS + 1))
+    a0 = check_finite("a0", pol[0])
+    if not a0 < 0:
+        raise CalibrationError(
+            f"a0 must be negative (the toolbox puts the scene at -z), got {pol[0]}"
+        )
+    lo, hi = FOCAL_PER_DIAGONAL
+    note = f"px: -a0 is {lo:g} .. {hi:g} x the image diagonal of {diag:.0f} px"
+    check_finite("a0", a0, -hi * diag, -lo * diag, note=note)
+    for k in range(1, pol.size):
+        bound = TERM_BOUND * diag ** (1 - k)
+        note = f"|a{k}| D^{k} <= {TERM_BOUND:g} D, D = {diag:.0f} px the image diagonal"
+        check_finite(f"a{k}", pol[k], -bound, bound, note=note)
+    return pol

@@ -15,19 +15,21 @@ from typing import Any
 
 import numpy as np
 
-from ..errors import CalibrationError
-from .base import INVERSE_TOLERANCE, KMatrixModel, check_finite, smallest_positive_root
+from .base import (
+    INVERSE_TOLERANCE,
+    KMatrixModel,
+    as_coefficients,
+    check_coverage,
+    check_finite,
+    smallest_positive_root,
+)
 
 # Radial-tangential distortion ---------------------------------------------------------
 
 
 def check_radtan(coeffs: Any) -> np.ndarray:
     """``(k1, k2, p1, p2[, k3])`` as float64 ``[5]``, or raise ``CalibrationError``."""
-    d = np.asarray(coeffs, dtype=np.float64).ravel()
-    if d.size not in (0, 4, 5):
-        raise CalibrationError(
-            f"radtan distortion needs 4 or 5 coefficients (k1, k2, p1, p2[, k3]), got {d.size}"
-        )
+    d = as_coefficients("radtan distortion (k1, k2, p1, p2[, k3])", coeffs, (0, 4, 5))
     d = np.concatenate([d, np.zeros(5 - d.size)])
     for name, v in zip(("k1", "k2", "p1", "p2", "k3"), d):
         check_finite(name, v, -1e3, 1e3)
@@ -122,10 +124,17 @@ class PinholeRadtanModel(KMatrixModel):
     monotonic are valid.
 
     Args:
-        fx, fy, cx, cy: camera matrix, pixels.
-        dist: ``(k1, k2, p1, p2[, k3])``, OpenCV order (Kalibr's ``r1, r2`` are p1, p2).
-        size_hw: image (height, width).
+        fx, fy, cx, cy: camera matrix, pixels; the ranges of :class:`~.base.KMatrixModel`
+            (focal lengths 1e-3 .. 1e3 x the image diagonal, principal point in
+            [-w, 2w] x [-h, 2h]).
+        dist: ``(k1, k2, p1, p2[, k3])``, OpenCV order (Kalibr's ``r1, r2`` are p1, p2),
+            each in [-1000, 1000].
+        size_hw: image (height, width), integers in 1..65535.
         skew: ``K[0, 1]``, pixels.
+
+    Raises:
+        CalibrationError: a non-finite or out-of-range parameter (named, with its range),
+            or a field of view that reaches no pixel of the image.
 
     Example:
         >>> cam = PinholeRadtanModel(400.0, 400.0, 319.5, 239.5, (0.0,) * 4, (480, 640))
@@ -149,6 +158,7 @@ class PinholeRadtanModel(KMatrixModel):
         super().__init__(fx, fy, cx, cy, size_hw, skew)
         self.dist = check_radtan(dist)
         self._r_mono = radtan_monotonic_radius(self.dist)
+        check_coverage(self)
 
     def _lift(self, m: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         mu, ok = radtan_undistort(m, self.dist)

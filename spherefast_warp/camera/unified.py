@@ -21,7 +21,7 @@ from typing import Any
 import numpy as np
 
 from ..errors import CalibrationError
-from .base import KMatrixModel, check_finite
+from .base import KMatrixModel, check_coverage, check_finite
 from .pinhole_radtan import (
     check_radtan,
     radtan_distort,
@@ -34,15 +34,19 @@ class UnifiedModel(KMatrixModel):
     """Unified (Mei) camera model with optional radial-tangential distortion.
 
     Args:
-        fx, fy, cx, cy: camera matrix of the generalised projection, pixels.
+        fx, fy, cx, cy: camera matrix of the generalised projection, pixels; the ranges
+            of :class:`~.base.KMatrixModel` (focal lengths 1e-3 .. 1e3 x the image
+            diagonal, principal point in [-w, 2w] x [-h, 2h]).
         xi: mirror parameter, distance of the projection centre behind the sphere centre
-            (0 is a pinhole, 1 a parabolic mirror); (-1, 10].
-        size_hw: image (height, width).
-        dist: ``(k1, k2, p1, p2)`` radtan on the normalised plane, OpenCV order.
+            (0 is a pinhole, 1 a parabolic mirror), in [0, 10].
+        size_hw: image (height, width), integers in 1..65535.
+        dist: ``(k1, k2, p1, p2)`` radtan on the normalised plane, OpenCV order, each in
+            [-1000, 1000].
         skew: ``K[0, 1]`` in pixels (cv2.omnidir's ``s``).
 
     Raises:
-        CalibrationError: non-finite or implausible parameters.
+        CalibrationError: a non-finite or out-of-range parameter (named, with its range),
+            or a field of view that reaches no pixel of the image.
 
     Example:
         >>> cam = UnifiedModel(300.0, 300.0, 319.5, 239.5, 1.0, (480, 640))
@@ -65,12 +69,13 @@ class UnifiedModel(KMatrixModel):
         skew: float = 0.0,
     ) -> None:
         super().__init__(fx, fy, cx, cy, size_hw, skew)
-        self.xi = check_finite("xi", xi, -1.0 + 1e-6, 10.0)
+        self.xi = check_finite("xi", xi, 0.0, 10.0)
         d = check_radtan(dist)
         if d[4] != 0:
             raise CalibrationError("the unified model takes 4 distortion terms (k1, k2, p1, p2)")
         self.dist = d
         self._r_mono = radtan_monotonic_radius(d)
+        check_coverage(self)
 
     @classmethod
     def from_ucm(
@@ -87,7 +92,7 @@ class UnifiedModel(KMatrixModel):
         The two are the same model with ``xi = alpha / (1 - alpha)`` and
         ``f_mei = f_ucm / (1 - alpha)``.
         """
-        a = check_finite("alpha", alpha, 0.0, 1.0 - 1e-6)
+        a = check_finite("alpha", alpha, 0.0, 1.0, open_high=True)
         g = 1.0 - a
         return cls(float(fx) / g, float(fy) / g, cx, cy, a / g, size_hw)
 

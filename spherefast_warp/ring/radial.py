@@ -14,6 +14,10 @@ tabulated once along one radius, at ``step`` px, in sensor-plane coordinates ``u
 with ``(rho, phi)`` the pixel's polar coordinates in ``uv`` and ``s = +-1`` the
 handedness of the ring's angle against ``phi`` (found numerically). The table's size
 depends on the lens radius only: 6 float32 per 0.25 px, ~140 KB for a 2048x2048 image.
+It is bounded by the image, not by the model's numbers: a table longer than
+:data:`MAX_SPAN_DIAGONALS` image diagonals (a principal point far off the image, which
+the camera models refuse, but a user's own model may not) is not built, and the caller
+falls back to evaluating the ring function at every pixel (in bounded chunks).
 
 Symmetry is never assumed: :func:`build_radial` checks the prediction against the ring
 function itself at sampled pixels and returns None when they differ by more than
@@ -36,6 +40,12 @@ RADIAL_STEP_PX = 0.25
 RADIAL_TOL_PX = 0.02
 #: Pixels at which symmetry is checked.
 CHECK_PIXELS = 1500
+#: Longest table, as a radius in diagonals of the image (in the symmetric plane). Any
+#: principal point the camera models accept, within one image size of the image, needs
+#: at most 2 (a centred one 0.5): at most 10 entries per pixel of the diagonal at 0.25 px.
+MAX_SPAN_DIAGONALS = 2.5
+#: Ring centres evaluated at once while tabulating (bounds the float64 temporaries).
+TABLE_CHUNK = 1 << 14
 
 
 def radial_frame(model: CameraModel) -> tuple[np.ndarray, np.ndarray]:
@@ -50,6 +60,26 @@ def radial_frame(model: CameraModel) -> tuple[np.ndarray, np.ndarray]:
     if fx is not None and fy is not None and fx > 0:
         return centre, np.diag([1.0, float(fy) / float(fx)])
     return centre, np.eye(2)
+
+
+def table_length(
+    size_hw: tuple[int, int], centre: np.ndarray, binv: np.ndarray, step: float
+) -> int | None:
+    """Entries of the table that reaches every pixel of the image; None when it would
+    exceed :data:`MAX_SPAN_DIAGONALS` image diagonals (measured in the symmetric plane).
+
+    Only image pixels are ever expanded from the table, so its length is the farthest
+    corner's radius; a centre within ``[-w, 2w] x [-h, 2h]`` puts every corner within
+    ``(2w, 2h)`` of it, at most 2 diagonals away.
+    """
+    h, w = size_hw
+    corners = np.array([[0, 0], [w - 1, 0], [0, h - 1], [w - 1, h - 1]], dtype=np.float64)
+    uv = (corners - centre) @ binv.T
+    rho_max = float(np.hypot(uv[:, 0], uv[:, 1]).max()) + 2 * step
+    diagonal = float(np.linalg.norm(np.array([[w, h], [w, -h]], float) @ binv.T, axis=1).max())
+    if not rho_max <= MAX_SPAN_DIAGONALS * diagonal + 4 * step:
+        return None
+    return int(np.ceil(rho_max / step)) + 2
 
 
 @dataclass(frozen=True)
@@ -141,18 +171,23 @@ def build_radial(
         step: radial step of the table, pixels.
     """
     centre, b = radial_frame(model)
-    h, w = model.size_hw
-    corners = np.array([[0, 0], [w - 1, 0], [0, h - 1], [w - 1, h - 1]], dtype=np.float64)
-    uv_corners = (corners - centre) @ np.linalg.inv(b).T
-    rho_max = float(np.hypot(uv_corners[:, 0], uv_corners[:, 1]).max()) + 2 * step
-    rhos = np.arange(int(np.ceil(rho_max / step)) + 2) * step
+    if not (np.isfinite(centre).all() and np.isfinite(b).all() and abs(np.linalg.det(b)) > 0):
+        return None
+    binv = np.linalg.inv(b)
+    n = table_length(model.size_hw, centre, binv, step)
+    if n is None:
+        return None
+    rhos = np.arange(n) * step
     # the table's radius runs along +u; its pixels need not lie inside the image
     centres = centre[None, :] + np.stack([rhos, np.zeros_like(rhos)], axis=1) @ b.T
-    ring_xy, ok = mode.fn(model, centres, float(rc), float(k))
-    offs = ring_xy - centres[:, None, :]
-    ok &= np.isfinite(offs).all(axis=(1, 2))
-    params = fit_affine(np.where(np.isfinite(offs), offs, 0.0))
-    binv = np.linalg.inv(b)
+    params = np.zeros((n, 6))
+    ok = np.zeros(n, dtype=bool)
+    for start in range(0, n, TABLE_CHUNK):
+        part = slice(start, start + TABLE_CHUNK)
+        ring_xy, ok[part] = mode.fn(model, centres[part], float(rc), float(k))
+        offs = ring_xy - centres[part, None, :]
+        ok[part] &= np.isfinite(offs).all(axis=(1, 2))
+        params[part] = fit_affine(np.where(np.isfinite(offs), offs, 0.0))
     tu = params[:, 0:2] @ binv.T
     m = np.stack([params[:, 2:4], params[:, 4:6]], axis=2)  # [R, 2, 2], columns m0, m1
     nu = binv[None] @ m
