@@ -25,6 +25,6 @@ else
   python3 -m pip install -q --no-index --no-deps --no-compile --no-cache-dir --target /tmp/site2 \
     .gpu/whl/*.whl || exit 1
   export PYTHONPATH="/tmp/site2:$PYTHONPATH"
-  python3 -m service.cli bench --device cuda:0 --json "$OUT/service.json" 2>&1 \
+  python3 -m spherefast_service.cli bench --device cuda:0 --json "$OUT/service.json" 2>&1 \
     | tee "$OUT/service.txt"
 fi

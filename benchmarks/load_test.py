@@ -46,15 +46,15 @@ from loopback import (  # noqa: E402
     write_demo_cameras,
 )
 
-from service.client import DetectorClient, ServiceError  # noqa: E402
-from service.codec import encode_raw_frame  # noqa: E402
+from spherefast_service.client import DetectorClient, ServiceError  # noqa: E402
+from spherefast_service.codec import encode_raw_frame  # noqa: E402
 
 # Service process -----------------------------------------------------------------------
 
 
 def serve_command() -> list[str]:
     exe = shutil.which("spherefast-service", path=str(Path(sys.executable).parent))
-    return [exe] if exe else [sys.executable, "-m", "service.cli"]
+    return [exe] if exe else [sys.executable, "-m", "spherefast_service.cli"]
 
 
 class ServeProcess:

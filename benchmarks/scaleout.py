@@ -65,8 +65,8 @@ def _client_process(
     start: mp.Event,
     out: mp.Queue,
 ) -> None:
-    from service.client import DetectorClient, ServiceError
-    from service.codec import encode_raw_frame
+    from spherefast_service.client import DetectorClient, ServiceError
+    from spherefast_service.codec import encode_raw_frame
 
     payloads = [encode_raw_frame(noise_frame(size_hw, seed + k)) for k in range(4)]
     lat, kps, errors = [], 0, 0

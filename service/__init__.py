@@ -1,10 +1,13 @@
 """The spherefast detection service: FAST-on-the-sphere over Eclipse Zenoh.
 
-Modules: :mod:`service.codec` (wire formats, the raw-image decoder), :mod:`service.config`
-(TOML + flags), :mod:`service.zenoh_config` (how a session opens), :mod:`service.keys`
-(key expressions), :mod:`service.pipeline` (per-camera worker threads),
-:mod:`service.node` (the Zenoh session), :mod:`service.client` (``DetectorClient``; loads
-neither Warp nor the detector), :mod:`service.cli` (``spherefast-service``).
+Installed as ``spherefast_service`` (built from the ``service/`` folder). Modules:
+:mod:`~spherefast_service.codec` (wire formats, the raw-image decoder),
+:mod:`~spherefast_service.config` (TOML + flags), :mod:`~spherefast_service.zenoh_config`
+(how a session opens), :mod:`~spherefast_service.keys` (key expressions),
+:mod:`~spherefast_service.pipeline` (per-camera worker threads),
+:mod:`~spherefast_service.node` (the Zenoh session), :mod:`~spherefast_service.client`
+(``DetectorClient``; loads neither Warp nor the detector), :mod:`~spherefast_service.cli`
+(``spherefast-service``). Documentation: docs/service.md, docs/wire-format.md.
 """
 
 __version__ = "0.1.0"

@@ -76,7 +76,7 @@ def _start_service(calib: Path, port: int, device: str | None) -> subprocess.Pop
     cmd = [
         sys.executable,
         "-m",
-        "service.cli",
+        "spherefast_service.cli",
         "--log-level",
         "WARNING",
         "serve",

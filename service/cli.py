@@ -100,7 +100,7 @@ def add_serve_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def config_from_args(args: argparse.Namespace) -> Any:
-    """The validated :class:`~service.config.ServiceConfig` for ``serve``'s flags.
+    """The validated :class:`~spherefast_service.config.ServiceConfig` for ``serve``'s flags.
 
     Raises:
         ConfigError: invalid file or flags.
@@ -168,11 +168,13 @@ def run_serve(args: argparse.Namespace) -> int:
 COMMANDS: dict[str, Subcommand] = {
     "serve": Subcommand("run the detection service", __name__, "add_serve_arguments",
                         "run_serve"),
-    "bench": Subcommand("latency and throughput against in-process detect", "service.bench"),
-    "process": Subcommand("detect corners in an MCAP recording", "service.process",
+    "bench": Subcommand(
+        "latency and throughput against in-process detect", "spherefast_service.bench"
+    ),
+    "process": Subcommand("detect corners in an MCAP recording", "spherefast_service.process",
                           "add_process_arguments", "process_main"),
     "replay": Subcommand("publish an MCAP recording's frames to the service",
-                         "service.replay", "add_replay_arguments", "replay_main"),
+                         "spherefast_service.replay", "add_replay_arguments", "replay_main"),
 }  # fmt: skip
 
 

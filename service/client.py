@@ -1,7 +1,7 @@
 """A Python client of the detection service.
 
 Example:
-    >>> from service.client import DetectorClient
+    >>> from spherefast_service.client import DetectorClient
     >>> with DetectorClient(connect="tcp/127.0.0.1:7447") as client:  # doctest: +SKIP
     ...     kps = client.detect("front", image, timeout=2.0)
     ...     print(len(kps), kps.xy[:3], kps.timing["detect_s"])

@@ -123,7 +123,7 @@ class ImageMessage:
     Attributes:
         image: ``uint8`` ``[H, W]`` or ``[H, W, 3]`` BGR; None when ``skip_reason`` is set.
         stamp_ns: the image's own timestamp (header stamp), nanoseconds.
-        skip_reason: a short key (see :class:`~service.codec.ImageDecodeError`).
+        skip_reason: a short key (see :class:`~spherefast_service.codec.ImageDecodeError`).
         record: the raw MCAP message (for copying it to the output unchanged).
         compressed: ``(format, bytes)`` of a compressed image as recorded (its format
             string as the message gives it), so it can be forwarded without re-encoding.

@@ -1,6 +1,6 @@
 """The Zenoh side of the detection service: one session, its declarations, its threads.
 
-Key expressions (``<camera>`` is a configured camera id; built by :mod:`service.keys`):
+Key expressions (``<camera>`` is a configured camera id; built by :mod:`spherefast_service.keys`):
 
 * ``spherefast/<camera>/image``: subscribed; frames to detect on (the stream path);
 * ``spherefast/<camera>/keypoints``: published, one result per processed stream frame;

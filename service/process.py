@@ -397,7 +397,7 @@ def _restore_sigterm(old: Any) -> None:
 
 
 def add_process_arguments(p: argparse.ArgumentParser) -> None:
-    """The ``process`` subcommand's flags (``service.cli`` registers the subcommand)."""
+    """The ``process`` subcommand's flags (``spherefast_service.cli`` registers the subcommand)."""
     p.add_argument("input", help="input MCAP file (never modified)")
     p.add_argument("-o", "--output", required=True, help="output MCAP file")
     p.add_argument("--calib", action="append", required=True, metavar="[TOPIC=]FILE",

@@ -2,7 +2,7 @@
 
 Per frame of an image topic ``<topic>``:
 
-* ``<topic>/keypoints``: the compact binary keypoints payload of :mod:`service.codec`
+* ``<topic>/keypoints``: the compact binary keypoints payload of :mod:`spherefast_service.codec`
   (the same bytes the service publishes), on a channel with a registered schema
   (name ``spherefast.Keypoints``, encoding ``spherefast-sfkp``; the schema data is the
   layout as text);
@@ -47,10 +47,11 @@ from .codec.keypoints import KEYPOINTS_VERSION
 KEYPOINTS_SCHEMA_NAME = "spherefast.Keypoints"
 KEYPOINTS_ENCODING = "spherefast-sfkp"
 _KEYPOINTS_SCHEMA_TEXT = (
-    "spherefast keypoints: the binary payload of service.codec.encode_keypoints "
+    "spherefast keypoints: the binary payload of spherefast_service.codec.encode_keypoints "
     f"(magic 'SFKP', version {KEYPOINTS_VERSION}, little-endian header, frame_id, settings "
     f"JSON, then N x {len(KEYPOINT_FIELDS)} float32 ({', '.join(KEYPOINT_FIELDS)}); "
-    "byte layout in README.md, 'Wire format'). Decode with service.codec.decode_keypoints.\n"
+    "byte layout in docs/wire-format.md#keypoints). Decode with "
+    "spherefast_service.codec.decode_keypoints.\n"
 )
 #: Foxglove's point annotations count from the top-left corner of the top-left pixel;
 #: spherefast's pixel centres are integers, so points are shifted by half a pixel.
@@ -199,9 +200,9 @@ class KeypointRecorder:
         Args:
             topic: the image topic (or camera name); outputs go to ``<topic>/keypoints``
                 and ``<topic>/annotations``.
-            frame: a :class:`service.codec.Frame` (``image``, ``frame_id``, ``sequence``,
+            frame: a :class:`spherefast_service.codec.Frame` (``image``, ``frame_id``, ``sequence``,
                 ``stamp_ns``).
-            keypoints_payload: ``service.codec.encode_keypoints(...)`` bytes.
+            keypoints_payload: ``spherefast_service.codec.encode_keypoints(...)`` bytes.
             kps: the :class:`spherefast_warp.Keypoints` (for the annotation points).
             log_time_ns: MCAP log time of the messages (the input frame's, offline).
 

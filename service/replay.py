@@ -1,6 +1,6 @@
 """``spherefast-service replay``: publish a recording's frames to a running service.
 
-Each image message becomes a frame payload (:mod:`service.codec`) on
+Each image message becomes a frame payload (:mod:`spherefast_service.codec`) on
 ``spherefast/<camera>/image``, at its original timing scaled by ``--rate`` (or as fast as
 possible with ``--max-rate``). A service started with ``--record`` then logs its
 results to MCAP: the "frames from MCAP recordings" path of the service.
@@ -175,7 +175,7 @@ def _publisher(session: Any, camera: str, wait_s: float, log: TextIO | None) -> 
 
 
 def add_replay_arguments(p: argparse.ArgumentParser) -> None:
-    """The ``replay`` subcommand's flags (``service.cli`` registers the subcommand)."""
+    """The ``replay`` subcommand's flags (``spherefast_service.cli`` registers the subcommand)."""
     p.add_argument("input", help="MCAP recording")
     speed = p.add_mutually_exclusive_group()
     speed.add_argument("--rate", type=float, default=1.0, help="playback speed (default 1.0)")

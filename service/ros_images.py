@@ -3,14 +3,14 @@
 Every decoder returns what the detector takes: ``uint8`` ``[H, W]`` (mono) or
 ``[H, W, 3]`` BGR:
 
-* raw pixels through :func:`service.codec.decode_raw_image`, the decoder the service
+* raw pixels through :func:`spherefast_service.codec.decode_raw_image`, the decoder the service
   uses too (every encoding a camera driver emits: mono, colour, Bayer, YUV 4:2:2, 16-bit,
-  32FC1; see :mod:`service.codec.raw_image`);
+  32FC1; see :mod:`spherefast_service.codec.raw_image`);
 * compressed JPEG / PNG / WebP through ``cv2.imdecode`` (16-bit PNG scaled by ``>> 8``).
 
 Anything else (``compressedDepth``, video codecs) raises
-:class:`~service.codec.ImageDecodeError` with a short ``reason`` so that callers can count
-skips by kind.
+:class:`~spherefast_service.codec.ImageDecodeError` with a short ``reason`` so that
+callers can count skips by kind.
 
 References:
     ``sensor_msgs/msg/Image`` and ``CompressedImage`` (ROS 2 common_interfaces);
@@ -125,7 +125,7 @@ def ros_image_to_array(msg: Any) -> np.ndarray:
     """A decoded ``sensor_msgs/msg/Image`` (e.g. from mcap-ros2-support) as an array.
 
     Raises:
-        ImageDecodeError: see :func:`service.codec.decode_raw_image`.
+        ImageDecodeError: see :func:`spherefast_service.codec.decode_raw_image`.
     """
     return decode_raw_image(
         msg.data,
@@ -161,7 +161,7 @@ def foxglove_json_to_array(
 
     Raises:
         ImageDecodeError: ``bad-message`` for missing/ill-typed fields, or the errors of
-            :func:`~service.codec.decode_raw_image` / :func:`compressed_to_array`.
+            :func:`~spherefast_service.codec.decode_raw_image` / :func:`compressed_to_array`.
     """
     try:
         data = base64.b64decode(obj.get("data", ""), validate=True)

@@ -1,6 +1,6 @@
 """How a Zenoh session is opened (the ``[zenoh]`` table), and the configuration error.
 
-Kept apart from :mod:`service.config` (cameras and detectors) so that the client and
+Kept apart from :mod:`spherefast_service.config` (cameras and detectors) so that the client and
 ``replay`` open sessions without loading the detector and Warp.
 """
 

@@ -3,12 +3,10 @@
 from __future__ import annotations
 
 import argparse
-import importlib
 import json
 import sys
 import time
 from pathlib import Path
-from typing import Any
 
 import cv2
 import numpy as np
@@ -182,23 +180,8 @@ COMMANDS: dict[str, Subcommand] = {
     "eval": Subcommand("measure detection quality: ours vs planar FAST",
                        "spherefast_warp.evaluation.cli"),
     "bench": Subcommand("speed and LUT memory against OpenCV FAST", "spherefast_warp.bench"),
+    "cache": Subcommand("the LUT disk cache: info, clear", "spherefast_warp.ring.cache_cli"),
 }  # fmt: skip
-
-
-def _register_optional(sub: argparse._SubParsersAction) -> dict[str, Any]:
-    """Bridge for sub-command modules still written as ``register(commands)`` with
-    ``(add(subparsers), run(args))`` entries; new commands are :data:`COMMANDS` entries.
-
-    Returns:
-        name -> ``run(args)`` of the bridged commands.
-    """
-    bridged: dict[str, tuple[Any, Any]] = {}
-    for module in ("spherefast_warp.ring.cache_cli",):
-        if Subcommand("", module).available():
-            importlib.import_module(module).register(bridged)
-    for add, _ in bridged.values():
-        add(sub)
-    return {name: fn for name, (_, fn) in bridged.items()}
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -206,11 +189,9 @@ def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(
         prog="spherefast", description="FAST corners on the sphere for fisheye cameras"
     )
-    bridged = _register_optional(add_subcommands(parser, COMMANDS, argv))
+    add_subcommands(parser, COMMANDS, argv)
     args = parser.parse_args(argv)
     try:
-        if args.command in bridged:
-            return bridged[args.command](args)
         return run(COMMANDS, args)
     except SphereFastError as exc:
         print(f"spherefast: error: {exc}", file=sys.stderr)

@@ -15,7 +15,7 @@ The options fall in two halves:
   compiled or captured objects.
 
 ``ring="auto"`` depends on ``n`` (a per-frame option): the lens-shaped ring of fixed size
-for n < 12, a wider interpolated circle for n >= 12 (README "Results"). A detector built
+for n < 12, a wider interpolated circle for n >= 12 (docs/evaluation.md). A detector built
 with ``ring="auto"`` therefore prepares both rings at start, and a per-call ``n`` picks the
 ring that ``ring="auto"`` gives for that ``n``, exactly as a new detector would.
 """

@@ -30,7 +30,7 @@ import warp as wp
 from .camera.base import CameraModel
 from .config import OPTIONS, DetectorConfig, RingSpec
 from .device import ensure_loaded, resolve_device
-from .errors import ImageShapeError, ParameterError
+from .errors import ParameterError
 from .images import to_gray_u8
 from .kernels import (
     ROW,
@@ -48,6 +48,7 @@ from .kernels import (
     score_kernel,
 )
 from .keypoints import Keypoints
+from .masks import check_mask
 from .ring import RingLUT, build_lut
 
 #: The default ring (see :data:`spherefast_warp.config.AUTO_RINGS`).
@@ -283,8 +284,8 @@ class SphereFast:
             :class:`~spherefast_warp.keypoints.Keypoints`, best score first.
 
         Raises:
-            ImageShapeError: wrong size, channels or dtype of the image or the mask.
-            ParameterError: an unknown, build-time or out-of-range option.
+            ImageShapeError: wrong size, channels or dtype of the image.
+            ParameterError: an unknown, build-time or out-of-range option, or a bad mask.
         """
         cfg, stage = self._frame(tuple(sorted(overrides.items())))
         gray = to_gray_u8(image, self.model.size_hw)
@@ -370,17 +371,7 @@ class SphereFast:
         p["use_frame_mask"], p["apex_shift"] = int(fmask), cfg.apex_shift
 
     def _check_mask(self, mask: Any) -> np.ndarray:
-        arr = np.asarray(mask)
-        h, w = self.model.size_hw
-        if arr.ndim != 2:
-            raise ImageShapeError(f"mask must be a 2-D [H, W] array, got shape {arr.shape}")
-        if arr.shape != (h, w):
-            raise ImageShapeError(
-                f"mask is {arr.shape[1]}x{arr.shape[0]} but the camera is {w}x{h} (w x h)"
-            )
-        if arr.dtype == np.uint8:
-            return np.ascontiguousarray(arr)
-        return (arr != 0).astype(np.uint8)
+        return check_mask(mask, self.model.size_hw).astype(np.uint8)
 
     # -- launches ------------------------------------------------------------------------
 

@@ -2,8 +2,12 @@
 
 from __future__ import annotations
 
+import os
+import sys
+import tempfile
 import threading
 import warnings
+from typing import Any
 
 import warp as wp
 
@@ -14,22 +18,61 @@ _load_lock = threading.Lock()
 _loaded: set[tuple[int, str]] = set()
 
 
-def init_warp() -> None:
-    """Initialise Warp once, quietly."""
+#: Set to 1 to see Warp's own start-up output (the CUDA-driver notice on CPU machines).
+VERBOSE_ENV = "SPHEREFAST_VERBOSE"
+#: Warp's native notice on a machine without an NVIDIA driver: expected, not news.
+_NO_DRIVER = b"Could not find or load the NVIDIA CUDA driver"
+
+
+def init_warp(verbose: bool | None = None) -> None:
+    """Initialise Warp once, quietly.
+
+    Warp's INFO lines (banner, per-module compile times) would drown our CLI output, and
+    its native library prints a warning straight to stderr on every start of a machine
+    without an NVIDIA driver, where the CPU is the expected device. Unless ``verbose``
+    (or ``SPHEREFAST_VERBOSE=1``), that one line is dropped; anything else Warp prints
+    at start is passed on. A user who already chose a log level keeps it.
+    """
     global _initialised
-    if not _initialised:
-        # Warp's INFO lines (banner, per-module compile times) would drown our CLI output;
-        # a user who already chose a log level keeps it. The missing-driver warning on a
-        # CPU-only machine is expected, so init itself runs at ERROR level.
-        if wp.config.log_level == wp.LOG_INFO:
-            wp.config.log_level = wp.LOG_WARNING
-        level = wp.config.log_level
-        wp.config.log_level = max(level, wp.LOG_ERROR)
+    if _initialised:
+        return
+    if verbose is None:
+        verbose = os.environ.get(VERBOSE_ENV, "").strip() not in ("", "0")
+    if wp.config.log_level == wp.LOG_INFO:
+        wp.config.log_level = wp.LOG_WARNING
+    level = wp.config.log_level
+    wp.config.log_level = max(level, wp.LOG_ERROR)
+    try:
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")
-            wp.init()
+            if verbose:
+                wp.init()
+            else:
+                _without_driver_notice(wp.init)
+    finally:
         wp.config.log_level = level
-        _initialised = True
+    _initialised = True
+
+
+def _without_driver_notice(fn: Any) -> None:
+    """Run ``fn`` with file descriptor 2 captured; re-emit all but the driver notice."""
+    try:
+        sys.stderr.flush()
+        saved = os.dup(2)
+    except (OSError, ValueError):  # no usable stderr: nothing to filter
+        fn()
+        return
+    with tempfile.TemporaryFile() as tmp:
+        os.dup2(tmp.fileno(), 2)
+        try:
+            fn()
+        finally:
+            os.dup2(saved, 2)
+            os.close(saved)
+            tmp.seek(0)
+            lines = [ln for ln in tmp.read().splitlines(True) if _NO_DRIVER not in ln]
+            if lines:
+                os.write(2, b"".join(lines))
 
 
 def ensure_loaded(kernel: wp.Kernel, device: str) -> None:

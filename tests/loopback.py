@@ -4,7 +4,7 @@ seeded noise frames.
 Used by the service tests, the load test and the scale-out benchmark (``benchmarks/``
 puts this folder on ``sys.path``), which all run Zenoh peers on explicit 127.0.0.1
 endpoints with multicast scouting off. Not part of the installed packages. The noise
-frames are ``spherefast-service bench``'s own (:func:`service.bench.noise_frame`).
+frames are ``spherefast-service bench``'s own (:func:`spherefast_service.bench.noise_frame`).
 """
 
 from __future__ import annotations
@@ -15,7 +15,7 @@ from pathlib import Path
 
 import zenoh
 
-from service.bench import noise_frame
+from spherefast_service.bench import noise_frame
 from spherefast_warp import EquidistantModel, OCamModel
 
 __all__ = [

@@ -7,7 +7,7 @@ keeps a detection only when no better one lies within ``radius`` pixels of its
 (shifted) position, and moves each survivor to the mean of itself and the duplicates it
 suppresses: around an X-junction the four shifted detections straddle the junction, so
 their mean halves the localisation error (0.95 -> 0.39 px on the synthetic scenes, 1.08
--> 0.46 px on the real checkerboards; README "Results"). The rule is order-independent
+-> 0.46 px on the real checkerboards when it was introduced; docs/evaluation.md has the current figures). The rule is order-independent
 (not greedy), so it is deterministic, and its cost grows with the number of detections,
 not with the image.
 """

@@ -22,9 +22,9 @@ from loopback import (  # noqa: F401  (re-exported for the test modules)
 from loopback import noise_frame as noise_image  # noqa: F401
 from loopback import write_demo_cameras as write_calibrations  # noqa: F401
 
-from service.client import DetectorClient
-from service.config import load_config
-from service.node import DetectionService, build_detector
+from spherefast_service.client import DetectorClient
+from spherefast_service.config import load_config
+from spherefast_service.node import DetectionService, build_detector
 
 SIZE_HW = DEMO_CAMERAS_HW["front"]
 

@@ -107,7 +107,7 @@ def test_detect_default_ring_follows_the_arc_length(scene_files, tmp_path):
 def test_one_subcommand_table_pattern_for_both_command_lines(capsys):
     import argparse
 
-    from service.cli import COMMANDS as SERVICE_COMMANDS
+    from spherefast_service.cli import COMMANDS as SERVICE_COMMANDS
     from spherefast_warp.cli import COMMANDS
     from spherefast_warp.subcommands import Subcommand, parse_args
 
@@ -127,7 +127,7 @@ def test_one_subcommand_table_pattern_for_both_command_lines(capsys):
 
 
 def test_help_of_every_detector_command_shows_the_option_defaults(capsys):
-    from service.cli import main as service_main
+    from spherefast_service.cli import main as service_main
 
     for argv, prog in ((["detect", "--help"], main), (["demo", "--help"], main),
                        (["bench", "--help"], main), (["serve", "--help"], service_main),

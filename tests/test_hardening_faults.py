@@ -33,9 +33,9 @@ from service_testing import (
 )
 
 import spherefast_warp
-from service.client import ServiceError
-from service.codec import decode_keypoints
-from service.node import build_detector
+from spherefast_service.client import ServiceError
+from spherefast_service.codec import decode_keypoints
+from spherefast_service.node import build_detector
 from spherefast_warp import SphereFast
 from spherefast_warp.camera import load as load_camera
 from spherefast_warp.errors import DeviceError
@@ -171,7 +171,7 @@ def test_sigkill_and_restart_mid_run(calibs, reference, tmp_path):
 CHILD = textwrap.dedent(
     """
     import sys, time, zenoh, json
-    from service.codec import encode_raw_frame
+    from spherefast_service.codec import encode_raw_frame
     import numpy as np
     conf = zenoh.Config()
     conf.insert_json5("mode", '"peer"')

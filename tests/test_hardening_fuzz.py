@@ -39,7 +39,7 @@ from mcap.writer import Writer
 from mcap_ros2.writer import Writer as Ros2Writer
 from service_testing import write_calibrations
 
-from service.codec import (
+from spherefast_service.codec import (
     COMPRESSED_SCHEMA,
     RAW_SCHEMA,
     CodecError,
@@ -51,9 +51,9 @@ from service.codec import (
     encode_raw_frame,
     wrap_frame_message,
 )
-from service.config import ConfigError, load_config
-from service.mcap_input import ImageMessage, McapImageReader, McapInputError, RawMessage
-from service.ros_images import ImageDecodeError, compressed_to_array
+from spherefast_service.config import ConfigError, load_config
+from spherefast_service.mcap_input import ImageMessage, McapImageReader, McapInputError, RawMessage
+from spherefast_service.ros_images import ImageDecodeError, compressed_to_array
 from spherefast_warp.camera import CameraModel
 from spherefast_warp.camera import load as load_camera
 from spherefast_warp.errors import CalibrationError

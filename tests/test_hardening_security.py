@@ -23,8 +23,8 @@ from service_testing import (
     write_calibrations,
 )
 
-from service.client import DetectorClient, DetectTimeoutError
-from service.config import load_config
+from spherefast_service.client import DetectorClient, DetectTimeoutError
+from spherefast_service.config import load_config
 from spherefast_warp import SphereFast
 from spherefast_warp.camera import load as load_camera
 

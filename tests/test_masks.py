@@ -6,7 +6,7 @@ import cv2
 import numpy as np
 import pytest
 
-from service.process import ProcessOptions, run_process
+from spherefast_service.process import ProcessOptions, run_process
 from spherefast_warp import EquidistantModel, ParameterError, SphereFast
 from spherefast_warp.cli import main
 from spherefast_warp.masks import check_mask, image_circle_mask, load_mask

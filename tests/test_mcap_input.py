@@ -21,15 +21,15 @@ from test_mcap_fixtures import (
     write_ros2,
 )
 
-from service.codec import ImageDecodeError, decode_raw_image
-from service.mcap_input import (
+from spherefast_service.codec import ImageDecodeError, decode_raw_image
+from spherefast_service.mcap_input import (
     ImageMessage,
     McapImageReader,
     McapInputError,
     RawMessage,
     summary_image_topics,
 )
-from service.ros_images import compressed_to_array, foxglove_json_to_array
+from spherefast_service.ros_images import compressed_to_array, foxglove_json_to_array
 
 # Pixel conversions ---------------------------------------------------------------------
 

@@ -23,9 +23,9 @@ from test_mcap_fixtures import (
     write_ros2,
 )
 
-from service.cli import main
-from service.codec import decode_keypoints
-from service.process import (
+from spherefast_service.cli import main
+from spherefast_service.codec import decode_keypoints
+from spherefast_service.process import (
     EXIT_DAMAGED,
     EXIT_INTERRUPTED,
     EXIT_NOTHING,
@@ -36,7 +36,7 @@ from service.process import (
     parse_calib,
     run_process,
 )
-from service.progress import Progress
+from spherefast_service.progress import Progress
 from spherefast_warp import DetectorConfig, SphereFast
 
 REPO = Path(__file__).resolve().parents[1]

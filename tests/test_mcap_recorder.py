@@ -13,9 +13,14 @@ from foxglove_schemas_protobuf.RawImage_pb2 import RawImage
 from mcap.reader import make_reader
 from test_mcap_fixtures import frames
 
-from service.codec import Frame, decode_keypoints, encode_compressed_frame, encode_keypoints
-from service.codec.frames import split_frame
-from service.recorder import (
+from spherefast_service.codec import (
+    Frame,
+    decode_keypoints,
+    encode_compressed_frame,
+    encode_keypoints,
+)
+from spherefast_service.codec.frames import split_frame
+from spherefast_service.recorder import (
     KEYPOINTS_ENCODING,
     KEYPOINTS_SCHEMA_NAME,
     KeypointRecorder,
@@ -98,7 +103,7 @@ def test_record_frames_keeps_the_received_message(tmp_path: Path) -> None:
 
 def test_flushes_so_a_killed_process_loses_nothing(tmp_path: Path) -> None:
     """flush_interval_s=0 flushes after every frame: the unfinished file reads back whole."""
-    from service.mcap_input import McapImageReader
+    from spherefast_service.mcap_input import McapImageReader
 
     out = tmp_path / "rec.mcap"
     rec = KeypointRecorder(out, flush_interval_s=0.0)
@@ -141,7 +146,7 @@ def test_discard_and_unwritable_path(tmp_path: Path) -> None:
 
 
 def test_annotations_without_keypoints() -> None:
-    from service.recorder import annotations_message
+    from spherefast_service.recorder import annotations_message
 
     msg = ImageAnnotations.FromString(annotations_message(_kps(0), 7).SerializeToString())
     assert len(msg.points) == 1 and len(msg.points[0].points) == 0

@@ -12,10 +12,10 @@ from loopback import free_port
 from mcap_ros2.writer import Writer as Ros2Writer
 from test_mcap_fixtures import KINDS, PERIOD, T0, frames, write_kind, write_ros2
 
-from service.codec import decode_frame, split_frame
-from service.mcap_input import McapImageReader
-from service.replay import ReplayError, camera_name, frame_payload, run_replay
-from service.ros_images import ROS_IMAGE_MSGDEF, array_to_ros_image
+from spherefast_service.codec import decode_frame, split_frame
+from spherefast_service.mcap_input import McapImageReader
+from spherefast_service.replay import ReplayError, camera_name, frame_payload, run_replay
+from spherefast_service.ros_images import ROS_IMAGE_MSGDEF, array_to_ros_image
 
 
 @pytest.mark.parametrize(("topic", "name"), [

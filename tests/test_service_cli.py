@@ -13,14 +13,14 @@ import pytest
 from mcap.reader import make_reader
 from service_testing import SIZE_HW, client, endpoint, free_port, noise_image, write_calibrations
 
-from service.codec import decode_keypoints
+from spherefast_service.codec import decode_keypoints
 
 
 def serve_command() -> list[str]:
     exe = shutil.which(
         "spherefast-service", path=str(__import__("pathlib").Path(sys.executable).parent)
     )
-    return [exe] if exe else [sys.executable, "-m", "service.cli"]
+    return [exe] if exe else [sys.executable, "-m", "spherefast_service.cli"]
 
 
 def start(args: list[str]) -> tuple[subprocess.Popen, queue.Queue]:
@@ -101,8 +101,8 @@ def test_serve_records_and_exits_cleanly_on_signal(tmp_path, sig):
 
 def test_the_client_and_replay_load_neither_warp_nor_the_detector():
     code = (
-        "import sys, service.client, service.replay\n"
-        "print(sorted(m for m in ('warp', 'spherefast_warp', 'service.node') if m in sys.modules))"
+        "import sys, spherefast_service.client, spherefast_service.replay\n"
+        "print(sorted(m for m in ('warp', 'spherefast_warp', 'spherefast_service.node') if m in sys.modules))"
     )
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
     assert out.stdout.strip() == "[]"
@@ -111,14 +111,14 @@ def test_the_client_and_replay_load_neither_warp_nor_the_detector():
 def test_only_the_chosen_subcommand_module_is_imported():
     code = (
         "import sys\n"
-        "from service.cli import main\n"
+        "from spherefast_service.cli import main\n"
         "try:\n"
         "    main(['replay', '--help'])\n"
         "except SystemExit:\n"
         "    pass\n"
-        "print(sorted(m for m in ('service.process', 'service.bench', 'service.node',"
-        " 'service.replay') if m in sys.modules))"
+        "print(sorted(m for m in ('spherefast_service.process', 'spherefast_service.bench', 'spherefast_service.node',"
+        " 'spherefast_service.replay') if m in sys.modules))"
     )
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
     assert "--max-rate" in out.stdout  # replay's own flags
-    assert out.stdout.strip().splitlines()[-1] == "['service.replay']"
+    assert out.stdout.strip().splitlines()[-1] == "['spherefast_service.replay']"

@@ -14,7 +14,7 @@ from foxglove_schemas_protobuf.RawImage_pb2 import RawImage
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from service.codec import (
+from spherefast_service.codec import (
     COMPRESSED_SCHEMA,
     RAW_SCHEMA,
     CodecError,

@@ -7,8 +7,8 @@ import json
 import pytest
 from service_testing import write_calibrations
 
-from service.cli import add_serve_arguments, config_from_args, main
-from service.config import CameraConfig, ConfigError, ZenohSettings, load_config
+from spherefast_service.cli import add_serve_arguments, config_from_args, main
+from spherefast_service.config import CameraConfig, ConfigError, ZenohSettings, load_config
 from spherefast_warp import DetectorConfig
 
 

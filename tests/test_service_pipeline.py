@@ -8,8 +8,8 @@ from types import SimpleNamespace
 
 import numpy as np
 
-from service.codec import ErrorCode, decode_keypoints, encode_raw_frame
-from service.pipeline import CameraPipeline, Job
+from spherefast_service.codec import ErrorCode, decode_keypoints, encode_raw_frame
+from spherefast_service.pipeline import CameraPipeline, Job
 
 SIZE_HW = (8, 10)
 

@@ -14,7 +14,7 @@ import numpy as np
 import pytest
 from foxglove_schemas_protobuf.RawImage_pb2 import RawImage
 
-from service.codec import (
+from spherefast_service.codec import (
     RAW_ENCODINGS,
     RAW_SCHEMA,
     CodecError,
@@ -25,7 +25,7 @@ from service.codec import (
     encode_raw_frame,
     wrap_frame_message,
 )
-from service.mcap_input import ImageMessage, McapImageReader
+from spherefast_service.mcap_input import ImageMessage, McapImageReader
 
 H, W = 24, 32
 _YY, _XX = np.mgrid[0:H, 0:W]
@@ -167,7 +167,7 @@ def test_replay_forwards_a_bgra8_foxglove_image_the_service_now_decodes(tmp_path
     """The drift this decoder removed: ``process`` read bgra8 but the service refused it."""
     from mcap_protobuf.writer import Writer as ProtobufWriter
 
-    from service.replay import frame_payload
+    from spherefast_service.replay import frame_payload
 
     bgra = CASES["bgra8"][0]
     path = tmp_path / "fg.mcap"

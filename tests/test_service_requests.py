@@ -23,7 +23,7 @@ from service_testing import (
     write_calibrations,
 )
 
-from service.client import (
+from spherefast_service.client import (
     BadFrameError,
     BadRequestError,
     BusyError,
@@ -35,7 +35,7 @@ from service.client import (
     UnknownCameraError,
     UnsupportedEncodingError,
 )
-from service.codec import RAW_SCHEMA, wrap_frame_message
+from spherefast_service.codec import RAW_SCHEMA, wrap_frame_message
 from spherefast_warp import SphereFast
 from spherefast_warp.camera import load as load_camera
 
@@ -251,8 +251,8 @@ def test_bad_request_values(running, references, kwargs, match):
 def test_bad_request_parameters(running, references, selector, match):
     import zenoh
 
-    from service.client import error_from_reply
-    from service.codec import encode_raw_frame
+    from spherefast_service.client import error_from_reply
+    from spherefast_service.codec import encode_raw_frame
 
     _, c, _ = running
     sel = zenoh.Selector("spherefast/front/detect", selector)

@@ -23,9 +23,9 @@ from service_testing import (
     write_calibrations,
 )
 
-from service.client import DetectorClient, UnknownCameraError
-from service.codec import decode_keypoints
-from service.config import load_config
+from spherefast_service.client import DetectorClient, UnknownCameraError
+from spherefast_service.codec import decode_keypoints
+from spherefast_service.config import load_config
 from spherefast_warp import SphereFast
 from spherefast_warp.camera import load as load_camera
 

@@ -39,7 +39,7 @@ from foxglove_schemas_protobuf.CompressedImage_pb2 import CompressedImage
 from mcap_protobuf.writer import Writer as ProtobufWriter
 from mcap_ros2.writer import Writer as Ros2Writer
 
-from service.ros_images import (
+from spherefast_service.ros_images import (
     ROS_COMPRESSED_IMAGE_MSGDEF,
     ROS_IMAGE_MSGDEF,
     array_to_ros_compressed,

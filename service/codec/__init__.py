@@ -1,7 +1,7 @@
 """Wire codecs of the detection service: pure ``bytes <-> arrays`` functions, no I/O.
 
 Three payloads travel on the Zenoh key expressions (the byte layouts are documented in
-README.md, "Wire format"):
+docs/wire-format.md):
 
 * **frames**: a 16-byte envelope (magic ``SFFR``, version, kind, sequence number) followed
   by a Foxglove ``foxglove.RawImage`` or ``foxglove.CompressedImage`` protobuf message,

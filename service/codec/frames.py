@@ -110,7 +110,7 @@ def encode_raw_frame(
     Args:
         image: uint8 ``[H, W]`` (mono8), uint8 ``[H, W, 3]`` (BGR) or uint16 ``[H, W]``
             (mono16, little-endian); with ``encoding``, any layout of
-            :data:`~service.codec.raw_image.RAW_ENCODINGS` (``[H, W]`` for one sample per
+            :data:`~spherefast_service.codec.raw_image.RAW_ENCODINGS` (``[H, W]`` for one sample per
             pixel, ``[H, W, C]`` for C), e.g. ``rgb8`` or ``bayer_rggb8``.
         frame_id, sequence, stamp_ns: metadata echoed in the keypoints.
         encoding: override of the encoding inferred from the shape and dtype.
@@ -180,7 +180,7 @@ def encode_compressed_frame(
 def decode_frame(payload: bytes, *, max_pixels: int = DEFAULT_MAX_PIXELS) -> Frame:
     """Decode an enveloped Foxglove image into a detector-ready uint8 image.
 
-    Raw images go through :func:`~service.codec.raw_image.decode_raw_image` (every
+    Raw images go through :func:`~spherefast_service.codec.raw_image.decode_raw_image` (every
     encoding a camera driver emits); 16-bit PNGs are scaled to 8 bits (``v >> 8``).
 
     Args:

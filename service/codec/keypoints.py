@@ -1,6 +1,6 @@
 """Keypoints codec: ``SFKP``, a little-endian header, metadata, then N x 6 float32.
 
-The layout is documented byte by byte in README.md, "Wire format".
+The layout is documented byte by byte in docs/wire-format.md#keypoints.
 """
 
 from __future__ import annotations

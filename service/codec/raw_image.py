@@ -3,8 +3,8 @@
 Every raw image the service and the MCAP tools meet goes through :func:`decode_raw_image`:
 a Foxglove ``RawImage`` on the wire or in a recording (protobuf, JSON, CDR) and a ROS 2
 ``sensor_msgs/msg/Image``. It returns what the detector takes, ``uint8`` ``[H, W]`` (mono)
-or ``[H, W, 3]`` BGR, and raises :class:`~service.codec.errors.ImageDecodeError` (a
-:class:`~service.codec.errors.CodecError`: the wire's error code and a skip ``reason``).
+or ``[H, W, 3]`` BGR, and raises :class:`~spherefast_service.codec.errors.ImageDecodeError` (a
+:class:`~spherefast_service.codec.errors.CodecError`: the wire's error code and a skip ``reason``).
 
 Encodings (:data:`RAW_ENCODINGS`; names as in ROS 2 ``sensor_msgs/image_encodings.hpp``
 and Foxglove's ``RawImage``, matched case-insensitively):

@@ -189,13 +189,16 @@ class OCamModel(CameraModel):
         pol, invpol, center, aff, size = parsed
         if any(v != int(v) for v in size):
             raise CalibrationError(f"{source}: image size must be integers, got {size}")
-        return cls(
-            pol,
-            (center[0], center[1]),
-            (aff[0], aff[1], aff[2]),
-            (int(size[0]), int(size[1])),
-            invpol=invpol,
-        )
+        try:
+            return cls(
+                pol,
+                (center[0], center[1]),
+                (aff[0], aff[1], aff[2]),
+                (int(size[0]), int(size[1])),
+                invpol=invpol,
+            )
+        except CalibrationError as exc:  # a parameter out of range: name the file too
+            raise CalibrationError(f"{source}: {exc}") from exc
 
     @classmethod
     def from_matlab(
@@ -387,14 +390,13 @@ class OCamModel(CameraModel):
 def _check_pol(pol: Any, diag: float) -> np.ndarray:
     """The direct polynomial, checked term by term against the image diagonal ``diag``."""
     pol = as_coefficients("pol (the direct polynomial a0..aN)", pol, range(2, MAX_TERMS + 1))
-    a0 = check_finite("a0", pol[0])
-    if not a0 < 0:
+    if np.isfinite(pol[0]) and pol[0] >= 0:
         raise CalibrationError(
             f"a0 must be negative (the toolbox puts the scene at -z), got {pol[0]}"
         )
     lo, hi = FOCAL_PER_DIAGONAL
     note = f"px: -a0 is {lo:g} .. {hi:g} x the image diagonal of {diag:.0f} px"
-    check_finite("a0", a0, -hi * diag, -lo * diag, note=note)
+    check_finite("a0", pol[0], -hi * diag, -lo * diag, note=note)
     for k in range(1, pol.size):
         bound = TERM_BOUND * diag ** (1 - k)
         note = f"|a{k}| D^{k} <= {TERM_BOUND:g} D, D = {diag:.0f} px the image diagonal"

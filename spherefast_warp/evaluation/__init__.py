@@ -2,7 +2,7 @@
 
 The scenes and renderer follow the test set-up of the 2010 ETH ASL report "Corner
 extraction in Omnidirectional Images" (checkerboards, isolated rectangles, clutter, seen
-through 90, 150 and 190-degree lenses); see README.md, "Evaluation data and metrics".
+through 90, 150 and 190-degree lenses); see docs/evaluation-api.md.
 
 The renderer itself is ``spherefast_warp.evaluation.render.render``: it is not re-exported
 here, because a package attribute named ``render`` would shadow the ``render`` module.

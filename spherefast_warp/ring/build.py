@@ -15,6 +15,7 @@ import numpy as np
 
 from ..camera.base import CameraModel
 from ..errors import ParameterError
+from ..masks import check_mask
 from .cache import CacheArg, LutCache, cache_key
 from .geometry import RING_MODES
 from .layouts import LAYOUT_NAMES, RingLUT, build_table
@@ -79,11 +80,7 @@ def build_lut(
         raise ParameterError(f"unknown layout {layout!r}; known: {', '.join(LAYOUT_NAMES)}")
     h, w = model.size_hw
     if mask is not None:
-        mask = np.asarray(mask)
-        if mask.shape != (h, w):
-            raise ParameterError(
-                f"mask is {mask.shape[1]}x{mask.shape[0]} but the camera is {w}x{h} (w x h)"
-            )
+        mask = check_mask(mask, (h, w))
     store = LutCache.open(cache)
     if store is None:
         return _timed_build(model, ring, float(rc), k, mask, layout)

@@ -1,7 +1,7 @@
 """``spherefast cache info|clear``: what the LUT disk cache holds, and emptying it.
 
-Registered by :func:`spherefast_warp.cli._register_optional`; nothing in the ring
-package imports this module.
+An entry of :data:`spherefast_warp.cli.COMMANDS`; nothing in the ring package imports
+this module.
 """
 
 from __future__ import annotations
@@ -35,15 +35,14 @@ def _describe(info: CacheInfo) -> str:
     )
 
 
-def _add(sub: argparse._SubParsersAction) -> None:
-    p = sub.add_parser("cache", help="the LUT disk cache: info, clear")
+def add_arguments(p: argparse.ArgumentParser) -> None:
     actions = p.add_subparsers(dest="cache_action", required=True)
     for name, text in (("info", "folder, entries, size and cap"), ("clear", "remove every entry")):
         q = actions.add_parser(name, help=text)
         q.add_argument("--dir", default=None, help="cache folder (default: SPHEREFAST_CACHE_DIR)")
 
 
-def _run(a: argparse.Namespace) -> int:
+def run(a: argparse.Namespace) -> int:
     if a.cache_action == "info":
         print(_describe(cache_info(a.dir)))
         return 0
@@ -55,6 +54,3 @@ def _run(a: argparse.Namespace) -> int:
     print(f"removed {entries} ({format_size(removed.bytes)}) from {removed.folder}")
     return 0
 
-
-def register(commands: dict) -> None:
-    commands["cache"] = (_add, _run)
