@@ -10,7 +10,9 @@
 # on any machine); .gpu/whl the wheels of zenoh and mcap (the GPU image lacks them).
 set -uo pipefail
 source .gpu/b/activate.sh || exit 1
-export PYTHONPATH="$PWD:$PYTHONPATH" SPHEREFAST_CACHE_DIR=/tmp/sfcache PYTHONUNBUFFERED=1
+# not pip-installed there: the service package is importable as spherefast_service via a link
+mkdir -p /tmp/sfpkg && ln -sfn "$PWD/service" /tmp/sfpkg/spherefast_service
+export PYTHONPATH="/tmp/sfpkg:$PWD:$PYTHONPATH" SPHEREFAST_CACHE_DIR=/tmp/sfcache PYTHONUNBUFFERED=1
 OUT="${OUT:-/tmp/gpu_out}"
 mkdir -p "$OUT"
 { nvidia-smi --query-gpu=name,driver_version,memory.total --format=csv,noheader; date -u; } \

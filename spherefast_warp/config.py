@@ -291,7 +291,7 @@ class DetectorConfig:
     def ring_specs(self) -> tuple[RingSpec, ...]:
         """Every ring a per-call ``n`` can select (two for ``ring="auto"``, else one)."""
         specs: list[RingSpec] = []
-        for n in range(OPTIONS["n"].lo, OPTIONS["n"].hi + 1):  # type: ignore[arg-type]
+        for n in range(int(OPTIONS["n"].lo or 9), int(OPTIONS["n"].hi or 16) + 1):
             spec = self.replace(n=n).ring_spec()
             if spec not in specs:
                 specs.append(spec)

@@ -99,21 +99,13 @@ class _Workspace:
         self.cell_round = wp.empty(cap, dtype=wp.vec2i, device=dev)
         self.bin_items = wp.empty(cap, dtype=wp.int32, device=dev)
         nb, cells = len(det._bands), det._grid[0] * det._grid[1]
-        self.base = wp.array([w * r0 for r0, _ in det._bands], dtype=wp.int32, device=dev)
-        # every counter in one array, zeroed by one memset per frame
-        sizes = {
-            "count": nb,
-            "total": 1,
-            "cells": cells,
-            "cell_cursor": cells,
-            "bins": SCORE_BINS,
-            "bin_cursor": SCORE_BINS,
-        }
-        self.counters = wp.zeros(sum(sizes.values()), dtype=wp.int32, device=dev)
-        at = 0
-        for name, size in sizes.items():
-            setattr(self, name, self.counters[at : at + size])
-            at += size
+        base = [w * r0 for r0, _ in det._bands]
+        self.base: wp.array = wp.array(base, dtype=wp.int32, device=dev)
+        # every counter in one array, zeroed by one memset per frame; the rest are views
+        self.counters = wp.zeros(nb + 1 + 2 * cells + 2 * SCORE_BINS, dtype=wp.int32, device=dev)
+        edges = np.cumsum([0, nb, 1, cells, cells, SCORE_BINS, SCORE_BINS]).tolist()
+        views = [self.counters[a:b] for a, b in zip(edges[:-1], edges[1:])]
+        self.count, self.total, self.cells, self.cell_cursor, self.bins, self.bin_cursor = views
         self.cell_start = wp.zeros(cells, dtype=wp.int32, device=dev)
         self.bin_start = wp.zeros(SCORE_BINS, dtype=wp.int32, device=dev)
         self.params = wp.zeros(1, dtype=FrameParams, device=dev)
@@ -125,9 +117,9 @@ class _Workspace:
             self.stream = wp.Stream(dev)
             self.image = wp.zeros((h, w), dtype=wp.uint8, device=dev)
             self.frame_mask = wp.zeros((h, w), dtype=wp.uint8, device=dev)
-            self.host_image = wp.zeros((h, w), dtype=wp.uint8, **pin)
-            self.host_params = wp.zeros(1, dtype=FrameParams, **pin)
-            self.host_total = wp.zeros(1, dtype=wp.int32, **pin)
+            self.host_image: Any = wp.zeros((h, w), dtype=wp.uint8, **pin)
+            self.host_params: Any = wp.zeros(1, dtype=FrameParams, **pin)
+            self.host_total: Any = wp.zeros(1, dtype=wp.int32, **pin)
         self.ensure_rows(det, det.config.max_keypoints)
 
     def ensure_rows(self, det: SphereFast, max_keypoints: int) -> None:
@@ -140,7 +132,7 @@ class _Workspace:
         self.rows_cap = need
         self.rows = wp.zeros((need, ROW), dtype=wp.float32, device=det.device)
         if self.cuda:
-            self.host_rows = wp.zeros((need, ROW), dtype=wp.float32, device="cpu", pinned=True)
+            self.host_rows: Any = wp.zeros((need, ROW), dtype=wp.float32, device="cpu", pinned=True)
         self.graphs.clear()
 
 
@@ -163,13 +155,17 @@ class SphereFast:
         DeviceError: the device does not exist.
 
     Example:
-        >>> import numpy as np
+        A bright square, slightly blurred (a sharp one has equal scores along its sides,
+        which strict non-maximum suppression removes, in OpenCV's FAST too):
+
+        >>> import cv2, numpy as np
         >>> from spherefast_warp import EquidistantModel, SphereFast
         >>> cam = EquidistantModel.from_fov(190.0, size_hw=(120, 160))
         >>> img = np.zeros((120, 160), np.uint8); img[40:80, 60:100] = 200
+        >>> img = cv2.GaussianBlur(img, (0, 0), 1.0)
         >>> kps = SphereFast(cam, threshold=40, ring="planar", device="cpu").detect(img)
-        >>> len(kps), kps.pixels.tolist()
-        (4, [[60, 40], [60, 79], [99, 40], [99, 79]])
+        >>> kps.pixels.tolist()  # OpenCV's FastFeatureDetector finds the same four
+        [[61, 41], [98, 41], [61, 78], [98, 78]]
     """
 
     def __init__(
@@ -235,7 +231,7 @@ class SphereFast:
         score, nms = score_kernel(lut.layout), nms_kernel(lut.layout)
         ensure_loaded(score, dev)
         ensure_loaded(nms, dev)
-        mask = wp.array(lut.mask, dtype=wp.uint8, device=dev)
+        mask: wp.array = wp.array(lut.mask, dtype=wp.uint8, device=dev)
         return _Stage(spec, lut, ring, mask, score, nms)
 
     # -- the public surface --------------------------------------------------------------
@@ -537,7 +533,7 @@ class SphereFast:
         post-processing kernels over exactly the candidates found."""
         ws.ensure_rows(self, cfg.max_keypoints)
         self._write_params(ws.params, cfg, stage, fmask is not None)
-        img = wp.array(gray, dtype=wp.uint8, device="cpu", copy=False)
+        img: wp.array = wp.array(gray, dtype=wp.uint8, device="cpu", copy=False)
         fm = ws.no_mask if fmask is None else wp.array(fmask, dtype=wp.uint8, copy=False)
         ws.counters.zero_()
         st = self._stages[stage]
@@ -622,7 +618,7 @@ class SphereFast:
             pixels=r[:, 6:8].astype(np.int32),
             truncated=total > cfg.max_keypoints,
             total=total,
-            image_size_hw=tuple(self.model.size_hw),
+            image_size_hw=(int(self.model.size_hw[0]), int(self.model.size_hw[1])),
         )
 
 

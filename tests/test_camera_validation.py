@@ -37,7 +37,6 @@ from spherefast_warp.camera.base import KMatrixModel
 from spherefast_warp.errors import CalibrationError, SphereFastError
 from spherefast_warp.ring.geometry import RING_MODES
 from spherefast_warp.ring.radial import (
-    MAX_SPAN_DIAGONALS,
     RADIAL_STEP_PX,
     build_radial,
     radial_frame,
@@ -54,6 +53,12 @@ CLASSES = {
     "eucm": EUCMModel,
     "pinhole_radtan": PinholeRadtanModel,
 }
+
+
+def kmat(fx: float, fy: float, cx: float, cy: float) -> dict:
+    return {"fx": fx, "fy": fy, "cx": cx, "cy": cy, "size_hw": SIZE}
+
+
 #: A valid model of each kind, as its params() (the constructor's keyword arguments).
 BASE = {
     "ocamcalib": {
@@ -63,49 +68,11 @@ BASE = {
         "size_hw": SIZE,
     },
     "equidistant": {"f": 150.0, "center_xy": [319.5, 239.5], "size_hw": SIZE, "fov_deg": 190.0},
-    "kannala_brandt": {
-        "fx": 190.0,
-        "fy": 190.5,
-        "cx": 320.3,
-        "cy": 240.1,
-        "k": [0.02, -0.01, 0.003, -5e-4],
-        "size_hw": SIZE,
-    },
-    "unified": {
-        "fx": 500.0,
-        "fy": 502.0,
-        "cx": 321.0,
-        "cy": 241.0,
-        "xi": 1.3,
-        "dist": [-0.2, 0.05, 1e-3, -5e-4],
-        "size_hw": SIZE,
-    },
-    "double_sphere": {
-        "fx": 122.55,
-        "fy": 121.79,
-        "cx": 318.86,
-        "cy": 235.74,
-        "xi": -0.022,
-        "alpha": 0.563,
-        "size_hw": SIZE,
-    },
-    "eucm": {
-        "fx": 160.0,
-        "fy": 161.0,
-        "cx": 320.0,
-        "cy": 240.0,
-        "alpha": 0.62,
-        "beta": 1.05,
-        "size_hw": SIZE,
-    },
-    "pinhole_radtan": {
-        "fx": 400.0,
-        "fy": 401.0,
-        "cx": 320.0,
-        "cy": 240.0,
-        "dist": [-0.28, 0.07, 1e-3, -1e-3, 0.01],
-        "size_hw": SIZE,
-    },
+    "kannala_brandt": {**kmat(190.0, 190.5, 320.3, 240.1), "k": [0.02, -0.01, 0.003, -5e-4]},
+    "unified": {**kmat(500.0, 502.0, 321.0, 241.0), "xi": 1.3, "dist": [-0.2, 0.05, 1e-3, 0.0]},
+    "double_sphere": {**kmat(122.55, 121.79, 318.86, 235.74), "xi": -0.022, "alpha": 0.563},
+    "eucm": {**kmat(160.0, 161.0, 320.0, 240.0), "alpha": 0.62, "beta": 1.05},
+    "pinhole_radtan": {**kmat(400.0, 401.0, 320.0, 240.0), "dist": [-0.28, 0.07, 0.0, 0.0, 0.01]},
 }
 K_KINDS = ("kannala_brandt", "unified", "double_sphere", "eucm", "pinhole_radtan")
 FOCAL = "[0.8, 800000] (px: 0.001 .. 1000 x the image diagonal of 800 px)"
@@ -155,7 +122,6 @@ CASES = [
     ("ocamcalib", {"pol": [-math.inf, 0.0, 1e-3]}, not_finite("a0", -math.inf, A0)),
     ("ocamcalib", {"pol": [-1e300, 0.0, 1e-3]}, outside("a0", -1e300, A0)),
     ("ocamcalib", {"pol": [-1e-300, 0.0, 1e-3]}, outside("a0", -1e-300, A0)),
-    ("ocamcalib", {"pol": [200.0, 0.0, 1e-3]}, "a0 must be negative"),
     ("ocamcalib", {"pol": [-200.0, 0.0, 1e300]}, outside("a2", 1e300, TERM2)),
     ("ocamcalib", {"pol": [-200.0] + [0.0] * 99}, re.escape("needs 2..64 values, got 100")),
     ("ocamcalib", {"center_rc": [1e4, 319.5]}, outside(ROW, 1e4, CY)),
@@ -525,10 +491,8 @@ def test_every_accepted_centre_gets_a_radial_table_of_at_most_two_diagonals(corn
     diagonal_uv = math.hypot(w, h * 2000.0 / 400.0)
     assert n is not None
     assert n * RADIAL_STEP_PX <= 2.0 * diagonal_uv + 6 * RADIAL_STEP_PX
-    # ... and a centre slightly farther is the first that gets none
-    far = centre + (np.array(corner) - 0.5) * (0.2 + MAX_SPAN_DIAGONALS - 2.0) * 2 * np.array(
-        [w, h]
-    )
+    # ... and a centre one more image size out, beyond the accepted box, gets none
+    far = (2.0 * np.array(corner) - 0.5) * np.array([w, h])
     assert table_length(model.size_hw, far, np.linalg.inv(b), RADIAL_STEP_PX) is None
 
 

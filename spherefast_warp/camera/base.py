@@ -164,7 +164,7 @@ INVERSE_TOLERANCE = 1e-11
 #
 # Each check raises CalibrationError naming the field, its value and the sane range. The
 # ranges are wide: every real calibration of the shared data sets and the repository
-# (71- to 235-degree lenses, 640x400 to 1920x1208) passes with a margin of 100x or more;
+# (71- to 235-degree lenses, 640x400 to 1920x1208) passes with a margin of ~100x or more;
 # what they refuse are numbers no lens has (NaN, 1e300, a centre 1e4 px off the image).
 
 #: Largest image side, pixels.

@@ -94,6 +94,56 @@ def best_arc(d: vec16i, n: int) -> wp.vec2i:
 
 
 @functools.cache
+def corner_test(layout: str) -> wp.Function:
+    """The segment test and score of one pixel for ring ``layout``, shared by both kernels.
+
+    ``corner(img, ring, x, y, n, tt)`` returns ``(score, arc mask)``, score 0 when (x, y) is
+    not a corner; ``tt`` is the threshold in 1/256 units. The caller has already checked
+    the pixel's masks.
+    """
+    mode = LAYOUTS[layout]
+
+    @wp.func
+    def corner(
+        img: wp.array2d(dtype=wp.uint8), ring: RingTable, x: int, y: int, n: int, tt: int
+    ) -> wp.vec2i:
+        need = n // 4
+        words = ring_words(wp.static(mode), ring, x, y, img.shape[1])
+        c = int(img[y, x]) * 256
+        hi = c + tt
+        lo = c - tt
+        s0 = sample_point(wp.static(mode), ring, words, img, x, y, 0)
+        s8 = sample_point(wp.static(mode), ring, words, img, x, y, 8)
+        if not (s0 > hi or s8 > hi or s0 < lo or s8 < lo):
+            return wp.vec2i(0, 0)
+        s4 = sample_point(wp.static(mode), ring, words, img, x, y, 4)
+        s12 = sample_point(wp.static(mode), ring, words, img, x, y, 12)
+        nb = int(s0 > hi) + int(s4 > hi) + int(s8 > hi) + int(s12 > hi)
+        nd = int(s0 < lo) + int(s4 < lo) + int(s8 < lo) + int(s12 < lo)
+        if nb < need and nd < need:
+            return wp.vec2i(0, 0)
+        d = vec16i()
+        bm = wp.int32(0)
+        dm = wp.int32(0)
+        for k in range(16):
+            s = sample_point(wp.static(mode), ring, words, img, x, y, k)
+            d[k] = s - c
+            if s > hi:
+                bm = bm | (1 << k)
+            if s < lo:
+                dm = dm | (1 << k)
+        if not (has_run(bm, n) or has_run(dm, n)):
+            return wp.vec2i(0, 0)
+        best = best_arc(d, n)
+        m = dm
+        if best[0] >= best[1]:
+            m = bm
+        return wp.vec2i(wp.max(best[0], best[1]), m)
+
+    return corner
+
+
+@functools.cache
 def score_kernel(layout: str) -> wp.Kernel:
     """The segment-test kernel for ring ``layout`` (any n: read from the frame params).
 
@@ -103,7 +153,7 @@ def score_kernel(layout: str) -> wp.Kernel:
     the winning polarity (the NMS kernel turns it into the apex direction, for survivors
     only).
     """
-    mode = LAYOUTS[layout]
+    corner = corner_test(layout)
 
     @wp.kernel(enable_backward=False, module="unique")
     def fast_score(
@@ -121,8 +171,6 @@ def score_kernel(layout: str) -> wp.Kernel:
         y = row0 + i
         w = img.shape[1]
         fp = params[0]
-        n = fp.n
-        need = n // 4
         tt = fp.threshold * 256
         for x in range(j * span, wp.min(j * span + span, w)):
             scores[y, x] = 0
@@ -130,37 +178,59 @@ def score_kernel(layout: str) -> wp.Kernel:
                 continue
             if fp.use_frame_mask != 0 and frame_mask[y, x] == wp.uint8(0):
                 continue
-            words = ring_words(wp.static(mode), ring, x, y, w)
-            c = int(img[y, x]) * 256
-            hi = c + tt
-            lo = c - tt
-            s0 = sample_point(wp.static(mode), ring, words, img, x, y, 0)
-            s8 = sample_point(wp.static(mode), ring, words, img, x, y, 8)
-            if not (s0 > hi or s8 > hi or s0 < lo or s8 < lo):
-                continue
-            s4 = sample_point(wp.static(mode), ring, words, img, x, y, 4)
-            s12 = sample_point(wp.static(mode), ring, words, img, x, y, 12)
-            nb = int(s0 > hi) + int(s4 > hi) + int(s8 > hi) + int(s12 > hi)
-            nd = int(s0 < lo) + int(s4 < lo) + int(s8 < lo) + int(s12 < lo)
-            if nb < need and nd < need:
-                continue
-            d = vec16i()
-            bm = wp.int32(0)
-            dm = wp.int32(0)
-            for k in range(16):
-                s = sample_point(wp.static(mode), ring, words, img, x, y, k)
-                d[k] = s - c
-                if s > hi:
-                    bm = bm | (1 << k)
-                if s < lo:
-                    dm = dm | (1 << k)
-            if not (has_run(bm, n) or has_run(dm, n)):
-                continue
-            best = best_arc(d, n)
-            m = dm
-            if best[0] >= best[1]:
-                m = bm
-            scores[y, x] = wp.max(best[0], best[1])
-            arcs[y, x] = m
+            r = corner(img, ring, x, y, fp.n, tt)
+            if r[0] != 0:
+                scores[y, x] = r[0]
+                arcs[y, x] = r[1]
 
     return fast_score
+
+
+@functools.cache
+def candidate_score_kernel(layout: str) -> wp.Kernel:
+    """The segment test on the candidates of a pre-filter only (the CPU path).
+
+    ``cand`` holds one byte per pixel (non-zero: test it; the pixel's masks are already
+    applied), read 8 at a time as ``uint64`` words so that runs of rejected pixels cost one
+    load per 8. Thread ``i`` scans image row ``row0 + i``. Scores are written for corners
+    only (``scores`` is all zero elsewhere: the caller clears what a frame wrote, see
+    :func:`~spherefast_warp.kernels.corner_list.clear_scores`); each corner of rows
+    ``keep0 .. keep1 - 1`` is appended as (pixel index, arc mask) to ``corners`` at
+    ``count[0]``.
+    """
+    corner = corner_test(layout)
+
+    @wp.kernel(enable_backward=False, module="unique")
+    def fast_score_candidates(
+        img: wp.array2d(dtype=wp.uint8),
+        cand: wp.array2d(dtype=wp.uint64),
+        ring: RingTable,
+        params: wp.array(dtype=FrameParams),
+        row0: int,
+        keep0: int,
+        keep1: int,
+        scores: wp.array2d(dtype=wp.int32),
+        corners: wp.array(dtype=wp.vec2i),
+        count: wp.array(dtype=wp.int32),
+    ):
+        i = wp.tid()
+        y = row0 + i
+        w = img.shape[1]
+        fp = params[0]
+        tt = fp.threshold * 256
+        keep = y >= keep0 and y < keep1
+        bytes_per_word = 8 + 0 * i  # a run-time bound: the byte loop stays rolled
+        for j in range(cand.shape[1]):
+            word = cand[y, j]
+            if word == wp.uint64(0):
+                continue
+            for b in range(bytes_per_word):
+                if ((word >> wp.uint64(8 * b)) & wp.uint64(255)) != wp.uint64(0):
+                    x = 8 * j + b
+                    r = corner(img, ring, x, y, fp.n, tt)
+                    if r[0] != 0:
+                        scores[y, x] = r[0]
+                        if keep:
+                            corners[wp.atomic_add(count, 0, 1)] = wp.vec2i(y * w + x, r[1])
+
+    return fast_score_candidates
