@@ -73,7 +73,7 @@ def bench(
     h, w = size_hw
     model = EquidistantModel.from_fov(190.0, size_hw=size_hw)
     img = synthetic_scene(size_hw, folder)
-    fd = cv2.FastFeatureDetector_create(20, True, cv2.FAST_FEATURE_DETECTOR_TYPE_9_16)
+    fd = cv2.FastFeatureDetector.create(20, True, cv2.FAST_FEATURE_DETECTOR_TYPE_9_16)
     opencv = _median_time(lambda: fd.detect(img), repeat)
     h2d = _h2d_time(device, img, repeat) if device != "cpu" else None
     rows = []

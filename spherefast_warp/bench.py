@@ -12,6 +12,7 @@ frame and the throughput of :meth:`SphereFast.detect_batch`.
 from __future__ import annotations
 
 import argparse
+import functools
 import json
 import os
 import platform
@@ -74,6 +75,7 @@ def scenes(sizes: list[tuple[int, int]], real: bool, folder: Path | None):
     out: list[tuple[str, CameraModel, np.ndarray]] = []
     shared = shared_datasets_dir() if real else None
     for name, calib, image in REAL if shared is not None else ():
+        assert shared is not None
         img = cv2.imread(str(shared / image), cv2.IMREAD_GRAYSCALE)
         if img is not None:
             out.append((name, load(shared / calib), img))
@@ -85,7 +87,7 @@ def scenes(sizes: list[tuple[int, int]], real: bool, folder: Path | None):
 
 
 def _opencv_time(img: np.ndarray, t: int, repeat: int) -> tuple[float, int]:
-    fd = cv2.FastFeatureDetector_create(t, True, cv2.FAST_FEATURE_DETECTOR_TYPE_9_16)
+    fd = cv2.FastFeatureDetector.create(t, True, cv2.FAST_FEATURE_DETECTOR_TYPE_9_16)
     n = len(fd.detect(img))
     return _median_time(lambda: fd.detect(img), repeat), n
 
@@ -123,7 +125,7 @@ def _event_time(fn: Callable[[], Any], stream: Any, repeat: int, inner: int = 20
 
 
 def _h2d_time(device: str, img: np.ndarray, repeat: int) -> float:
-    host = wp.array(img, dtype=wp.uint8, device="cpu", pinned=True)
+    host: Any = wp.array(img, dtype=wp.uint8, device="cpu", pinned=True)
     dev = wp.empty(img.shape, dtype=wp.uint8, device=device)
     stream = wp.get_stream(device)
     return _event_time(lambda: wp.copy(dev, host, stream=stream), stream, repeat)
@@ -150,7 +152,7 @@ def bench_one(name: str, model: CameraModel, img: np.ndarray, a: argparse.Namesp
             lut, build_s = luts[spec]
             ring = spec.ring
             det = SphereFast(model, cfg, lut=lut, device=device)
-            e2e = _median_time(lambda d=det: d.detect(img), a.repeat)
+            e2e = _median_time(functools.partial(det.detect, img), a.repeat)
             kps = det.detect(img)
             kern = _kernel_time(det, img, a.repeat)
             row = {
@@ -165,7 +167,7 @@ def bench_one(name: str, model: CameraModel, img: np.ndarray, a: argparse.Namesp
             if device != "cpu" and a.batch > 0:
                 frames = [img] * a.batch
                 det.detect_batch(frames)
-                bt = _median_time(lambda d=det, f=frames: d.detect_batch(f), 3, warmup=1)
+                bt = _median_time(functools.partial(det.detect_batch, frames), 3, warmup=1)
                 row["batch_fps"] = a.batch / bt
             rows.append(row)
             det.close()

@@ -27,7 +27,7 @@ def add_device_argument(p: argparse.ArgumentParser) -> None:
 
 def opencv_fast(image: np.ndarray, threshold: int) -> np.ndarray:
     """OpenCV's planar FAST-9 (with NMS) as ``[N, 2]`` pixel positions."""
-    fd = cv2.FastFeatureDetector_create(threshold, True, cv2.FAST_FEATURE_DETECTOR_TYPE_9_16)
+    fd = cv2.FastFeatureDetector.create(threshold, True, cv2.FAST_FEATURE_DETECTOR_TYPE_9_16)
     return np.array([k.pt for k in fd.detect(image)], dtype=np.float64).reshape(-1, 2)
 
 

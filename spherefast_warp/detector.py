@@ -47,8 +47,11 @@ from .kernels import (
     output_kernel,
     score_kernel,
 )
+from .kernels.corner_list import clear_scores, corner_nms_kernel
+from .kernels.fast import candidate_score_kernel
 from .keypoints import Keypoints
 from .masks import check_mask
+from .prefilter import CompassPrefilter, ring_floor_bounds
 from .ring import RingLUT, build_lut
 
 #: The default ring (see :data:`spherefast_warp.config.AUTO_RINGS`).
@@ -134,6 +137,27 @@ class _Workspace:
         if self.cuda:
             self.host_rows: Any = wp.zeros((need, ROW), dtype=wp.float32, device="cpu", pinned=True)
         self.graphs.clear()
+
+
+class _CpuCandidates:
+    """CPU buffers of the pre-filtered path, one set per workspace (see
+    :meth:`SphereFast._launch_candidates`).
+
+    The score image is all zero between frames: a frame writes corners only and clears
+    them again from the corner lists. Candidate bytes have rows padded to whole 8-byte
+    words (the score kernel reads them as ``uint64``).
+    """
+
+    def __init__(self, det: SphereFast) -> None:
+        h, w = det.model.size_hw
+        self.scores = wp.zeros((h, w), dtype=wp.int32, device="cpu")
+        self.flat_scores = self.scores.flatten()
+        self.cand = np.zeros((h, -(-w // 8) * 8), dtype=np.uint8)
+        self.words = wp.array(self.cand.view(np.uint64), dtype=wp.uint64, device="cpu", copy=False)
+        self.corners = [
+            wp.empty((r1 - r0) * w, dtype=wp.vec2i, device="cpu") for r0, r1 in det._bands
+        ]
+        self.found = wp.zeros(len(det._bands), dtype=wp.int32, device="cpu")
 
 
 class SphereFast:
@@ -377,6 +401,70 @@ class SphereFast:
             ws = self._local.ws = _Workspace(self)
         return ws
 
+    #: CPU detections run the host pre-filter (:mod:`~spherefast_warp.prefilter`) and score
+    #: its candidates only; False: the per-pixel kernel, as on CUDA (the same corners).
+    cpu_prefilter = True
+
+    def _cpu_stage(self, stage: int) -> tuple[CompassPrefilter, wp.Kernel, wp.Kernel]:
+        """The pre-filter and sparse kernels of ring ``stage``, built on first use (once per
+        ring: its integer sample bounds need the ring table on the device)."""
+        cache = self.__dict__.setdefault("_cpu_stages", {})
+        hit = cache.get(stage)
+        if hit is None:
+            st = self._stages[stage]
+            bounds = ring_floor_bounds(st.lut, st.ring, st.lut.layout)
+            kernels = (candidate_score_kernel(st.lut.layout), corner_nms_kernel(st.lut.layout))
+            for kernel in (*kernels, clear_scores):
+                ensure_loaded(kernel, "cpu")
+            hit = cache[stage] = (CompassPrefilter(st.lut, bounds), *kernels)
+        return hit
+
+    def _launch_candidates(
+        self,
+        ws: _Workspace,
+        sp: _CpuCandidates,
+        gray: np.ndarray,
+        fmask: np.ndarray | None,
+        cfg: DetectorConfig,
+        stage: int,
+        b: int,
+    ) -> None:
+        """Band ``b`` on the CPU: pre-filter its rows (plus the 1-row halo), score the
+        candidates, suppress the band's corners from their list."""
+        h, w = self.model.size_hw
+        r0, r1 = self._bands[b]
+        s0, s1 = max(r0 - 1, 0), min(r1 + 1, h)
+        pre, score, nms = self._cpu_stage(stage)
+        st = self._stages[stage]
+        pre.candidates(
+            gray, sp.cand[:, :w], s0, s1, threshold=cfg.threshold, n=cfg.n, frame_mask=fmask
+        )
+        found = sp.found[b : b + 1]
+        img = wp.array(gray, dtype=wp.uint8, device="cpu", copy=False)
+        wp.launch(
+            score,
+            dim=s1 - s0,
+            device="cpu",
+            inputs=[img, sp.words, st.ring, ws.params, s0, r0, r1, sp.scores, sp.corners[b], found],
+        )
+        wp.launch(
+            nms,
+            dim=1,
+            device="cpu",
+            inputs=[
+                sp.scores,
+                sp.corners[b],
+                found,
+                st.ring,
+                ws.params,
+                b,
+                ws.base,
+                ws.count,
+                ws.cand_pix,
+                ws.cand_xy,
+            ],
+        )
+
     def _launch_band(
         self,
         ws: _Workspace,
@@ -529,23 +617,38 @@ class SphereFast:
         cfg: DetectorConfig,
         stage: int,
     ) -> Keypoints:
-        """One CPU detection: row bands in parallel on the thread pool, then the
+        """One CPU detection: row bands in parallel on the thread pool (pre-filter and the
+        sparse kernels, or the per-pixel kernels without :attr:`cpu_prefilter`), then the
         post-processing kernels over exactly the candidates found."""
         ws.ensure_rows(self, cfg.max_keypoints)
         self._write_params(ws.params, cfg, stage, fmask is not None)
-        img: wp.array = wp.array(gray, dtype=wp.uint8, device="cpu", copy=False)
-        fm = ws.no_mask if fmask is None else wp.array(fmask, dtype=wp.uint8, copy=False)
         ws.counters.zero_()
-        st = self._stages[stage]
-        if self._pool is None:
-            for b in range(len(self._bands)):
-                self._launch_band(ws, img, fm, st, b)
+        bands = range(len(self._bands))
+        sp: _CpuCandidates | None = None
+        if self.cpu_prefilter:
+            sp = ws.__dict__.get("cpu_candidates") or _CpuCandidates(self)
+            ws.cpu_candidates = sp  # type: ignore[attr-defined]
+            self._cpu_stage(stage)
+            sp.found.zero_()
+            task = lambda b: self._launch_candidates(ws, sp, gray, fmask, cfg, stage, b)  # noqa: E731
         else:
-            list(
-                self._pool.map(
-                    lambda b: self._launch_band(ws, img, fm, st, b), range(len(self._bands))
+            img: wp.array = wp.array(gray, dtype=wp.uint8, device="cpu", copy=False)
+            fm = ws.no_mask if fmask is None else wp.array(fmask, dtype=wp.uint8, copy=False)
+            st = self._stages[stage]
+            task = lambda b: self._launch_band(ws, img, fm, st, b)  # noqa: E731
+        if self._pool is None:
+            for b in bands:
+                task(b)
+        else:
+            list(self._pool.map(task, bands))
+        if sp is not None:
+            for b in bands:  # the score image is all zero again for the next frame
+                wp.launch(
+                    clear_scores,
+                    dim=1,
+                    device="cpu",
+                    inputs=[sp.corners[b], sp.found[b : b + 1], sp.flat_scores],
                 )
-            )
         found = int(ws.count.numpy().sum())
         if found:
             self._launch_post(ws, 1)

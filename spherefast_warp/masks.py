@@ -103,5 +103,5 @@ def image_circle_mask(image: np.ndarray, *, dark_level: int = 10, margin_px: int
     cv2.fillConvexPoly(mask, hull, 1)
     if margin_px:
         disk = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * margin_px + 1,) * 2)
-        mask = cv2.erode(mask, disk, borderValue=0)
+        mask = np.asarray(cv2.erode(mask, disk, borderValue=0), dtype=np.uint8)
     return mask.astype(bool)

@@ -26,7 +26,7 @@ def lens() -> EquidistantModel:
 
 
 def _opencv(img: np.ndarray, t: int) -> dict[tuple[int, int], float]:
-    fd = cv2.FastFeatureDetector_create(t, True, cv2.FAST_FEATURE_DETECTOR_TYPE_9_16)
+    fd = cv2.FastFeatureDetector.create(t, True, cv2.FAST_FEATURE_DETECTOR_TYPE_9_16)
     return {(int(p.pt[0]), int(p.pt[1])): p.response for p in fd.detect(img)}
 
 

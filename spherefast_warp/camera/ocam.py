@@ -312,7 +312,7 @@ class OCamModel(CameraModel):
             return fitted
         arr = as_coefficients("invpol (the inverse polynomial)", invpol, range(1, MAX_TERMS + 1))
         if not np.all(np.isfinite(arr)):
-            raise CalibrationError(f"inverse polynomial has non-finite coefficients: {arr}")
+            raise CalibrationError("invpol (the inverse polynomial) has non-finite coefficients")
         err = self.invpol_error(arr)
         if not err <= INVPOL_TOLERANCE_PX:  # NaN (an overflowing polynomial) too
             warnings.warn(

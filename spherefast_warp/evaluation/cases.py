@@ -22,6 +22,7 @@ import math
 import warnings
 from collections.abc import Iterator
 from dataclasses import dataclass, replace
+from typing import Any
 
 import cv2
 import numpy as np
@@ -126,6 +127,8 @@ def _load_lens(spec: str) -> tuple[str, CameraModel, tuple[float, float] | None]
     from ..camera import load
 
     root = shared_datasets_dir()
+    if root is None:
+        raise FileNotFoundError("real lenses need the shared datasets (SPHEREFAST_DATASETS)")
     if spec.startswith("toolbox:"):
         ts = load_toolbox_set(spec.split(":", 1)[1])
         corners = np.concatenate(
@@ -161,7 +164,7 @@ def lenses_for(
 
 
 def _all_lenses(quick: bool, size: int) -> list[tuple[str, str, CameraModel, tuple | None]]:
-    out = []
+    out: list[tuple[str, str, CameraModel, tuple | None]] = []
     fovs = (190,) if quick else (90, 150, 190)
     for fov in fovs:
         out.append(
@@ -202,7 +205,7 @@ def synthetic_cases(
             scene: Scene = SCENES[scene_name](seed + i)
             axis = rng.normal(size=3)
             rot0 = rotation_about(axis, rng.uniform(0, 2 * np.pi))
-            opts = dict(supersample=4, blur_sigma=0.7, noise_sigma=2.0)
+            opts: dict[str, Any] = dict(supersample=4, blur_sigma=0.7, noise_sigma=2.0)
             v1 = render(
                 model,
                 scene,

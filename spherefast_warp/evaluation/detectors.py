@@ -78,7 +78,7 @@ class DetectorSpec:
         self, model: CameraModel, *, n: int, threshold: int, mask: np.ndarray | None = None
     ) -> Callable[[np.ndarray], Detections]:
         if self.ring is None and n == 9:
-            fd = cv2.FastFeatureDetector_create(
+            fd = cv2.FastFeatureDetector.create(
                 threshold, True, cv2.FAST_FEATURE_DETECTOR_TYPE_9_16
             )
 

@@ -4,7 +4,9 @@ from __future__ import annotations
 
 import csv
 import math
+from collections import defaultdict
 from pathlib import Path
+from typing import Any
 
 import cv2
 import numpy as np
@@ -22,7 +24,7 @@ MIN_SUPPORT = 50
 
 
 #: The detectors drawn in the band plots (the tables list all of them).
-PLOT_STYLE = {
+PLOT_STYLE: dict[str, dict[str, Any]] = {
     "opencv": dict(color="black", ls="--", marker="o"),
     "circle": dict(color="tab:orange", marker="s", alpha=0.8),
     "constant": dict(color="tab:green", marker="^", alpha=0.8),
@@ -83,21 +85,25 @@ def markdown_tables(agg: list[dict], detectors: list[str]) -> str:
                     e = {b: idx.get((data, cls, d, n, t, "equal", b)) for b in ("outer", "all")}
                     p = {b: idx.get((data, cls, BASELINE, n, t, f"equal:{d}", b))
                          for b in ("outer", "all")}  # fmt: skip
-                    if a["all"] is None:
+                    aa, ao = a["all"], a["outer"]
+                    if aa is None:
                         continue
+                    if ao is None:  # no outer band for this lens: its cells read nan
+                        ao = defaultdict(lambda: float("nan"))
 
                     def pair(key: str, band: str, e=e, p=p) -> str:
-                        if e[band] is None or p[band] is None:
+                        eb, pb = e[band], p[band]
+                        if eb is None or pb is None:
                             return "-"
-                        return f"{_f(e[band][key])} / {_f(p[band][key])}"
+                        return f"{_f(eb[key])} / {_f(pb[key])}"
 
                     out.append(
-                        f"| {d} | {_f(a['outer']['recall3'])} | {_f(a['all']['recall3'])} | "
-                        f"{_f(a['all']['recall_ring'])} | {_f(a['outer']['precision'])} | "
-                        f"{_f(a['all']['precision'])} | {_f(a['outer']['repeatability'])} | "
-                        f"{_f(a['all']['repeatability'])} | "
-                        f"{_f(a['all']['repeatability_translation'])} | "
-                        f"{_f(a['all']['error_px'], 2)} | "
+                        f"| {d} | {_f(ao['recall3'])} | {_f(aa['recall3'])} | "
+                        f"{_f(aa['recall_ring'])} | {_f(ao['precision'])} | "
+                        f"{_f(aa['precision'])} | {_f(ao['repeatability'])} | "
+                        f"{_f(aa['repeatability'])} | "
+                        f"{_f(aa['repeatability_translation'])} | "
+                        f"{_f(aa['error_px'], 2)} | "
                         f"{pair('recall3', 'outer')} | {pair('precision', 'all')} | "
                         f"{pair('repeatability', 'all')} |"
                     )

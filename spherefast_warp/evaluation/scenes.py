@@ -24,7 +24,7 @@ Everything here is pure NumPy and seeded (``np.random.default_rng(seed)``).
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import Protocol
+from typing import Any, Protocol
 
 import numpy as np
 
@@ -368,7 +368,7 @@ def blocks_world(
     )
     pts, kinds = [room_vertices], ["room"] * 8
     footprints: list[tuple[np.ndarray, np.ndarray]] = []
-    spheres = []
+    spheres: list[Any] = []
     gap = 0.1
     for _ in range(n_blocks * 40):
         if len(footprints) == n_blocks:

@@ -17,6 +17,7 @@ import time
 from collections import defaultdict
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 
@@ -61,6 +62,7 @@ def _rotation_rep(case: Case, d: Detections, d2: Detections, valid: np.ndarray) 
 
 def _translation_rep(case: Case, d: Detections, d3: Detections, valid: np.ndarray) -> dict:
     v1, v3 = case.view1, case.view3
+    assert v1 is not None and v3 is not None, "translation cases have a first and a third view"
     b13 = transfer_bearings(d.bearings, depth_at(v1.depth, d.xy), v1, v3)
     b31 = transfer_bearings(d3.bearings, depth_at(v3.depth, d3.xy), v3, v1)
     return repeatability(
@@ -184,7 +186,7 @@ def run_suite(
         cases.append(real_cases(quick=config.quick))
     rows: list[dict] = []
     examples: list[tuple[Case, dict[str, Detections]]] = []
-    built: dict[tuple, object] = {}
+    built: dict[tuple, Any] = {}
     t0 = time.perf_counter()
     count = 0
     for stream in cases:
@@ -243,8 +245,8 @@ def aggregate(rows: list[dict]) -> list[dict]:
     acc: dict[tuple, dict[str, float]] = defaultdict(lambda: dict.fromkeys(COUNT_KEYS, 0.0))
     for r in rows:
         k = (r["data"], r["lens_class"], r["detector"], r["n"], r["t"], r["budget"], r["band"])
-        for c in COUNT_KEYS:
-            acc[k][c] += r[c]
+        for name in COUNT_KEYS:
+            acc[k][name] += r[name]
     out = []
     for (data, cls, det, n, t, budget, band), c in sorted(acc.items()):
         out.append(

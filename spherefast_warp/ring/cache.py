@@ -32,6 +32,7 @@ import tempfile
 import time
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -324,7 +325,7 @@ def _expect(a: np.ndarray, shape: tuple[int, ...], dtype: type, name: str) -> No
         raise ValueError(f"{name} is {a.dtype}{list(a.shape)}, expected {dtype}{list(shape)}")
 
 
-def _write_durably(path: Path, meta: dict, arrays: dict[str, np.ndarray]) -> None:
+def _write_durably(path: Path, meta: dict, arrays: dict[str, Any]) -> None:
     """Temp file, flush + fsync, rename over ``path``, fsync the folder."""
     fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=_TMP_PREFIX, suffix=_TMP_SUFFIX)
     try:
@@ -355,7 +356,7 @@ def _fsync_dir(folder: Path) -> None:
 
 def _entries(folder: Path) -> list[tuple[Path, int, float]]:
     """``(path, bytes, mtime)`` of every entry in ``folder`` (none if it does not exist)."""
-    out = []
+    out: list[Any] = []
     try:
         names = os.listdir(folder)
     except OSError:

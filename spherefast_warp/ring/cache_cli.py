@@ -53,4 +53,3 @@ def run(a: argparse.Namespace) -> int:
     entries = f"{removed.entries} {'entry' if removed.entries == 1 else 'entries'}"
     print(f"removed {entries} ({format_size(removed.bytes)}) from {removed.folder}")
     return 0
-

@@ -163,7 +163,7 @@ def build_table(
     if mask is not None:
         valid &= mask.ravel() != 0
     idx = np.nonzero(valid)[0]
-    common = dict(ring=mode.name, rc=rc, k=k, size_hw=(h, w))
+    common: dict[str, Any] = dict(ring=mode.name, rc=rc, k=k, size_hw=(h, w))
     if mode.uniform or layout == "uniform":
         if not mode.uniform:
             raise ParameterError(f"ring {mode.name!r} is not uniform: its offsets vary per pixel")
