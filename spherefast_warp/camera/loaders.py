@@ -351,19 +351,19 @@ def _kalibr(data: dict[str, Any], camera: int | str) -> CameraModel:
         raise CalibrationError(f"{key}: {model} needs {need} intrinsics, got {intr.size}")
     size = (h, w)
     if combo == "pinhole-radtan":
-        return PinholeRadtanModel(*intr, _pad(dist, 5, "radtan"), size)
+        return PinholeRadtanModel(*_k4(intr), _pad(dist, 5, "radtan"), size)
     if combo == "pinhole-none":
-        return PinholeRadtanModel(*intr, np.zeros(5), size)
+        return PinholeRadtanModel(*_k4(intr), np.zeros(5), size)
     if combo == "pinhole-equidistant":
-        return KannalaBrandtModel(*intr, _floats(dist, "equidistant", (4,)), size)
+        return KannalaBrandtModel(*_k4(intr), _floats(dist, "equidistant", (4,)), size)
     if combo in ("omni-none", "omni-radtan"):
-        return UnifiedModel(*intr[1:], intr[0], size, _pad(dist, 4, "radtan"))
+        return UnifiedModel(*_k4(intr[1:]), intr[0], size, _pad(dist, 4, "radtan"))
     if combo == "ds-none":
         xi, alpha = intr[:2]
-        return DoubleSphereModel(*intr[2:], xi, alpha, size)
+        return DoubleSphereModel(*_k4(intr[2:]), xi, alpha, size)
     if combo == "eucm-none":
         alpha, beta = intr[:2]
-        return EUCMModel(*intr[2:], alpha, beta, size)
+        return EUCMModel(*_k4(intr[2:]), alpha, beta, size)
     raise CalibrationError(f"Kalibr model {combo!r} of {key} is not supported; {KNOWN_FORMATS[2]}")
 
 
@@ -412,13 +412,24 @@ def _basalt(value0: dict[str, Any], camera: int | str) -> CameraModel:
 
     k = get("fx", "fy", "cx", "cy")
     if kind == "ds":
-        return DoubleSphereModel(*k, *get("xi", "alpha"), size)
+        return DoubleSphereModel(*_k4(k), *_k2(get("xi", "alpha")), size)
     if kind == "kb4":
-        return KannalaBrandtModel(*k, get("k1", "k2", "k3", "k4"), size)
+        return KannalaBrandtModel(*_k4(k), get("k1", "k2", "k3", "k4"), size)
     if kind == "eucm":
-        return EUCMModel(*k, *get("alpha", "beta"), size)
+        return EUCMModel(*_k4(k), *_k2(get("alpha", "beta")), size)
     if kind == "ucm":
-        return UnifiedModel.from_ucm(*k, get("alpha")[0], size)
+        return UnifiedModel.from_ucm(*_k4(k), get("alpha")[0], size)
     if kind == "pinhole":
-        return PinholeRadtanModel(*k, np.zeros(5), size)
+        return PinholeRadtanModel(*_k4(k), np.zeros(5), size)
     raise CalibrationError(f"Basalt camera_type {kind!r} is not supported; {KNOWN_FORMATS[3]}")
+
+
+def _k4(values: Any) -> tuple[float, float, float, float]:
+    """The first four numbers (fx, fy, cx, cy) of an intrinsics vector."""
+    v = [float(x) for x in values]
+    return v[0], v[1], v[2], v[3]
+
+
+def _k2(values: Any) -> tuple[float, float]:
+    v = [float(x) for x in values]
+    return v[0], v[1]

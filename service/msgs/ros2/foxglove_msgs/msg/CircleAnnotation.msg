@@ -1,0 +1,8 @@
+# foxglove_msgs/msg/CircleAnnotation (Foxglove's ROS 2 schemas, foxglove_msgs 3.x), fields only.
+
+builtin_interfaces/Time timestamp
+foxglove_msgs/Point2 position
+float64 diameter
+float64 thickness
+foxglove_msgs/Color fill_color
+foxglove_msgs/Color outline_color

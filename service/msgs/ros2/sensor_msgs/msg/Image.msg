@@ -1,0 +1,9 @@
+# sensor_msgs/msg/Image (ROS 2 common_interfaces), fields only.
+
+std_msgs/Header header
+uint32 height
+uint32 width
+string encoding
+uint8 is_bigendian
+uint32 step
+uint8[] data
