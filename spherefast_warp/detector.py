@@ -17,6 +17,7 @@ References:
 
 from __future__ import annotations
 
+import functools
 import math
 import os
 import threading
@@ -114,6 +115,7 @@ class _Workspace:
         self.params = wp.zeros(1, dtype=FrameParams, device=dev)
         self.no_mask = wp.zeros((1, 1), dtype=wp.uint8, device=dev)
         self.graphs: dict[int, Any] = {}
+        self.post: list[Any] | None = None  # recorded CPU post-processing launches
         self.rows_cap = 0
         if self.cuda:
             pin = {"device": "cpu", "pinned": True}
@@ -137,6 +139,7 @@ class _Workspace:
         if self.cuda:
             self.host_rows: Any = wp.zeros((need, ROW), dtype=wp.float32, device="cpu", pinned=True)
         self.graphs.clear()
+        self.post = None
 
 
 class _CpuCandidates:
@@ -513,13 +516,37 @@ class SphereFast:
 
     def _launch_post(self, ws: _Workspace, threads: int, stream: Any = None) -> None:
         """Merge, order, truncate and write the output rows (any number of candidates:
-        each of ``threads`` threads walks them by stride)."""
+        each of ``threads`` threads walks them by stride).
+
+        On the CPU (one thread walking every candidate) the launches are recorded once
+        per workspace and replayed: Warp's per-launch argument packing would otherwise
+        be a third of the post-processing time."""
+        if self.device == "cpu" and threads == 1:
+            if ws.post is None:
+                ws.post = self._post_steps(ws, 1, None, record=True)
+            for step in ws.post:
+                step()
+            return
+        for step in self._post_steps(ws, threads, stream, record=False):
+            step()
+
+    def _post_steps(self, ws: _Workspace, threads: int, stream: Any, *, record: bool) -> list:
+        """The post-processing as a list of callables (launches and scans), in order."""
+        steps: list[Any] = []
+
+        def launch(kernel: wp.Kernel, **kw: Any) -> None:
+            cmd = wp.launch(kernel, **kw, record_cmd=True)
+            steps.append(cmd.launch if record else functools.partial(cmd.launch, stream))
+
+        def scan(src: wp.array, dst: wp.array) -> None:
+            steps.append(functools.partial(wp.utils.array_scan, src, dst, inclusive=False))
+
         h, w = self.model.size_hw
         dev = self.device
         size, grid = wp.vec2i(w, h), wp.vec2i(*self._grid)
-        common = {"dim": threads, "device": dev, "stream": stream}
+        common = {"dim": threads, "device": dev}
         cands = [ws.params, ws.base, ws.count]
-        wp.launch(
+        launch(
             cell_count,
             **common,
             inputs=[
@@ -534,8 +561,8 @@ class SphereFast:
                 ws.cells,
             ],
         )
-        wp.utils.array_scan(ws.cells, ws.cell_start, inclusive=False)
-        wp.launch(
+        scan(ws.cells, ws.cell_start)
+        launch(
             cell_fill,
             **common,
             inputs=[
@@ -553,7 +580,7 @@ class SphereFast:
                 ws.cell_round,
             ],
         )
-        wp.launch(
+        launch(
             merge,
             **common,
             inputs=[
@@ -576,8 +603,8 @@ class SphereFast:
                 ws.total,
             ],
         )
-        wp.utils.array_scan(ws.bins, ws.bin_start, inclusive=False)
-        wp.launch(
+        scan(ws.bins, ws.bin_start)
+        launch(
             bin_fill,
             **common,
             inputs=[
@@ -591,7 +618,7 @@ class SphereFast:
                 ws.bin_items,
             ],
         )
-        wp.launch(
+        launch(
             self._output,
             **common,
             inputs=[
@@ -608,6 +635,7 @@ class SphereFast:
                 ws.rows,
             ],
         )
+        return steps
 
     def _run_cpu(
         self,

@@ -507,6 +507,14 @@ def test_detector_on_an_unvalidated_far_centre_builds_in_bounded_memory() -> Non
     assert len(det.detect(image)) > 0
 
 
+def test_detector_on_the_farthest_accepted_centre_builds_in_bounded_memory() -> None:
+    SphereFast(EquidistantModel.from_fov(190.0, (48, 64)), device="cpu")  # compile outside
+    model = EquidistantModel(80.0, (-64.0, 96.0), (48, 64), 300.0)  # (-w, 2h): a corner
+    det, peak = peak_traced_mb(lambda: SphereFast(model, device="cpu", threads=1))
+    assert peak < 64.0
+    assert all(stage.lut.mask.any() for stage in det._stages)
+
+
 def test_detector_on_an_absurd_calibration_is_a_typed_error_not_a_memory_error(
     tmp_path: Path,
 ) -> None:

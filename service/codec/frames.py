@@ -3,6 +3,14 @@
 Envelope (16 bytes, little-endian): magic ``SFFR``, version u16, kind u8 (1 = raw,
 2 = compressed), reserved u8, sequence u64; then the protobuf message, byte for byte what an
 MCAP recording of the frame holds. Decoding validates sizes before it allocates.
+
+Host copies (docs/performance.md, "Frame path: host copies"): decoding copies no pixel.
+The envelope is split with a memoryview, the image's ``data`` field is viewed in the
+protobuf bytes (:mod:`.protobuf_view`; the runtime parses only the small fields) and a
+mono8 / bgr8 image of tightly packed rows is a read-only view of the payload. Views are
+only ever taken of immutable ``bytes``: any other buffer (a ``bytearray``, a transport's
+memory) is copied once on entry, so a decoded frame never outlives the memory it shows.
+Encoding a raw frame copies the pixels once, into the payload.
 """
 
 from __future__ import annotations
@@ -16,7 +24,8 @@ from foxglove_schemas_protobuf.CompressedImage_pb2 import CompressedImage
 from foxglove_schemas_protobuf.RawImage_pb2 import RawImage
 from google.protobuf.message import DecodeError
 
-from .errors import CodecError, ErrorCode
+from .errors import CodecError, ErrorCode, ImageDecodeError
+from .protobuf_view import split_bytes_field
 from .raw_image import (
     DEFAULT_MAX_PIXELS,
     RAW_ENCODINGS,
@@ -33,6 +42,10 @@ COMPRESSED_SCHEMA = "foxglove.CompressedImage"
 _KIND_TO_SCHEMA = {1: RAW_SCHEMA, 2: COMPRESSED_SCHEMA}
 _SCHEMA_TO_KIND = {v: k for k, v in _KIND_TO_SCHEMA.items()}
 
+#: Field numbers of the pixels in the Foxglove schemas (RawImage.data, CompressedImage.data).
+_DATA_FIELD = {RAW_SCHEMA: 6, COMPRESSED_SCHEMA: 2}
+_MESSAGE_TYPE = {RAW_SCHEMA: RawImage, COMPRESSED_SCHEMA: CompressedImage}
+
 _COMPRESSED_FORMATS = {"png": "png", "jpeg": "jpeg", "jpg": "jpeg"}
 _JPEG_SOF = {0xC0, 0xC1, 0xC2, 0xC3, 0xC5, 0xC6, 0xC7, 0xC9, 0xCA, 0xCB, 0xCD, 0xCE, 0xCF}
 
@@ -48,7 +61,9 @@ class Frame:
         stamp_ns: capture time, nanoseconds since the Unix epoch.
         schema: ``"foxglove.RawImage"`` or ``"foxglove.CompressedImage"``.
         encoding: the wire encoding (``"mono8"``, ``"rgb8"``, ``"png"``, ...).
-        message: the protobuf bytes exactly as received (what a recording stores).
+        message: the protobuf bytes exactly as received (what a recording stores); from
+            :func:`decode_frame`, a read-only view of immutable payload bytes
+            (``bytes(frame.message)`` for a copy).
     """
 
     image: np.ndarray = field(repr=False)
@@ -57,10 +72,12 @@ class Frame:
     stamp_ns: int = 0
     schema: str = RAW_SCHEMA
     encoding: str = "mono8"
-    message: bytes = field(default=b"", repr=False)
+    message: bytes | memoryview = field(default=b"", repr=False)
 
 
-def wrap_frame_message(schema: str, message: bytes, *, sequence: int = 0) -> bytes:
+def wrap_frame_message(
+    schema: str, message: bytes | bytearray | memoryview, *, sequence: int = 0
+) -> bytes:
     """Put the envelope in front of serialised Foxglove image bytes (e.g. from an MCAP file).
 
     Raises:
@@ -72,11 +89,14 @@ def wrap_frame_message(schema: str, message: bytes, *, sequence: int = 0) -> byt
         raise CodecError(ErrorCode.UNSUPPORTED_ENCODING, f"schema {schema!r} is not an image")
     if not 0 <= sequence < 1 << 64:
         raise CodecError(ErrorCode.BAD_FRAME, f"sequence {sequence} does not fit in u64")
-    return _FRAME_HEADER.pack(FRAME_MAGIC, FRAME_VERSION, kind, 0, sequence) + bytes(message)
+    return b"".join((_FRAME_HEADER.pack(FRAME_MAGIC, FRAME_VERSION, kind, 0, sequence), message))
 
 
-def split_frame(payload: bytes) -> tuple[str, int, bytes]:
-    """Read the envelope: ``(schema, sequence, protobuf message bytes)``, nothing decoded.
+def split_frame(payload: bytes | bytearray | memoryview) -> tuple[str, int, memoryview]:
+    """Read the envelope: ``(schema, sequence, protobuf message)``, nothing decoded or copied.
+
+    The message is a read-only view of ``payload`` (``bytes(message)`` for a copy): it is
+    only as stable as ``payload`` is.
 
     Raises:
         CodecError: ``bad_frame`` for a short payload, wrong magic or unknown kind.
@@ -94,7 +114,7 @@ def split_frame(payload: bytes) -> tuple[str, int, bytes]:
         raise CodecError(
             ErrorCode.BAD_FRAME, f"frame kind {kind} is neither raw (1) nor compressed (2)"
         )
-    return _KIND_TO_SCHEMA[kind], sequence, bytes(payload[_FRAME_HEADER.size :])
+    return _KIND_TO_SCHEMA[kind], sequence, memoryview(payload).toreadonly()[_FRAME_HEADER.size :]
 
 
 def encode_raw_frame(
@@ -133,11 +153,33 @@ def encode_raw_frame(
             f"cannot send a {image.dtype} image of shape {image.shape} as {enc or 'raw'}",
         )
     data = np.ascontiguousarray(image, dtype="<" + layout.dtype)
-    msg = RawImage(frame_id=frame_id, width=image.shape[1], height=image.shape[0], encoding=enc)
-    msg.step = data.strides[0]
-    msg.data = data.tobytes()
-    msg.timestamp.FromNanoseconds(int(stamp_ns))
-    return wrap_frame_message(RAW_SCHEMA, msg.SerializeToString(), sequence=sequence)
+    # The message is written in three parts around the pixels, so that they are copied
+    # once (into the payload) rather than four times (tobytes, the field, the serialised
+    # message, the envelope). The bytes are the runtime's own: fields in number order
+    # (timestamp 1, width 2 .. step 5, data 6, frame_id 7), defaults omitted.
+    head = RawImage(width=image.shape[1], height=image.shape[0], encoding=enc, step=data.strides[0])
+    head.timestamp.FromNanoseconds(int(stamp_ns))
+    pixels = memoryview(data).cast("B") if data.size else b""
+    data_key = _varint_bytes(_DATA_FIELD[RAW_SCHEMA] << 3 | 2) + _varint_bytes(len(pixels))
+    parts = (
+        _FRAME_HEADER.pack(FRAME_MAGIC, FRAME_VERSION, _SCHEMA_TO_KIND[RAW_SCHEMA], 0, sequence),
+        head.SerializeToString(),
+        data_key if len(pixels) else b"",
+        pixels,
+        RawImage(frame_id=frame_id).SerializeToString(),
+    )
+    if not 0 <= sequence < 1 << 64:
+        raise CodecError(ErrorCode.BAD_FRAME, f"sequence {sequence} does not fit in u64")
+    return b"".join(parts)
+
+
+def _varint_bytes(value: int) -> bytes:
+    out = bytearray()
+    while value >= 0x80:
+        out.append(value & 0x7F | 0x80)
+        value >>= 7
+    out.append(value)
+    return bytes(out)
 
 
 def _fits(image: np.ndarray, layout: RawEncoding) -> bool:

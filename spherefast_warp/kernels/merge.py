@@ -181,11 +181,11 @@ def merge(
             keep[g] = 0
 
 
-#: Score bins of the ordering: one per score value (1/256 units, at most 255 * 256).
-SCORE_BINS = 65536
+#: Score bins of the ordering: 4 score units (of 1/256) each, best first.
+SCORE_BINS = 16384
 
 
 @wp.func
 def score_bin(score: int) -> int:
     """Bin of a score, best first: bin 0 holds the highest scores."""
-    return 65535 - score
+    return (65535 - score) >> 2
