@@ -1,11 +1,19 @@
 """Image messages out of any MCAP file, damaged ones included.
 
-The file is read front to back as a stream of records (``mcap.stream_reader``), never
-through its summary, so that a file without a footer (a recorder that crashed), a chunk
-with a bad CRC or a file cut mid-chunk still gives every message that is readable:
+The file is read front to back as a stream of records (``mcap.stream_reader``), so that a
+file without a footer (a recorder that crashed), a chunk with a bad CRC or a file cut
+mid-chunk still gives every message that is readable:
 
+* the summary's Schema and Channel records, when the file has a readable summary, are
+  known before the first chunk, so the messages of every intact chunk are read even when
+  the chunk that defined their channel is damaged;
 * a chunk whose CRC or compression is broken is skipped and counted, and reading goes on
-  with the next record;
+  with the next record; Schema and Channel records that still parse out of it are kept
+  (the summary's win), for files that have no summary;
+* a chunk that claims, or turns out, to decompress to more than ``max_chunk_bytes``
+  (:data:`MAX_CHUNK_BYTES`, 256 MiB) is skipped as damaged: decompression is streamed
+  and stops at the limit, so a 200-byte file claiming 2^36 bytes, or a real 2 GiB chunk
+  of zeros in a 65 KB file, costs no more than the limit;
 * the first record that cannot be read (end of file, a length that runs past the end)
   stops reading; :attr:`McapImageReader.report` says where (byte offset) and why.
 
@@ -20,22 +28,28 @@ ROS 2 ``sensor_msgs/msg/Image`` / ``CompressedImage`` (CDR, decoded by mcap-ros2
 
 from __future__ import annotations
 
+import io
 import json
 import os
 import struct
+import zlib
 from collections.abc import Callable, Iterable, Iterator
 from dataclasses import dataclass, field
 from typing import Any
 
+import lz4.frame
 import numpy as np
 import zstandard
 from foxglove_schemas_protobuf.CompressedImage_pb2 import CompressedImage as PbCompressedImage
 from foxglove_schemas_protobuf.RawImage_pb2 import RawImage as PbRawImage
 from google.protobuf.message import DecodeError
+from mcap.data_stream import ReadDataStream
 from mcap.exceptions import EndOfFile, InvalidMagic, McapError
+from mcap.opcode import Opcode
 from mcap.reader import make_reader
 from mcap.records import Channel, Chunk, Footer, Message, Schema
-from mcap.stream_reader import CRCValidationError, StreamReader, breakup_chunk
+from mcap.stream_reader import CRCValidationError, StreamReader
+from mcap.summary import Summary
 from mcap_ros2.decoder import DecoderFactory as Ros2DecoderFactory
 
 from .codec import ImageDecodeError, decode_raw_image
@@ -58,6 +72,13 @@ IMAGE_KINDS: dict[tuple[str, str], str] = {
     ("foxglove.RawImage", "json"): "foxglove-raw-json",
     ("foxglove.CompressedImage", "json"): "foxglove-compressed-json",
 }
+
+#: Largest decompressed chunk read (declared or actual), bytes. A chunk is usually 1 MiB
+#: (mcap's and rosbag2's defaults) or one large message; 256 MiB holds an uncompressed
+#: 8K RGB frame twice over, and bounds what a corrupt or hostile chunk can allocate.
+MAX_CHUNK_BYTES = 256 << 20
+#: How much of a damaged chunk is read for the Schema and Channel records it starts with.
+_DEFINITIONS_PREFIX = 1 << 20
 
 # What a corrupt record can raise from inside mcap's record parsers and decompressors.
 _CORRUPT = (
@@ -99,6 +120,10 @@ class _ClampedReads:
 
 class McapInputError(Exception):
     """The input cannot be read at all (missing, not an MCAP file)."""
+
+
+class _DamagedChunk(Exception):
+    """A chunk that is skipped: too large, unknown compression, bad size or CRC."""
 
 
 def image_kind(schema_name: str, message_encoding: str) -> str | None:
@@ -188,17 +213,23 @@ def check_mcap(path: str | os.PathLike[str]) -> int:
     return size
 
 
+def read_summary(path: str | os.PathLike[str]) -> Summary | None:
+    """The file's summary section, or None if it has none or it cannot be read."""
+    try:
+        with open(path, "rb") as fh:
+            size = os.fstat(fh.fileno()).st_size
+            return make_reader(_ClampedReads(fh, size)).get_summary()
+    except (*_CORRUPT, OSError):
+        return None
+
+
 def summary_image_topics(path: str | os.PathLike[str]) -> list[ImageTopic] | None:
     """Image topics listed in the file's summary, or None if it has no readable summary.
 
     A file without a footer (truncated, or a recorder that never finished) has no
     summary; its topics are then found while streaming (:attr:`ReadReport.topics_found`).
     """
-    try:
-        with open(path, "rb") as fh:
-            summary = make_reader(fh).get_summary()
-    except (*_CORRUPT, OSError):
-        return None
+    summary = read_summary(path)
     if summary is None:
         return None
     counts = summary.statistics.channel_message_counts if summary.statistics else {}
@@ -219,6 +250,7 @@ class McapImageReader:
         path: the input file; opened read-only.
         topics: image topics to decode; None means every image channel.
         include_raw: also yield :class:`RawMessage` for the other channels' messages.
+        max_chunk_bytes: chunks that claim or decompress to more are skipped as damaged.
 
     After iteration, :attr:`report` says how much was read and where it stopped.
 
@@ -236,11 +268,13 @@ class McapImageReader:
         *,
         topics: Iterable[str] | None = None,
         include_raw: bool = False,
+        max_chunk_bytes: int = MAX_CHUNK_BYTES,
     ) -> None:
         self.path = os.fspath(path)
         self._size = check_mcap(self.path)
         self.topics = None if topics is None else frozenset(topics)
         self.include_raw = include_raw
+        self.max_chunk_bytes = int(max_chunk_bytes)
         self.report = ReadReport()
         self._ros2 = Ros2DecoderFactory()
         self._schemas: dict[int, Schema] = {}
@@ -248,6 +282,10 @@ class McapImageReader:
         self._decoders: dict[int, Callable[[bytes], Decoded] | None] = {}
 
     def __iter__(self) -> Iterator[ImageMessage | RawMessage]:
+        summary = read_summary(self.path)
+        if summary is not None:  # channels whose defining chunk may be the damaged one
+            self._schemas.update(summary.schemas)
+            self._channels.update(summary.channels)
         with open(self.path, "rb") as fh:
             # No record can be longer than the file: a corrupt length stops reading at
             # once instead of attempting a huge allocation.
@@ -266,8 +304,8 @@ class McapImageReader:
                     return
                 if isinstance(record, Chunk):
                     try:
-                        inner = breakup_chunk(record, validate_crc=True)
-                    except _CORRUPT as exc:
+                        inner = self._chunk_records(record)
+                    except (_DamagedChunk, *_CORRUPT) as exc:
                         self.report.skipped_chunks.append(f"byte {offset}: {_why(exc)}")
                         continue
                     for rec in inner:
@@ -277,6 +315,49 @@ class McapImageReader:
                     return
                 else:
                     yield from self._handle(record)
+
+    def _chunk_records(self, chunk: Chunk) -> list[Any]:
+        """The records of ``chunk``, decompressed within ``max_chunk_bytes``.
+
+        Raises:
+            _DamagedChunk: too large, unknown compression, a CRC mismatch or records that
+                do not parse; its schema and channel records are kept first, when they
+                can be read.
+        """
+        try:
+            data = _decompress(chunk, self.max_chunk_bytes)
+            crc = zlib.crc32(data)
+            if chunk.uncompressed_crc not in (0, crc):
+                raise _DamagedChunk(f"CRC mismatch (0x{crc:08x}, the chunk says "
+                                    f"0x{chunk.uncompressed_crc:08x})")  # fmt: skip
+            return list(_records_in(data))
+        except (_DamagedChunk, *_CORRUPT) as exc:
+            kept = self._keep_definitions(chunk)
+            also = f"; kept its {kept} schema/channel record(s)" if kept else ""
+            raise _DamagedChunk(_why(exc) + also) from None
+
+    def _keep_definitions(self, chunk: Chunk) -> int:
+        """Learn the Schema and Channel records at the start of a damaged chunk.
+
+        Writers put a chunk's definitions before the messages that use them, so the first
+        :data:`_DEFINITIONS_PREFIX` bytes are read, up to the damage. Definitions from the
+        summary, or from an intact chunk later on, take precedence.
+        """
+        kept = 0
+        try:
+            data = _decompress(chunk, min(self.max_chunk_bytes, _DEFINITIONS_PREFIX),
+                               prefix=True)  # fmt: skip
+            for rec in _records_in(data):
+                if isinstance(rec, (Schema, Channel)):
+                    table: dict[int, Any] = (
+                        self._schemas if isinstance(rec, Schema) else self._channels
+                    )
+                    if rec.id not in table:
+                        table[rec.id] = rec
+                        kept += 1
+        except (_DamagedChunk, *_CORRUPT):
+            pass
+        return kept
 
     def _stop(self, offset: int, exc: BaseException) -> None:
         self.report.stopped_at = offset
@@ -338,11 +419,74 @@ class McapImageReader:
         return _FOXGLOVE_DECODERS.get(kind or "")
 
 
+def _decompress(chunk: Chunk, limit: int, *, prefix: bool = False) -> bytes:
+    """A chunk's records, decompressed by streaming and never past ``limit`` bytes.
+
+    With ``prefix``, the first ``limit`` bytes (or as many as decompress before the
+    damage) and no size checks.
+
+    Raises:
+        _DamagedChunk: the chunk claims or yields more than ``limit`` (or than it claims),
+            or uses a compression this reader does not know.
+    """
+    claimed = chunk.uncompressed_size
+    if claimed > limit and not prefix:
+        raise _DamagedChunk(f"chunk claims {claimed} bytes uncompressed, over the "
+                            f"{limit}-byte limit")  # fmt: skip
+    want = limit if prefix else claimed + 1  # one byte more shows a chunk that lies
+    if chunk.compression == "":
+        data = chunk.data[:want]
+    elif chunk.compression == "zstd":
+        out: list[bytes] = []
+        try:
+            with zstandard.ZstdDecompressor().stream_reader(io.BytesIO(chunk.data)) as src:
+                while want > 0 and (piece := src.read(min(want, 1 << 20))):
+                    out.append(piece)
+                    want -= len(piece)
+        except zstandard.ZstdError:
+            if not prefix:
+                raise
+        data = b"".join(out)
+    elif chunk.compression == "lz4":
+        try:
+            data = lz4.frame.LZ4FrameDecompressor().decompress(chunk.data, max_length=want)
+        except RuntimeError as exc:  # what python-lz4 raises for a corrupt frame
+            raise _DamagedChunk(f"lz4: {exc}") from None
+    else:
+        raise _DamagedChunk(f"unknown compression {chunk.compression[:20]!r}")
+    if len(data) > claimed and not prefix:
+        raise _DamagedChunk(f"chunk decompresses to more than the {claimed} bytes it claims")
+    return data
+
+
+def _records_in(data: bytes) -> Iterator[Any]:
+    """Schema, Channel and Message records of a decompressed chunk (others skipped).
+
+    The same parse as ``mcap.stream_reader.breakup_chunk``, but as a generator over data
+    already decompressed (and bounded), so a damaged chunk's definitions can be read up
+    to the damage. ``BytesIO.read(n)`` never allocates more than what is left.
+    """
+    stream = ReadDataStream(io.BytesIO(data))
+    while stream.count < len(data):
+        opcode = stream.read1()
+        length = stream.read8()
+        if opcode == Opcode.CHANNEL:
+            yield Channel.read(stream)
+        elif opcode == Opcode.MESSAGE:
+            yield Message.read(stream, length)
+        elif opcode == Opcode.SCHEMA:
+            yield Schema.read(stream)
+        else:
+            stream.read(length)
+
+
 def _why(exc: BaseException) -> str:
     if isinstance(exc, EndOfFile):
         return "end of file inside a record"
     if isinstance(exc, InvalidMagic):
         return "bad magic"
+    if isinstance(exc, _DamagedChunk):
+        return str(exc)[:200]
     text = str(exc) or type(exc).__name__
     return f"{type(exc).__name__}: {text}"[:160]
 

@@ -5,10 +5,27 @@ Zenoh callbacks only call :meth:`CameraPipeline.submit_request` /
 threads per camera then overlap the stages, so the detector is fed while the previous
 result is still being encoded and sent::
 
-    requests (FIFO, bounded: full -> busy) --+
-                                             +--> prepare --> detect --> finish --> sink
-    stream (ring, newest N kept: drops counted) -+   (decode,     (one      (encode,
-                                                      validate)   detector)  reply/publish)
+    requests (one FIFO per client, round-robin;  --+
+      bounded, shared max-min: full -> busy)       +--> prepare --> ready --> detect --> finish
+    stream (ring, newest N kept: drops counted)  --+   (decode,    (up to    (batch)   (encode,
+                                                         validate)  batch_max)          reply)
+
+**Fair share.** Requests wait in one FIFO per client, taken round-robin, and share the
+``request_queue`` slots max-min (:mod:`.request_queue`): when the queue is full, a client
+with fewer requests in flight than another takes the slot of the other's newest request
+not yet being detected (that one is answered ``busy``).
+
+**Batching.** When the detect stage frees up it takes every ready frame with the same
+per-frame overrides (up to ``batch_max``; all frames of a camera have its size) and
+calls ``detector.detect_batch`` on them (CUDA overlaps them on several streams). It never
+waits for a batch to fill: a lone request is detected as soon as it is decoded. Each
+request still gets its own result, byte for byte what ``detect`` gives, or its own error.
+
+**Frame memory.** The decoded image is a read-only view of the payload's ``bytes`` where
+the encoding allows (mono8, bgr8 of packed rows; :mod:`.codec.frames`); ``bytes`` never
+change, so the view is safe for as long as anything holds it (the recorder, after the
+reply). The detector copies it into its pinned staging buffer (CUDA) or reads it in
+place (CPU) inside ``detect``/``detect_batch``, before they return.
 
 The pipeline knows nothing of Zenoh: results and errors go to a :class:`Sink`.
 """
@@ -20,6 +37,7 @@ import logging
 import queue
 import threading
 import time
+from collections.abc import Hashable
 from dataclasses import dataclass, field
 from typing import Any, Protocol
 
@@ -28,10 +46,13 @@ from spherefast_warp.config import BUILD_KEYS, FRAME_KEYS
 from spherefast_warp.errors import ImageShapeError, ParameterError
 
 from .codec import CodecError, ErrorCode, Frame, decode_frame, encode_keypoints
+from .request_queue import FairRequestQueue
 
 log = logging.getLogger("spherefast.service")
 
 _STOP = object()
+#: Frames one ``detect_batch`` call takes at most (and decoded frames kept ready for it).
+DEFAULT_BATCH_MAX = 8
 
 
 @dataclass
@@ -44,18 +65,27 @@ class Job:
         token: opaque to the pipeline (the node's Zenoh query); handed back to the sink.
         params: selector parameters as strings: per-frame detector overrides
             (``threshold``, ``n``, ...: ``spherefast_warp.config.FRAME_KEYS``).
+        client: who sent a request (any hashable; ``""``: a client that did not say):
+            the unit of the fair share (:mod:`.request_queue`).
         received: ``time.perf_counter()`` when the callback queued it.
+        refusal: why :meth:`CameraPipeline.submit_request` refused it (for the reply).
     """
 
     kind: str
     payload: Any
     token: Any = None
     params: dict[str, str] = field(default_factory=dict)
+    client: Hashable = ""
     received: float = field(default_factory=time.perf_counter)
+    refusal: str = ""
     frame: Frame | None = None
     overrides: dict[str, Any] = field(default_factory=dict)
     kps: Any = None
     timing: dict[str, float] = field(default_factory=dict)
+
+    def batch_key(self) -> tuple:
+        """Jobs with equal keys may share one ``detect_batch`` call."""
+        return tuple(sorted(self.overrides.items()))
 
 
 class Sink(Protocol):
@@ -89,11 +119,13 @@ class CameraPipeline:
 
     Args:
         camera: the camera id (for logs and the sink).
-        detector: a ``SphereFast`` (``detect``, ``settings``, ``model.size_hw``).
+        detector: a ``SphereFast`` (``detect``, ``settings``, ``model.size_hw``; and
+            ``detect_batch``, else batches are detected frame by frame).
         sink: receives results and errors.
         stream_queue: newest stream frames kept; older ones are dropped and counted.
         request_queue: requests in flight (queued or being processed) before new ones
             are refused with ``busy``.
+        batch_max: most frames per ``detect_batch`` call (1: no batching).
         max_pixels: frame size cap, checked before decoding.
     """
 
@@ -105,25 +137,30 @@ class CameraPipeline:
         *,
         stream_queue: int = 2,
         request_queue: int = 16,
+        batch_max: int = DEFAULT_BATCH_MAX,
         max_pixels: int = 1 << 26,
     ) -> None:
         self.camera = camera
         self.detector = detector
         self.sink = sink
         self.max_pixels = max_pixels
+        self.batch_max = max(1, int(batch_max))
         self.size_hw = tuple(int(v) for v in detector.model.size_hw)
         self._settings = dict(detector.settings)
-        self._requests: collections.deque[Job] = collections.deque()
-        self._request_cap = request_queue
-        self._in_flight = 0
+        self._requests = FairRequestQueue(request_queue)
+        self._evicted: collections.deque[Job] = collections.deque()  # to answer busy
         self._stream: collections.deque[Job] = collections.deque(maxlen=stream_queue)
-        self._cond = threading.Condition()
+        # One lock, two conditions: the prepare stage waits for intake (and for room in
+        # the ready list), the detect stage for ready frames.
+        self._lock = threading.Lock()
+        self._intake = threading.Condition(self._lock)
+        self._ready_cv = threading.Condition(self._lock)
+        self._ready: collections.deque[Job] = collections.deque()
+        self._ready_streams = 0
+        self._prepared_all = False
         self._closing = False
         self._prefer_stream = False
-        # One frame of hand-over is enough to overlap decode with detect; more would only
-        # delay the newest stream frame.
-        self._to_detect: queue.Queue[Any] = queue.Queue(maxsize=1)
-        self._to_finish: queue.Queue[Any] = queue.Queue(maxsize=4)
+        self._to_finish: queue.Queue[Any] = queue.Queue(maxsize=2 * self.batch_max)
         self._stats_lock = threading.Lock()
         self._stats: collections.Counter[str] = collections.Counter()
         self._log_drop = _RateLimitedLog()
@@ -137,22 +174,50 @@ class CameraPipeline:
     # Intake (called from Zenoh callbacks: never blocks) ----------------------------------
 
     def submit_request(self, job: Job) -> ErrorCode | None:
-        """Queue a request; returns ``BUSY`` / ``SHUTTING_DOWN`` instead if it is refused."""
-        with self._cond:
+        """Queue a request; returns ``BUSY`` / ``SHUTTING_DOWN`` instead if it is refused
+        (then ``job.refusal`` says why, for the error reply).
+
+        When the queue is full, a heavier client's newest request not yet being
+        detected may give its slot up to this one (it is answered ``busy`` by a worker).
+        """
+        with self._lock:
             if self._closing:
+                job.refusal = "the service is stopping"
                 return ErrorCode.SHUTTING_DOWN
-            if self._in_flight >= self._request_cap:
-                self._count("busy")
-                return ErrorCode.BUSY
-            self._in_flight += 1
-            self._requests.append(job)
-            self._count("requests")
-            self._cond.notify()
+            admitted = self._requests.admit(job.client, job)
+            if not admitted and (victim := self._evict_for(job.client)) is not None:
+                victim.refusal = (
+                    f"camera {self.camera!r} has {self._requests.capacity} requests in flight "
+                    "and this client holds more of them than another that asked"
+                )
+                self._evicted.append(victim)
+                admitted = self._requests.admit(job.client, job)
+            if admitted:
+                self._count("requests")
+                self._intake.notify()
+                return None
+        self._count("busy")
+        job.refusal = f"camera {self.camera!r} has {self._requests.capacity} requests in flight"
+        return ErrorCode.BUSY
+
+    def _evict_for(self, client: Hashable) -> Job | None:
+        """Free a slot for ``client``: the newest request of a heavier client that is
+        queued or decoded but not yet being detected, removed (lock held)."""
+        for heavy in self._requests.heavier_than(client):
+            victim = self._requests.remove_newest(heavy)
+            if victim is not None:
+                return victim
+            for i in range(len(self._ready) - 1, -1, -1):
+                job = self._ready[i]
+                if job.kind == "request" and job.client == heavy:
+                    del self._ready[i]
+                    self._requests.release(heavy)
+                    return job
         return None
 
     def submit_stream(self, job: Job) -> None:
         """Queue a stream frame, dropping the oldest queued one if the ring is full."""
-        with self._cond:
+        with self._lock:
             if self._closing:
                 return
             if len(self._stream) == self._stream.maxlen:
@@ -160,14 +225,18 @@ class CameraPipeline:
                 self._log_drop("camera %s: stream behind, dropped the oldest frame", self.camera)
             self._stream.append(job)
             self._count("stream_frames")
-            self._cond.notify()
+            self._intake.notify()
 
     def stats(self) -> dict[str, int]:
-        """Counters: requests, busy, stream_frames, stream_dropped, processed, errors, ..."""
+        """Counters: requests, busy (busy.evicted: of them, queued requests that gave
+        their slot to a lighter client), stream_frames, stream_dropped, processed,
+        errors.<code>, batches and batched_frames (frames detected in batches of two or
+        more), requests_in_flight, clients_in_flight, pending_stream."""
         with self._stats_lock:
             out = dict(self._stats)
-        with self._cond:
-            out["requests_in_flight"] = self._in_flight
+        with self._lock:
+            out["requests_in_flight"] = self._requests.in_flight
+            out["clients_in_flight"] = self._requests.clients
             out["pending_stream"] = len(self._stream)
         return out
 
@@ -175,24 +244,38 @@ class CameraPipeline:
         with self._stats_lock:
             self._stats[key] += n
 
-    # Stages -------------------------------------------------------------------------
+    # Prepare ------------------------------------------------------------------------
 
     def _next_job(self) -> Job | None:
-        with self._cond:
-            while not (self._requests or self._stream or self._closing):
-                self._cond.wait()
-            # Alternate when both have work, so neither path starves the other.
-            use_stream = self._stream and (self._prefer_stream or not self._requests)
-            if use_stream:
-                self._prefer_stream = False
-                return self._stream.popleft()
-            if self._requests:
-                self._prefer_stream = True
-                return self._requests.popleft()
-            return None  # closing and drained
+        """The next job to decode (None: closing and drained), or one that gave up its
+        slot to answer ``busy``. Requests may be decoded ahead of the detector up to
+        ``batch_max``, to batch them; a stream frame only when no other waits ready, so
+        a newer one can still replace it in the ring."""
+        with self._intake:
+            while True:
+                if self._evicted:
+                    return self._evicted.popleft()
+                room = len(self._ready) < self.batch_max
+                request = room and len(self._requests) > 0
+                stream = room and self._ready_streams == 0 and len(self._stream) > 0
+                # Alternate when both have work, so neither path starves the other.
+                if stream and (self._prefer_stream or not request):
+                    self._prefer_stream = False
+                    return self._stream.popleft()
+                if request:
+                    self._prefer_stream = True
+                    return self._requests.pop()[1]
+                if self._closing and not self._requests and not self._stream:
+                    return None
+                self._intake.wait()
 
     def _prepare_loop(self) -> None:
         while (job := self._next_job()) is not None:
+            if job.refusal:  # gave its slot up (already released) to a lighter client
+                self._count("busy")
+                self._count("busy.evicted")
+                self._report(job, ErrorCode.BUSY, job.refusal)
+                continue
             try:
                 self._prepare(job)
             except CodecError as exc:
@@ -202,13 +285,22 @@ class CameraPipeline:
                 log.exception("camera %s: preparing a frame failed", self.camera)
                 self._fail(job, ErrorCode.INTERNAL, f"decoding failed: {type(exc).__name__}: {exc}")
                 continue
-            self._to_detect.put(job)
-        self._to_detect.put(_STOP)
+            with self._lock:
+                self._ready.append(job)
+                self._ready_streams += job.kind == "stream"
+                self._ready_cv.notify()
+        with self._lock:
+            self._prepared_all = True
+            self._ready_cv.notify()
 
     def _prepare(self, job: Job) -> None:
         start = time.perf_counter()
         job.timing["queue_s"] = start - job.received
-        payload = job.payload if isinstance(job.payload, bytes) else job.payload.to_bytes()
+        payload = job.payload
+        if not isinstance(payload, (bytes, bytearray, memoryview)):
+            # Zenoh's ZBytes (and its shared-memory ZShm) exposes no buffer to view in
+            # zenoh-python 1.10: this is the one host copy of the frame before the detector.
+            payload = payload.to_bytes()
         job.overrides = self._parse_params(job.params)
         job.frame = decode_frame(payload, max_pixels=self.max_pixels)
         h, w = job.frame.image.shape[:2]
@@ -218,7 +310,7 @@ class CameraPipeline:
                 f"frame is {w}x{h} but camera {self.camera!r} is calibrated for "
                 f"{self.size_hw[1]}x{self.size_hw[0]}",
             )
-        job.payload = None  # the decoded image is all that is needed from here on
+        job.payload = None  # the decoded frame (a view of the bytes) is all that is needed
         job.timing["decode_s"] = time.perf_counter() - start
 
     def _parse_params(self, params: dict[str, str]) -> dict[str, Any]:
@@ -245,24 +337,74 @@ class CameraPipeline:
         changed = {k: resolved[k] for k in (*FRAME_KEYS, "ring", "rc", "k")}
         return {k: changed.get(k, v) for k, v in self._settings.items()}
 
+    # Detect -------------------------------------------------------------------------
+
+    def _take_batch(self) -> list[Job] | None:
+        """The oldest ready job and every other ready one with its overrides, up to
+        ``batch_max`` (None: nothing more will come). Waits only while nothing is ready."""
+        with self._lock:
+            while not self._ready:
+                if self._prepared_all:
+                    return None
+                self._ready_cv.wait()
+            batch = [self._ready.popleft()]
+            key, others = batch[0].batch_key(), []
+            while self._ready and len(batch) < self.batch_max:
+                job = self._ready.popleft()
+                (batch if job.batch_key() == key else others).append(job)
+            self._ready.extendleft(reversed(others))
+            self._ready_streams -= sum(job.kind == "stream" for job in batch)
+            self._intake.notify()  # room in the ready list again
+        return batch
+
     def _detect_loop(self) -> None:
-        while (job := self._to_detect.get()) is not _STOP:
-            start = time.perf_counter()
-            try:
-                job.kps = self.detector.detect(job.frame.image, **job.overrides)
-            except ParameterError as exc:
-                self._fail(job, ErrorCode.BAD_REQUEST, str(exc))
-                continue
-            except ImageShapeError as exc:
-                self._fail(job, ErrorCode.BAD_FRAME, str(exc))
-                continue
-            except Exception as exc:  # a detector fault must not kill the camera's worker
-                log.exception("camera %s: detect failed", self.camera)
-                self._fail(job, ErrorCode.INTERNAL, f"detect failed: {type(exc).__name__}: {exc}")
-                continue
-            job.timing["detect_s"] = time.perf_counter() - start
-            self._to_finish.put(job)
+        while (batch := self._take_batch()) is not None:
+            if len(batch) == 1 or not self._detect_batch(batch):
+                for job in batch:
+                    self._detect_one(job)
         self._to_finish.put(_STOP)
+
+    def _detect_batch(self, batch: list[Job]) -> bool:
+        """One ``detect_batch`` call for ``batch``; False if it raised (then each frame is
+        detected alone, so that only a bad one fails and with its own error)."""
+        detect_batch = getattr(self.detector, "detect_batch", None)
+        if detect_batch is None:
+            return False
+        start = time.perf_counter()
+        try:
+            results = detect_batch([job.frame.image for job in batch], **batch[0].overrides)
+            if len(results) != len(batch):
+                raise RuntimeError(f"{len(results)} results for {len(batch)} frames")
+        except Exception as exc:
+            log.debug("camera %s: a batch of %d failed (%s)", self.camera, len(batch), exc)
+            return False
+        elapsed = time.perf_counter() - start
+        self._count("batches")
+        self._count("batched_frames", len(batch))
+        for job, kps in zip(batch, results):
+            job.kps = kps
+            job.timing["detect_s"] = elapsed
+            self._to_finish.put(job)
+        return True
+
+    def _detect_one(self, job: Job) -> None:
+        start = time.perf_counter()
+        try:
+            job.kps = self.detector.detect(job.frame.image, **job.overrides)
+        except ParameterError as exc:
+            self._fail(job, ErrorCode.BAD_REQUEST, str(exc))
+            return
+        except ImageShapeError as exc:
+            self._fail(job, ErrorCode.BAD_FRAME, str(exc))
+            return
+        except Exception as exc:  # a detector fault must not kill the camera's worker
+            log.exception("camera %s: detect failed", self.camera)
+            self._fail(job, ErrorCode.INTERNAL, f"detect failed: {type(exc).__name__}: {exc}")
+            return
+        job.timing["detect_s"] = time.perf_counter() - start
+        self._to_finish.put(job)
+
+    # Finish -------------------------------------------------------------------------
 
     def _finish_loop(self) -> None:
         while (job := self._to_finish.get()) is not _STOP:
@@ -287,16 +429,19 @@ class CameraPipeline:
 
     def _fail(self, job: Job, code: ErrorCode, message: str) -> None:
         self._count(f"errors.{code.value}")
+        self._report(job, code, message)
+        self._release(job)
+
+    def _report(self, job: Job, code: ErrorCode, message: str) -> None:
         try:
             self.sink.fail(self.camera, job, code, message)
         except Exception:
             log.exception("camera %s: reporting an error failed", self.camera)
-        self._release(job)
 
     def _release(self, job: Job) -> None:
         if job.kind == "request":
-            with self._cond:
-                self._in_flight -= 1
+            with self._lock:
+                self._requests.release(job.client)
 
     # Shutdown -----------------------------------------------------------------------
 
@@ -306,9 +451,9 @@ class CameraPipeline:
         Returns:
             True if every thread stopped within ``timeout`` seconds.
         """
-        with self._cond:
+        with self._lock:
             self._closing = True
-            self._cond.notify_all()
+            self._intake.notify_all()
         deadline = time.monotonic() + timeout
         for t in self._threads:
             t.join(max(0.0, deadline - time.monotonic()))

@@ -1,17 +1,26 @@
-"""Write detections (and optionally frames) to an MCAP file that Foxglove can show.
+"""Write detections (and optionally frames) to an MCAP file: a ROS 2 bag or a Foxglove file.
 
-Per frame of an image topic ``<topic>``:
+Per frame of an image topic ``<topic>``, in one of two profiles (the message definitions
+are committed in :mod:`spherefast_service.msgs`; fields in docs/wire-format.md):
 
-* ``<topic>/keypoints``: the compact binary keypoints payload of :mod:`spherefast_service.codec`
-  (the same bytes the service publishes), on a channel with a registered schema
-  (name ``spherefast.Keypoints``, encoding ``spherefast-sfkp``; the schema data is the
-  layout as text);
-* ``<topic>/annotations``: ``foxglove.ImageAnnotations`` (protobuf) with one
-  ``POINTS`` annotation; its timestamp is the image's, which is how Foxglove's Image panel
-  pairs annotations with images;
-* ``<topic>`` itself (``record_frames=True``): the frame, byte for byte the Foxglove
-  ``RawImage``/``CompressedImage`` message it arrived as (``Frame.message``), or a
-  ``foxglove.RawImage`` made from its pixels when it has none.
+* ``<topic>/keypoints``: ``spherefast_msgs/msg/Keypoints`` (ROS 2) or
+  ``spherefast.v1.Keypoints`` (protobuf);
+* ``<topic>/annotations``: ``foxglove_msgs/msg/ImageAnnotations`` or
+  ``foxglove.ImageAnnotations``, one ``POINTS`` annotation at the corners;
+* ``<topic>`` itself (``record_frames=True``): the frame, as ``sensor_msgs/msg/Image`` /
+  ``CompressedImage`` or ``foxglove.RawImage`` / ``CompressedImage``.
+
+The annotations carry the image's timestamp, which is how Foxglove's Image panel pairs them
+with images. A frame is recorded as it arrived: its Foxglove message byte for byte in the
+protobuf profile, the same pixels or compressed bytes in a ``sensor_msgs`` message in the
+ROS 2 one (a ``RawImage`` made from the pixels when it came without a message).
+
+A ROS 2 bag follows the MCAP registry's ``ros2`` profile (header profile ``ros2``, every
+channel ``cdr`` with an ``offered_qos_profiles`` metadata entry, ``ros2msg`` schemas) and
+what rosbag2's MCAP storage plugin reads back (the channel metadata ``topic_type_hash``,
+topic names with a leading ``/``), so rosbag2 and rosbags open it; copied input channels
+that are not CDR are left out of it (rosbag2 refuses a bag whose topics differ in
+serialisation format) and counted in :attr:`KeypointRecorder.skipped_copies`.
 
 Durability: the writer is flushed (chunk closed, indexes written, file flushed) whenever
 a chunk fills (1 MiB) and at least every ``flush_interval_s`` seconds (default 1 s)
@@ -19,6 +28,11 @@ while messages arrive, so a process killed outright loses at most about a second
 non-seeking reader recovers such a file. :meth:`KeypointRecorder.close` finalises the
 file (summary, footer); it runs on ``with`` exit, on an exception, and at interpreter
 exit if the owner forgot.
+
+References:
+    MCAP format registry, profile ``ros2`` and schema encodings ``ros2msg`` / ``protobuf``
+    (mcap.dev/spec/registry); rosbag2_storage_mcap (``offered_qos_profiles`` and
+    ``topic_type_hash`` channel metadata).
 """
 
 from __future__ import annotations
@@ -28,39 +42,75 @@ import os
 import threading
 import time
 import weakref
+from collections import Counter
 from typing import IO, Any
 
 import numpy as np
-from foxglove_schemas_protobuf.Color_pb2 import Color
 from foxglove_schemas_protobuf.CompressedImage_pb2 import CompressedImage
 from foxglove_schemas_protobuf.ImageAnnotations_pb2 import ImageAnnotations
-from foxglove_schemas_protobuf.PointsAnnotation_pb2 import PointsAnnotation
 from foxglove_schemas_protobuf.RawImage_pb2 import RawImage
 from mcap.records import Channel, Message, Schema
 from mcap.writer import Writer
 from mcap_protobuf.schema import register_schema
 
-from .codec import COMPRESSED_SCHEMA, KEYPOINT_FIELDS, RAW_SCHEMA
-from .codec.keypoints import KEYPOINTS_VERSION
-
-#: Name and encodings of the keypoints channel's schema.
-KEYPOINTS_SCHEMA_NAME = "spherefast.Keypoints"
-KEYPOINTS_ENCODING = "spherefast-sfkp"
-_KEYPOINTS_SCHEMA_TEXT = (
-    "spherefast keypoints: the binary payload of spherefast_service.codec.encode_keypoints "
-    f"(magic 'SFKP', version {KEYPOINTS_VERSION}, little-endian header, frame_id, settings "
-    f"JSON, then N x {len(KEYPOINT_FIELDS)} float32 ({', '.join(KEYPOINT_FIELDS)}); "
-    "byte layout in docs/wire-format.md#keypoints). Decode with "
-    "spherefast_service.codec.decode_keypoints.\n"
+from .codec import COMPRESSED_SCHEMA, RAW_SCHEMA, KeypointsMessage, decode_keypoints
+from .codec.messages import (
+    ANNOTATION_COLOR,
+    FOXGLOVE_PIXEL_OFFSET,
+    RosCompressedImage,
+    RosImage,
+    annotations_proto,
+    decode_keypoints_proto,
+    encode_annotations_cdr,
+    encode_compressed_image_cdr,
+    encode_image_cdr,
+    encode_keypoints_cdr,
+    encode_keypoints_proto,
 )
-#: Foxglove's point annotations count from the top-left corner of the top-left pixel;
-#: spherefast's pixel centres are integers, so points are shifted by half a pixel.
-FOXGLOVE_PIXEL_OFFSET = 0.5
+from .msgs import (
+    ANNOTATIONS_TYPE,
+    COMPRESSED_IMAGE_TYPE,
+    IMAGE_TYPE,
+    KEYPOINTS_TYPE,
+    ros2msg_schema,
+    type_hash,
+)
+from .msgs.keypoints_pb2 import Keypoints as KeypointsProto
 
+__all__ = [
+    "FOXGLOVE_PIXEL_OFFSET",
+    "PROFILES",
+    "ROS2_QOS_PROFILES",
+    "KeypointRecorder",
+    "RecorderError",
+    "annotations_message",
+    "raw_image_message",
+]
 
-#: One ``PointsAnnotation.points`` entry on the wire (a packed 20-byte record).
-_POINT_WIRE = np.dtype([("tag", "u1"), ("size", "u1"), ("x_tag", "u1"), ("x", "<f8"),
-                        ("y_tag", "u1"), ("y", "<f8")])  # fmt: skip
+#: The two kinds of file the recorder writes (see the module docstring).
+PROFILE_ROS2, PROFILE_FOXGLOVE = "ros2", "foxglove"
+PROFILES = (PROFILE_FOXGLOVE, PROFILE_ROS2)
+#: ``offered_qos_profiles`` of the channels the recorder makes in a ROS 2 bag: one
+#: profile, reliable (1), volatile (2), keep last (1) 10, durations unset (0 = the
+#: default), liveliness automatic (1); integer enums, as rosbag2 writes metadata before
+#: version 9 and reads every version.
+ROS2_QOS_PROFILES = """\
+- history: 1
+  depth: 10
+  reliability: 1
+  durability: 2
+  deadline:
+    sec: 0
+    nsec: 0
+  lifespan:
+    sec: 0
+    nsec: 0
+  liveliness: 1
+  liveliness_lease_duration:
+    sec: 0
+    nsec: 0
+  avoid_ros_namespace_conventions: false"""
+_ROS2_IMAGE_TYPES = {RAW_SCHEMA: IMAGE_TYPE, COMPRESSED_SCHEMA: COMPRESSED_IMAGE_TYPE}
 
 
 class RecorderError(Exception):
@@ -75,7 +125,7 @@ def _finish(writer: Writer, fh: IO[bytes]) -> None:
 
 
 def annotations_message(
-    kps: Any, stamp_ns: int, *, color: tuple[float, float, float, float] = (0.1, 1.0, 0.2, 1.0)
+    kps: Any, stamp_ns: int, *, color: tuple[float, float, float, float] = ANNOTATION_COLOR
 ) -> ImageAnnotations:
     """A ``foxglove.ImageAnnotations`` with one ``POINTS`` annotation at the keypoints.
 
@@ -84,21 +134,7 @@ def annotations_message(
         stamp_ns: the image's timestamp, nanoseconds.
         color: RGBA in 0..1.
     """
-    sec, nsec = divmod(int(stamp_ns), 1_000_000_000)
-    msg = ImageAnnotations()
-    pts = msg.points.add()
-    pts.timestamp.seconds, pts.timestamp.nanos = sec, nsec
-    pts.type = PointsAnnotation.POINTS
-    pts.thickness = 4.0
-    pts.outline_color.CopyFrom(Color(r=color[0], g=color[1], b=color[2], a=color[3]))
-    xy = np.asarray(kps.xy, dtype=np.float64).reshape(-1, 2) + FOXGLOVE_PIXEL_OFFSET
-    # Thousands of Point2 objects cost ~5 ms a frame in Python; their protobuf wire bytes
-    # (field 3, length 18, then x and y as field 1 and 2 doubles) are one NumPy write.
-    wire = np.empty(len(xy), _POINT_WIRE)
-    wire["tag"], wire["size"], wire["x_tag"], wire["y_tag"] = 0x1A, 18, 0x09, 0x11
-    wire["x"], wire["y"] = xy[:, 0], xy[:, 1]
-    pts.MergeFromString(wire.tobytes())
-    return msg
+    return annotations_proto(kps.xy, stamp_ns, color=color)
 
 
 def raw_image_message(image: np.ndarray, stamp_ns: int, frame_id: str) -> RawImage:
@@ -112,6 +148,34 @@ def raw_image_message(image: np.ndarray, stamp_ns: int, frame_id: str) -> RawIma
     return msg
 
 
+def _frame_message(frame: Any) -> tuple[str, bytes]:
+    """``(Foxglove schema name, protobuf bytes)`` of a frame as it arrived."""
+    schema = getattr(frame, "schema", RAW_SCHEMA)
+    message = getattr(frame, "message", b"")
+    if message and schema in (RAW_SCHEMA, COMPRESSED_SCHEMA):
+        return schema, bytes(message)
+    raw = raw_image_message(frame.image, int(frame.stamp_ns), frame.frame_id)
+    return RAW_SCHEMA, raw.SerializeToString()
+
+
+def _ros2_frame(schema: str, message: bytes) -> bytes:
+    """The Foxglove image message as the ``sensor_msgs`` CDR message of the same image."""
+    if schema == COMPRESSED_SCHEMA:
+        c = CompressedImage.FromString(message)
+        return encode_compressed_image_cdr(RosCompressedImage(
+            c.timestamp.ToNanoseconds(), c.frame_id, c.format, c.data))  # fmt: skip
+    r = RawImage.FromString(message)
+    return encode_image_cdr(RosImage(r.timestamp.ToNanoseconds(), r.frame_id, r.height,
+                                     r.width, r.encoding, False, r.step, r.data))  # fmt: skip
+
+
+def _keypoints_value(keypoints: KeypointsMessage | bytes) -> KeypointsMessage:
+    if isinstance(keypoints, KeypointsMessage):
+        return keypoints
+    data = bytes(keypoints)
+    return decode_keypoints(data) if data[:4] == b"SFKP" else decode_keypoints_proto(data)
+
+
 class KeypointRecorder:
     """Record keypoints and annotations (optionally frames and input messages) to MCAP.
 
@@ -121,15 +185,17 @@ class KeypointRecorder:
         atomic: write to ``<path>.partial`` and rename it to ``path`` when closed, so
             ``path`` never holds a half-written file (used by ``process``).
         flush_interval_s: longest time between flushes while messages arrive.
+        profile: ``"foxglove"`` (protobuf channels) or ``"ros2"`` (a ROS 2 bag: CDR).
 
     Thread-safe: the service's workers may write from several threads.
 
     Raises:
         RecorderError: the file cannot be created.
+        ValueError: an unknown profile.
 
     Example:
-        >>> with KeypointRecorder(tmp / "out.mcap") as rec:  # doctest: +SKIP
-        ...     rec.write("cam0", frame, encode_keypoints(kps, ...), kps, frame.stamp_ns)
+        >>> with KeypointRecorder(tmp / "out.mcap", profile="ros2") as rec:  # doctest: +SKIP
+        ...     rec.write("cam0", frame, keypoints_message(kps, ...), kps, frame.stamp_ns)
     """
 
     def __init__(
@@ -139,9 +205,14 @@ class KeypointRecorder:
         record_frames: bool = False,
         atomic: bool = False,
         flush_interval_s: float = 1.0,
+        profile: str = PROFILE_FOXGLOVE,
     ) -> None:
+        if profile not in PROFILES:
+            raise ValueError(f"profile is {profile!r}, expected one of {', '.join(PROFILES)}")
         self.path = os.fspath(path)
         self.record_frames = record_frames
+        self.profile = profile
+        self._ros2 = profile == PROFILE_ROS2
         self._target = self.path + ".partial" if atomic else self.path
         self._atomic = atomic
         self.flush_interval_s = float(flush_interval_s)
@@ -150,20 +221,18 @@ class KeypointRecorder:
         except OSError as exc:
             raise RecorderError(f"cannot create {self._target}: {exc.strerror}") from exc
         self._writer = Writer(self._fh)
-        self._writer.start(profile="", library="spherefast")
+        self._writer.start(profile="ros2" if self._ros2 else "", library="spherefast")
         self._lock = threading.Lock()
         self._closed = False
         self._last_flush = time.monotonic()
         self._finalizer = weakref.finalize(self, _finish, self._writer, self._fh)
-        self._kp_schema = self._writer.register_schema(
-            KEYPOINTS_SCHEMA_NAME, KEYPOINTS_ENCODING, _KEYPOINTS_SCHEMA_TEXT.encode()
-        )
-        self._ann_schema = register_schema(self._writer, ImageAnnotations)
-        self._img_schemas: dict[str, int] = {}
+        self._schemas: dict[str, int] = {}
         self._channels: dict[tuple[str, str], int] = {}
         self._copied_schemas: dict[int, int] = {}
-        self._copied_channels: dict[int, int] = {}
+        self._copied_channels: dict[int, int | None] = {}
         self.frames_written = 0
+        #: Input messages :meth:`copy` left out of a ROS 2 bag (not CDR), by topic.
+        self.skipped_copies: Counter[str] = Counter()
 
     # Context manager ------------------------------------------------------------------
 
@@ -175,85 +244,139 @@ class KeypointRecorder:
 
     # Writing --------------------------------------------------------------------------
 
+    def _schema(self, name: str) -> int:
+        """The id of schema ``name`` (a ROS 2 type or a Foxglove schema name), registered once."""
+        if name not in self._schemas:
+            if self._ros2:
+                self._schemas[name] = self._writer.register_schema(
+                    name, "ros2msg", ros2msg_schema(name).encode())  # fmt: skip
+            else:
+                cls = {KEYPOINTS_TYPE: KeypointsProto, ANNOTATIONS_TYPE: ImageAnnotations,
+                       COMPRESSED_SCHEMA: CompressedImage}.get(name, RawImage)  # fmt: skip
+                self._schemas[name] = register_schema(self._writer, cls)
+        return self._schemas[name]
+
     def _channel(self, topic: str, kind: str) -> int:
+        """The channel of ``kind`` (``"keypoints"``, ``"annotations"`` or a frame's
+        Foxglove schema name) for image topic ``topic``."""
         key = (topic, kind)
         if key not in self._channels:
-            if kind == "keypoints":
-                cid = self._writer.register_channel(f"{topic}/keypoints", KEYPOINTS_ENCODING,
-                                                    self._kp_schema)  # fmt: skip
-            elif kind == "annotations":
-                cid = self._writer.register_channel(f"{topic}/annotations", "protobuf",
-                                                    self._ann_schema)  # fmt: skip
-            else:  # an image schema name: one channel per (topic, schema)
-                if kind not in self._img_schemas:
-                    cls = CompressedImage if kind == COMPRESSED_SCHEMA else RawImage
-                    self._img_schemas[kind] = register_schema(self._writer, cls)
-                cid = self._writer.register_channel(topic, "protobuf", self._img_schemas[kind])
-            self._channels[key] = cid
+            name = {"keypoints": f"{topic}/keypoints", "annotations": f"{topic}/annotations"}
+            channel_topic = name.get(kind, topic)
+            if self._ros2:
+                ros_type = {"keypoints": KEYPOINTS_TYPE, "annotations": ANNOTATIONS_TYPE}.get(
+                    kind) or _ROS2_IMAGE_TYPES[kind]  # fmt: skip
+                self._channels[key] = self._writer.register_channel(
+                    "/" + channel_topic.lstrip("/"), "cdr", self._schema(ros_type),
+                    {"offered_qos_profiles": ROS2_QOS_PROFILES,
+                     "topic_type_hash": type_hash(ros_type)})  # fmt: skip
+            else:
+                schema = {"keypoints": KEYPOINTS_TYPE, "annotations": ANNOTATIONS_TYPE}.get(
+                    kind, kind)  # fmt: skip
+                self._channels[key] = self._writer.register_channel(
+                    channel_topic, "protobuf", self._schema(schema))  # fmt: skip
         return self._channels[key]
 
     def write(
-        self, topic: str, frame: Any, keypoints_payload: bytes, kps: Any, log_time_ns: int
+        self,
+        topic: str,
+        frame: Any,
+        keypoints: KeypointsMessage | bytes,
+        kps: Any,
+        log_time_ns: int,
+        *,
+        publish_time_ns: int | None = None,
+        sequence: int | None = None,
     ) -> None:
         """Record one frame's detections.
 
         Args:
             topic: the image topic (or camera name); outputs go to ``<topic>/keypoints``
                 and ``<topic>/annotations``.
-            frame: a :class:`spherefast_service.codec.Frame` (``image``, ``frame_id``, ``sequence``,
-                ``stamp_ns``).
-            keypoints_payload: ``spherefast_service.codec.encode_keypoints(...)`` bytes.
-            kps: the :class:`spherefast_warp.Keypoints` (for the annotation points).
+            frame: a :class:`spherefast_service.codec.Frame` (``image``, ``frame_id``,
+                ``sequence``, ``stamp_ns``).
+            keypoints: the frame's :class:`~spherefast_service.codec.KeypointsMessage`
+                (:func:`spherefast_service.codec.messages.keypoints_message`), or its
+                bytes: an ``SFKP`` payload or a serialised ``spherefast.v1.Keypoints``.
+            kps: the :class:`spherefast_warp.Keypoints` for the annotation points (None:
+                the keypoints' own positions).
             log_time_ns: MCAP log time of the messages (the input frame's, offline).
+            publish_time_ns: MCAP publish time (default: ``log_time_ns``); offline, the
+                input message's.
+            sequence: MCAP sequence (default: the frame's); offline, the input message's.
 
         Raises:
             RecorderError: after :meth:`close`.
+            CodecError: ``keypoints`` bytes that do not decode.
         """
+        msg = _keypoints_value(keypoints)
         stamp = int(frame.stamp_ns)
-        ann = annotations_message(kps, stamp).SerializeToString()
+        xy = msg.xy if kps is None else kps.xy
+        if self._ros2:
+            kp_data, ann = encode_keypoints_cdr(msg), encode_annotations_cdr(xy, stamp)
+        else:
+            kp_data = encode_keypoints_proto(msg)
+            ann = annotations_proto(xy, stamp).SerializeToString()
         img, img_schema = None, RAW_SCHEMA
         if self.record_frames:
-            img_schema = getattr(frame, "schema", RAW_SCHEMA)
-            img = getattr(frame, "message", b"")
-            if not img or img_schema not in (RAW_SCHEMA, COMPRESSED_SCHEMA):
-                img_schema = RAW_SCHEMA
-                img = raw_image_message(frame.image, stamp, frame.frame_id).SerializeToString()
-        seq = int(frame.sequence) & 0xFFFFFFFF
+            img_schema, img = _frame_message(frame)
+            if self._ros2:
+                img = _ros2_frame(img_schema, img)
+        seq = int(frame.sequence if sequence is None else sequence) & 0xFFFFFFFF
+        pub = log_time_ns if publish_time_ns is None else publish_time_ns
         with self._lock:
             self._check_open()
             if img is not None:
                 self._writer.add_message(self._channel(topic, img_schema), log_time_ns, img,
-                                         log_time_ns, seq)  # fmt: skip
-            self._writer.add_message(self._channel(topic, "keypoints"), log_time_ns,
-                                     bytes(keypoints_payload), log_time_ns, seq)  # fmt: skip
+                                         pub, seq)  # fmt: skip
+            self._writer.add_message(self._channel(topic, "keypoints"), log_time_ns, kp_data,
+                                     pub, seq)  # fmt: skip
             self._writer.add_message(self._channel(topic, "annotations"), log_time_ns, ann,
-                                     log_time_ns, seq)  # fmt: skip
+                                     pub, seq)  # fmt: skip
             self.frames_written += 1
             self._maybe_flush()
 
-    def copy(self, schema: Schema | None, channel: Channel, record: Message) -> None:
+    def copy(self, schema: Schema | None, channel: Channel, record: Message) -> bool:
         """Copy an input message unchanged (same topic, schema, encoding and times).
+
+        In a ROS 2 bag only CDR channels with ROS 2 schemas are copied (given an
+        ``offered_qos_profiles`` entry if they had none); the rest are counted in
+        :attr:`skipped_copies`.
+
+        Returns:
+            True if the message was written.
 
         Raises:
             RecorderError: after :meth:`close`.
         """
         with self._lock:
             self._check_open()
-            cid = self._copied_channels.get(channel.id)
+            if channel.id not in self._copied_channels:
+                self._copied_channels[channel.id] = self._copy_channel(schema, channel)
+            cid = self._copied_channels[channel.id]
             if cid is None:
-                sid = 0
-                if schema is not None:
-                    sid = self._copied_schemas.get(schema.id, 0)
-                    if not sid:
-                        sid = self._writer.register_schema(schema.name, schema.encoding,
-                                                           schema.data)  # fmt: skip
-                        self._copied_schemas[schema.id] = sid
-                cid = self._writer.register_channel(channel.topic, channel.message_encoding,
-                                                    sid, dict(channel.metadata))  # fmt: skip
-                self._copied_channels[channel.id] = cid
+                self.skipped_copies[channel.topic] += 1
+                return False
             self._writer.add_message(cid, record.log_time, record.data, record.publish_time,
                                      record.sequence)  # fmt: skip
             self._maybe_flush()
+            return True
+
+    def _copy_channel(self, schema: Schema | None, channel: Channel) -> int | None:
+        metadata = dict(channel.metadata)
+        if self._ros2:
+            ros = schema is not None and schema.encoding in ("ros2msg", "ros2idl")
+            if channel.message_encoding != "cdr" or not ros:
+                return None
+            metadata.setdefault("offered_qos_profiles", ROS2_QOS_PROFILES)
+        sid = 0
+        if schema is not None:
+            sid = self._copied_schemas.get(schema.id, 0)
+            if not sid:
+                sid = self._writer.register_schema(schema.name, schema.encoding, schema.data)
+                self._copied_schemas[schema.id] = sid
+        return self._writer.register_channel(channel.topic, channel.message_encoding, sid,
+                                             metadata)  # fmt: skip
 
     def add_metadata(self, name: str, data: dict[str, Any]) -> None:
         """Add an MCAP metadata record; non-string values are stored as JSON.

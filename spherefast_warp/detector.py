@@ -23,6 +23,7 @@ import os
 import threading
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
+from types import SimpleNamespace
 from typing import Any
 
 import numpy as np
@@ -161,6 +162,17 @@ class _CpuCandidates:
             wp.empty((r1 - r0) * w, dtype=wp.vec2i, device="cpu") for r0, r1 in det._bands
         ]
         self.found = wp.zeros(len(det._bands), dtype=wp.int32, device="cpu")
+        self._scratch: dict[tuple[int, int], Any] = {}
+
+    def scratch(self, stage: int, band: int, pre: CompassPrefilter, row0: int, row1: int) -> Any:
+        """The pre-filter's buffers of one ring stage and band, and their Warp views."""
+        hit = self._scratch.get((stage, band))
+        if hit is None:
+            host = pre.scratch(row0, row1)
+            hi2 = wp.array(host.hi2, dtype=wp.uint8, device="cpu", copy=False)
+            lo2 = wp.array(host.lo2, dtype=wp.uint8, device="cpu", copy=False)
+            hit = self._scratch[(stage, band)] = SimpleNamespace(host=host, hi2=hi2, lo2=lo2)
+        return hit
 
 
 class SphereFast:
@@ -237,6 +249,12 @@ class SphereFast:
                     model, ring=spec.ring, rc=spec.rc, k=spec.k, mask=mask, layout=spec.layout
                 )
             )
+            if not table.mask.any():
+                raise ParameterError(
+                    f"no pixel of the {w}x{h} image can be tested with ring {spec.ring!r}: the "
+                    "model's valid field of view and the mask leave none with its whole ring "
+                    "inside the image"
+                )
             self._stages.append(self._upload(spec, table))
         self._bearing = _device_bearing(model, self.device)
         self._output = output_kernel(self._bearing[0])
@@ -439,8 +457,16 @@ class SphereFast:
         s0, s1 = max(r0 - 1, 0), min(r1 + 1, h)
         pre, score, nms = self._cpu_stage(stage)
         st = self._stages[stage]
+        scratch = sp.scratch(stage, b, pre, s0, s1)
         pre.candidates(
-            gray, sp.cand[:, :w], s0, s1, threshold=cfg.threshold, n=cfg.n, frame_mask=fmask
+            gray,
+            sp.cand[:, :w],
+            s0,
+            s1,
+            scratch.host,
+            threshold=cfg.threshold,
+            n=cfg.n,
+            frame_mask=fmask,
         )
         found = sp.found[b : b + 1]
         img = wp.array(gray, dtype=wp.uint8, device="cpu", copy=False)
@@ -448,7 +474,20 @@ class SphereFast:
             score,
             dim=s1 - s0,
             device="cpu",
-            inputs=[img, sp.words, st.ring, ws.params, s0, r0, r1, sp.scores, sp.corners[b], found],
+            inputs=[
+                img,
+                scratch.hi2,
+                scratch.lo2,
+                sp.words,
+                st.ring,
+                ws.params,
+                s0,
+                r0,
+                r1,
+                sp.scores,
+                sp.corners[b],
+                found,
+            ],
         )
         wp.launch(
             nms,

@@ -78,6 +78,24 @@ def ring_floor_bounds(lut: RingLUT, ring: RingTable, layout: str) -> np.ndarray:
     )
 
 
+class Scratch:
+    """One row band's buffers for :meth:`CompassPrefilter.candidates` (no allocation per
+    frame). ``hi2`` / ``lo2`` are full-size 2x2 max / min images of which the band fills
+    the rows it needs (the CPU score kernel reads them too); ``boxes`` the same for any
+    larger compass box; ``tmp`` the temporaries of the compass test."""
+
+    def __init__(self, pre: CompassPrefilter, row0: int, row1: int) -> None:
+        h, w = pre.size_hw
+        self.hi2 = np.zeros((h, w), np.uint8)
+        self.lo2 = np.zeros((h, w), np.uint8)
+        self.boxes = {
+            key: (np.zeros((h, w), np.uint8), np.zeros((h, w), np.uint8))
+            for key in pre.kernels
+            if key != (2, 2)
+        }
+        self.tmp = np.zeros((8, max(row1 - row0, 1), w), np.uint8)
+
+
 class CompassPrefilter:
     """The conservative compass test of one ring table, on the host.
 
@@ -93,7 +111,7 @@ class CompassPrefilter:
         >>> pre = CompassPrefilter(lut, ring_floor_bounds(lut, None, "uniform"))
         >>> img = np.zeros((60, 80), np.uint8); img[20:40, 30:50] = 200
         >>> out = np.zeros((60, 80), np.uint8)
-        >>> pre.candidates(img, out, 0, 60, threshold=40, n=9)
+        >>> pre.candidates(img, out, 0, 60, pre.scratch(0, 60), threshold=40, n=9)
         >>> bool(out[20, 30]), bool(out[5, 5])
         (True, False)
     """
@@ -111,12 +129,20 @@ class CompassPrefilter:
             for k in COMPASS
         ]
         self.kernels = {(b.kh, b.kw): np.ones((b.kh, b.kw), np.uint8) for b in self.boxes}
+        self.kernels[(2, 2)] = np.ones((2, 2), np.uint8)
         # rows / columns of pixels whose every compass box starts inside the image
         self.top = max(0, -min(b.dy for b in self.boxes))
         self.bottom = max(0, max(b.dy for b in self.boxes))
         self.left = max(0, -min(b.dx for b in self.boxes))
         self.right = max(0, max(b.dx for b in self.boxes))
+        # source rows a band's images need above / below it (any box, any ring point)
+        self.up = max(0, -int(bounds[:, 2].min()), -min(b.dy for b in self.boxes))
+        self.down = max(int(bounds[:, 3].max()) + 2, max(b.dy + b.kh for b in self.boxes))
         self.mask255 = np.where(lut.mask != 0, 255, 0).astype(np.uint8)
+
+    def scratch(self, row0: int, row1: int) -> Scratch:
+        """Buffers for :meth:`candidates` on rows ``row0 .. row1 - 1``."""
+        return Scratch(self, row0, row1)
 
     def candidates(
         self,
@@ -124,14 +150,23 @@ class CompassPrefilter:
         out: np.ndarray,
         row0: int,
         row1: int,
+        scratch: Scratch,
         *,
         threshold: int,
         n: int,
         frame_mask: np.ndarray | None = None,
     ) -> None:
         """Write rows ``row0 .. row1 - 1`` of ``out`` (``[H, W]`` uint8, may be a view):
-        non-zero where a pixel is tested and may be a corner, 0 where it cannot be one."""
+        non-zero where a pixel is tested and may be a corner, 0 where it cannot be one.
+        Also fills the rows of ``scratch.hi2`` / ``lo2`` that the band's ring points read."""
         h, w = self.size_hw
+        a, b = max(0, row0 - self.up), min(h, row1 + self.down)
+        src = img[a:b]
+        cv2.dilate(src, self.kernels[(2, 2)], dst=scratch.hi2[a:b], anchor=(0, 0))
+        cv2.erode(src, self.kernels[(2, 2)], dst=scratch.lo2[a:b], anchor=(0, 0))
+        for key, (hi, lo) in scratch.boxes.items():
+            cv2.dilate(src, self.kernels[key], dst=hi[a:b], anchor=(0, 0))
+            cv2.erode(src, self.kernels[key], dst=lo[a:b], anchor=(0, 0))
         band = out[row0:row1]
         ya, yb = max(row0, self.top), min(row1, h - self.bottom)
         xa, xb = self.left, w - self.right
@@ -140,7 +175,8 @@ class CompassPrefilter:
             band[yb - row0 :].fill(255)
             band[:, :xa].fill(255)
             band[:, xb:].fill(255)
-            self._compass(img, band[ya - row0 : yb - row0, xa:xb], ya, yb, xa, xb, threshold, n)
+            inner = band[ya - row0 : yb - row0, xa:xb]
+            self._compass(img, inner, scratch, ya, yb, xa, xb, threshold, n)
         else:
             band.fill(255)
         cv2.bitwise_and(band, self.mask255[row0:row1], dst=band)
@@ -151,6 +187,7 @@ class CompassPrefilter:
         self,
         img: np.ndarray,
         out: np.ndarray,
+        scratch: Scratch,
         ya: int,
         yb: int,
         xa: int,
@@ -158,37 +195,53 @@ class CompassPrefilter:
         threshold: int,
         n: int,
     ) -> None:
-        h = self.size_hw[0]
-        src0 = ya + min(b.dy for b in self.boxes)
-        src1 = min(h, yb + max(b.dy + b.kh for b in self.boxes))
-        src = img[src0:src1]
-        hi_img = {key: cv2.dilate(src, k, anchor=(0, 0)) for key, k in self.kernels.items()}
-        lo_img = {key: cv2.erode(src, k, anchor=(0, 0)) for key, k in self.kernels.items()}
+        def view(b: _Box, hi: bool) -> np.ndarray:
+            key = (b.kh, b.kw)
+            pair = (scratch.hi2, scratch.lo2) if key == (2, 2) else scratch.boxes[key]
+            return pair[0 if hi else 1][ya + b.dy : yb + b.dy, xa + b.dx : xb + b.dx]
 
-        def view(images: dict, b: _Box) -> np.ndarray:
-            r = ya + b.dy - src0
-            return images[(b.kh, b.kw)][r : r + yb - ya, xa + b.dx : xb + b.dx]
-
-        v = [view(hi_img, b) for b in self.boxes]
-        u = [view(lo_img, b) for b in self.boxes]
-        c = img[ya:yb, xa:xb]
+        v = [view(b, True) for b in self.boxes]
+        u = [view(b, False) for b in self.boxes]
+        t = [m[: yb - ya, : xb - xa] for m in scratch.tmp]
         need = n // 4
         if need == 2:
-            bright = cv2.min(cv2.max(v[0], v[2]), cv2.max(v[1], v[3]))
-            dark = cv2.max(cv2.min(u[0], u[2]), cv2.min(u[1], u[3]))
+            bright = _best_pair(v, cv2.min, cv2.max, t[0], t[1])
+            dark = _best_pair(u, cv2.max, cv2.min, t[2], t[3])
         elif need == 3:
-            bright = _second(v, cv2.min, cv2.max)
-            dark = _second(u, cv2.max, cv2.min)
+            bright = _second(v, cv2.min, cv2.max, t[0:4])
+            dark = _second(u, cv2.max, cv2.min, t[4:8])
         else:
-            bright = cv2.min(cv2.min(v[0], v[1]), cv2.min(v[2], v[3]))
-            dark = cv2.max(cv2.max(u[0], u[1]), cv2.max(u[2], u[3]))
-        cv2.compare(bright, cv2.add(c, threshold), cv2.CMP_GT, dst=bright)
-        cv2.compare(dark, cv2.subtract(c, threshold), cv2.CMP_LT, dst=dark)
+            bright = _best_all(v, cv2.min, t[0])
+            dark = _best_all(u, cv2.max, t[2])
+        c = img[ya:yb, xa:xb]
+        cv2.compare(bright, cv2.add(c, threshold, dst=t[6]), cv2.CMP_GT, dst=bright)
+        cv2.compare(dark, cv2.subtract(c, threshold, dst=t[7]), cv2.CMP_LT, dst=dark)
         cv2.bitwise_or(bright, dark, dst=out)
 
 
-def _second(x: list[np.ndarray], low, high) -> np.ndarray:
-    """The second ``low``-est of four images (``low=cv2.min``: the second smallest)."""
-    lo1, hi1 = low(x[0], x[1]), high(x[0], x[1])
-    lo2, hi2 = low(x[2], x[3]), high(x[2], x[3])
-    return low(high(lo1, lo2), low(hi1, hi2))
+def _best_pair(x: list[np.ndarray], low, high, t0: np.ndarray, t1: np.ndarray) -> np.ndarray:
+    """``max(low(x0, x1), low(x1, x2), low(x2, x3), low(x3, x0))`` (``low=cv2.min``):
+    the best of the four adjacent pairs of the compass cycle, as ``low(high(x0, x2),
+    high(x1, x3))``."""
+    high(x[0], x[2], dst=t0)
+    high(x[1], x[3], dst=t1)
+    return low(t0, t1, dst=t0)
+
+
+def _second(x: list[np.ndarray], low, high, t: list[np.ndarray]) -> np.ndarray:
+    """The second ``low``-est of four images (``low=cv2.min``: the second smallest), the
+    best of the compass cycle's four triples."""
+    low(x[0], x[1], dst=t[0])
+    high(x[0], x[1], dst=t[1])
+    low(x[2], x[3], dst=t[2])
+    high(x[2], x[3], dst=t[3])
+    high(t[0], t[2], dst=t[0])
+    low(t[1], t[3], dst=t[1])
+    return low(t[0], t[1], dst=t[0])
+
+
+def _best_all(x: list[np.ndarray], low, t0: np.ndarray) -> np.ndarray:
+    """``low`` of all four images (the only compass quadruple)."""
+    low(x[0], x[1], dst=t0)
+    low(t0, x[2], dst=t0)
+    return low(t0, x[3], dst=t0)

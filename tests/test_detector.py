@@ -202,3 +202,15 @@ def test_lut_memory_is_reported(lens):
     det = SphereFast(lens, ring="constant", device="cpu")
     assert det.settings["lut_bytes_per_pixel"] == 12.0  # affine layout: 6 x int16 per pixel
     assert SphereFast(lens, ring="circle", device="cpu").lut.nbytes == 64
+
+
+def test_a_detector_that_could_test_no_pixel_is_refused(lens):
+    with pytest.raises(ParameterError, match="no pixel of the 160x120 image can be tested"):
+        SphereFast(lens, device="cpu", mask=np.zeros(lens.size_hw, np.uint8))
+
+
+def test_a_camera_too_large_to_table_is_refused():
+    from spherefast_warp import CalibrationError
+
+    with pytest.raises(CalibrationError, match="more than the 67108864"):
+        EquidistantModel.from_fov(190.0, size_hw=(10000, 10000))

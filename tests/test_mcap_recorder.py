@@ -15,17 +15,12 @@ from test_mcap_fixtures import frames
 
 from spherefast_service.codec import (
     Frame,
-    decode_keypoints,
     encode_compressed_frame,
     encode_keypoints,
 )
 from spherefast_service.codec.frames import split_frame
-from spherefast_service.recorder import (
-    KEYPOINTS_ENCODING,
-    KEYPOINTS_SCHEMA_NAME,
-    KeypointRecorder,
-    RecorderError,
-)
+from spherefast_service.codec.messages import decode_keypoints_proto, keypoints_message
+from spherefast_service.recorder import KeypointRecorder, RecorderError
 from spherefast_warp import Keypoints
 
 
@@ -53,22 +48,30 @@ def _messages(path: Path) -> dict[str, list]:
 
 def test_writes_keypoints_annotations_and_metadata(tmp_path: Path) -> None:
     out = tmp_path / "rec.mcap"
-    payloads = []
+    sent = []
     with KeypointRecorder(out) as rec:
         for i in range(3):
             kps = _kps(5 + i, seed=i)
-            payloads.append(encode_keypoints(kps, frame_id="cam", sequence=i, stamp_ns=1000 + i))
-            rec.write("cam0", _frame(i), payloads[-1], kps, log_time_ns=5000 + i)
+            sent.append(keypoints_message(kps, frame_id="cam", sequence=i, stamp_ns=1000 + i,
+                                          settings={"threshold": 20}))  # fmt: skip
+            # the SFKP payload the service publishes is accepted too (frame 1)
+            payload = (encode_keypoints(kps, frame_id="cam", sequence=i, stamp_ns=1000 + i,
+                                        settings={"threshold": 20}) if i == 1 else sent[-1])  # fmt: skip
+            rec.write("cam0", _frame(i), payload, kps, log_time_ns=5000 + i)
         rec.add_metadata("spherefast.detector", {"threshold": 20, "ring": "circle"})
     msgs = _messages(out)
     assert sorted(msgs) == ["cam0/annotations", "cam0/keypoints"]
     schema, channel, _ = msgs["cam0/keypoints"][0]
     assert (schema.name, schema.encoding, channel.message_encoding) == (
-        KEYPOINTS_SCHEMA_NAME, KEYPOINTS_ENCODING, KEYPOINTS_ENCODING)  # fmt: skip
-    assert b"SFKP" in schema.data
-    assert [m.data for _, _, m in msgs["cam0/keypoints"]] == payloads
+        "spherefast.v1.Keypoints", "protobuf", "protobuf")  # fmt: skip
     assert [m.log_time for _, _, m in msgs["cam0/keypoints"]] == [5000, 5001, 5002]
-    assert len(decode_keypoints(msgs["cam0/keypoints"][2][2].data)) == 7
+    for want, (_, _, m) in zip(sent, msgs["cam0/keypoints"], strict=True):
+        got = decode_keypoints_proto(m.data)
+        np.testing.assert_array_equal(got.xy, want.xy)
+        np.testing.assert_array_equal(got.bearings, want.bearings)
+        np.testing.assert_array_equal(got.scores, want.scores)
+        assert (got.sequence, got.stamp_ns, got.frame_id, got.settings) == (
+            want.sequence, want.stamp_ns, "cam", {"threshold": 20})  # fmt: skip
     ann_schema, _, ann_msg = msgs["cam0/annotations"][1]
     assert ann_schema.name == "foxglove.ImageAnnotations"
     ann = ImageAnnotations.FromString(ann_msg.data)
@@ -88,9 +91,9 @@ def test_record_frames_keeps_the_received_message(tmp_path: Path) -> None:
     schema_name, _, message = split_frame(encode_compressed_frame(img, "png", stamp_ns=9))
     kps = _kps(2)
     with KeypointRecorder(out, record_frames=True) as rec:
-        rec.write("a", Frame(image=img, stamp_ns=9, schema=schema_name, message=message), b"x",
-                  kps, 10)  # fmt: skip
-        rec.write("b", Frame(image=img, stamp_ns=9), b"x", kps, 10)
+        rec.write("a", Frame(image=img, stamp_ns=9, schema=schema_name, message=message),
+                  keypoints_message(kps), kps, 10)  # fmt: skip
+        rec.write("b", Frame(image=img, stamp_ns=9), keypoints_message(kps), kps, 10)
     msgs = _messages(out)
     schema, _, m = msgs["a"][0]
     assert schema.name == "foxglove.CompressedImage" and m.data == message
@@ -108,10 +111,11 @@ def test_flushes_so_a_killed_process_loses_nothing(tmp_path: Path) -> None:
     out = tmp_path / "rec.mcap"
     rec = KeypointRecorder(out, flush_interval_s=0.0)
     for i in range(3):
-        rec.write("cam0", _frame(i), b"payload%d" % i, _kps(1), 100 + i)
+        rec.write("cam0", _frame(i), keypoints_message(_kps(1), sequence=i), None, 100 + i)
     reader = McapImageReader(out, include_raw=True)  # read while still open
-    got = [m.record.data for m in reader if m.channel.topic == "cam0/keypoints"]
-    assert got == [b"payload0", b"payload1", b"payload2"]
+    got = [decode_keypoints_proto(m.record.data).sequence for m in reader
+           if m.channel.topic == "cam0/keypoints"]  # fmt: skip
+    assert got == [0, 1, 2]
     assert not reader.report.complete  # no footer yet
     rec.close()
     assert len(_messages(out)["cam0/keypoints"]) == 3
@@ -124,7 +128,7 @@ def test_close_is_idempotent_and_final(tmp_path: Path) -> None:
     rec.close()
     assert (tmp_path / "r.mcap").exists() and not (tmp_path / "r.mcap.partial").exists()
     with pytest.raises(RecorderError, match="is closed"):
-        rec.write("cam0", _frame(0), b"", _kps(1), 0)
+        rec.write("cam0", _frame(0), keypoints_message(_kps(1)), None, 0)
     with pytest.raises(RecorderError, match="is closed"):
         rec.add_metadata("x", {})
 
@@ -132,9 +136,10 @@ def test_close_is_idempotent_and_final(tmp_path: Path) -> None:
 def test_exception_inside_with_still_finalises(tmp_path: Path) -> None:
     out = tmp_path / "r.mcap"
     with pytest.raises(RuntimeError, match="boom"), KeypointRecorder(out) as rec:
-        rec.write("cam0", _frame(0), b"p", _kps(1), 1)
+        rec.write("cam0", _frame(0), keypoints_message(_kps(1), sequence=4), None, 1)
         raise RuntimeError("boom")
-    assert [m.data for _, _, m in _messages(out)["cam0/keypoints"]] == [b"p"]
+    (got,) = [decode_keypoints_proto(m.data) for _, _, m in _messages(out)["cam0/keypoints"]]
+    assert got.sequence == 4
 
 
 def test_discard_and_unwritable_path(tmp_path: Path) -> None:

@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import struct
 from dataclasses import dataclass, field
+from typing import Any
 
 import cv2
 import numpy as np
@@ -157,20 +158,22 @@ def encode_raw_frame(
     # once (into the payload) rather than four times (tobytes, the field, the serialised
     # message, the envelope). The bytes are the runtime's own: fields in number order
     # (timestamp 1, width 2 .. step 5, data 6, frame_id 7), defaults omitted.
-    head = RawImage(width=image.shape[1], height=image.shape[0], encoding=enc, step=data.strides[0])
-    head.timestamp.FromNanoseconds(int(stamp_ns))
-    pixels = memoryview(data).cast("B") if data.size else b""
-    data_key = _varint_bytes(_DATA_FIELD[RAW_SCHEMA] << 3 | 2) + _varint_bytes(len(pixels))
-    parts = (
-        _FRAME_HEADER.pack(FRAME_MAGIC, FRAME_VERSION, _SCHEMA_TO_KIND[RAW_SCHEMA], 0, sequence),
-        head.SerializeToString(),
-        data_key if len(pixels) else b"",
-        pixels,
-        RawImage(frame_id=frame_id).SerializeToString(),
-    )
     if not 0 <= sequence < 1 << 64:
         raise CodecError(ErrorCode.BAD_FRAME, f"sequence {sequence} does not fit in u64")
-    return b"".join(parts)
+    head = RawImage(width=image.shape[1], height=image.shape[0], encoding=enc, step=data.strides[0])
+    head.timestamp.FromNanoseconds(int(stamp_ns))
+    pixels = memoryview(data.reshape(-1).view(np.uint8))
+    data_field = _varint_bytes(_DATA_FIELD[RAW_SCHEMA] << 3 | 2) + _varint_bytes(len(pixels))
+    envelope = _FRAME_HEADER.pack(FRAME_MAGIC, FRAME_VERSION, 1, 0, sequence)
+    return b"".join(
+        (
+            envelope,
+            head.SerializeToString(),
+            data_field if len(pixels) else b"",  # an empty field is omitted, as by the runtime
+            pixels,
+            RawImage(frame_id=frame_id).SerializeToString(),
+        )
+    )
 
 
 def _varint_bytes(value: int) -> bytes:
@@ -219,7 +222,9 @@ def encode_compressed_frame(
     return wrap_frame_message(COMPRESSED_SCHEMA, msg.SerializeToString(), sequence=sequence)
 
 
-def decode_frame(payload: bytes, *, max_pixels: int = DEFAULT_MAX_PIXELS) -> Frame:
+def decode_frame(
+    payload: bytes | bytearray | memoryview, *, max_pixels: int = DEFAULT_MAX_PIXELS
+) -> Frame:
     """Decode an enveloped Foxglove image into a detector-ready uint8 image.
 
     Raw images go through :func:`~spherefast_service.codec.raw_image.decode_raw_image` (every
@@ -227,23 +232,60 @@ def decode_frame(payload: bytes, *, max_pixels: int = DEFAULT_MAX_PIXELS) -> Fra
 
     Args:
         payload: envelope + protobuf bytes, as published on ``spherefast/<camera>/image``.
+            ``bytes`` (or a memoryview of ``bytes``) is viewed, never copied: a mono8 or
+            bgr8 image of packed rows shares its memory (read-only). Any other buffer is
+            copied once first, as its owner may reuse it.
         max_pixels: largest ``width * height`` accepted, checked before decoding.
 
     Raises:
         CodecError: ``bad_frame`` (malformed), ``unsupported_encoding`` or ``too_large``.
     """
-    schema, sequence, message = split_frame(payload)
-    try:
-        msg = (
-            RawImage.FromString(message)
-            if schema == RAW_SCHEMA
-            else CompressedImage.FromString(message)
-        )
-    except DecodeError as exc:
-        raise CodecError(ErrorCode.BAD_FRAME, f"{schema} protobuf does not parse: {exc}") from exc
+    schema, sequence, message = split_frame(_immutable(payload))
+    return decode_image_message(schema, message, sequence=sequence, max_pixels=max_pixels)
+
+
+def _immutable(buf: bytes | bytearray | memoryview) -> bytes | memoryview:
+    """``buf`` if its memory can never change (``bytes`` or a view of it), else a copy."""
+    owner = buf.obj if isinstance(buf, memoryview) else buf
+    return buf if isinstance(owner, bytes) else bytes(buf)
+
+
+def decode_image_message(
+    schema: str,
+    message: bytes | memoryview,
+    *,
+    sequence: int = 0,
+    max_pixels: int = DEFAULT_MAX_PIXELS,
+) -> Frame:
+    """Decode a serialised ``foxglove.RawImage`` / ``foxglove.CompressedImage`` (no envelope:
+    e.g. an MCAP record's data) without copying its pixels.
+
+    The ``data`` field is viewed in ``message`` (:mod:`.protobuf_view`); the runtime
+    parses the other fields. The result may share memory with ``message``, which must
+    therefore be immutable (``bytes`` or a view of it).
+
+    Args:
+        schema: :data:`RAW_SCHEMA` or :data:`COMPRESSED_SCHEMA`.
+        message: the protobuf bytes.
+        sequence: the frame counter to put in the :class:`Frame`.
+        max_pixels: largest ``width * height`` accepted, checked before decoding.
+
+    Raises:
+        ImageDecodeError: ``bad-message`` (code ``bad_frame``) if the protobuf does not
+            parse, and the raw and compressed decoders' errors.
+        CodecError: ``unsupported_encoding`` for a schema other than the two image types.
+
+    Example:
+        >>> _, _, message = split_frame(encode_raw_frame(np.eye(2, dtype=np.uint8) * 9))
+        >>> decode_image_message(RAW_SCHEMA, message).image.tolist()
+        [[9, 0], [0, 9]]
+    """
+    if schema not in _MESSAGE_TYPE:
+        raise CodecError(ErrorCode.UNSUPPORTED_ENCODING, f"schema {schema!r} is not an image")
+    msg, data = _parse(schema, memoryview(message))
     if schema == RAW_SCHEMA:
         image = decode_raw_image(
-            msg.data,
+            data,
             width=msg.width,
             height=msg.height,
             encoding=msg.encoding,
@@ -252,7 +294,7 @@ def decode_frame(payload: bytes, *, max_pixels: int = DEFAULT_MAX_PIXELS) -> Fra
         )
         encoding = msg.encoding
     else:
-        image, encoding = _decode_compressed(msg, max_pixels)
+        image, encoding = _decode_compressed(msg.format, data, max_pixels)
     return Frame(
         image=image,
         frame_id=msg.frame_id,
@@ -264,6 +306,19 @@ def decode_frame(payload: bytes, *, max_pixels: int = DEFAULT_MAX_PIXELS) -> Fra
     )
 
 
+def _parse(schema: str, message: memoryview) -> tuple[Any, memoryview]:
+    """(the message parsed without its pixels, a view of the pixels)."""
+    split = split_bytes_field(message, _DATA_FIELD[schema])
+    try:
+        if split is None:  # unusual framing: the runtime decides, as it always did
+            msg = _MESSAGE_TYPE[schema].FromString(message)
+            return msg, memoryview(msg.data)
+        rest, data = split
+        return _MESSAGE_TYPE[schema].FromString(rest), data
+    except DecodeError as exc:
+        raise ImageDecodeError("bad-message", f"{schema} protobuf does not parse: {exc}") from exc
+
+
 def _check_pixels(width: int, height: int, max_pixels: int) -> None:
     if width <= 0 or height <= 0:
         raise CodecError(ErrorCode.BAD_FRAME, f"image size {width}x{height} is empty")
@@ -273,7 +328,7 @@ def _check_pixels(width: int, height: int, max_pixels: int) -> None:
         )
 
 
-def compressed_size_wh(data: bytes, fmt: str) -> tuple[int, int]:
+def compressed_size_wh(data: bytes | memoryview, fmt: str) -> tuple[int, int]:
     """Width and height from a PNG or JPEG header, without decoding the pixels.
 
     Raises:
@@ -306,7 +361,7 @@ def compressed_size_wh(data: bytes, fmt: str) -> tuple[int, int]:
     raise CodecError(ErrorCode.BAD_FRAME, "JPEG data has no frame header (SOF) before its scan")
 
 
-def _check_png_chunks(data: bytes) -> None:
+def _check_png_chunks(data: bytes | memoryview) -> None:
     """Refuse a PNG whose chunk lengths run past its end.
 
     OpenCV allocates a chunk's claimed length before reading it: a 128-byte PNG with a
@@ -326,15 +381,15 @@ def _check_png_chunks(data: bytes) -> None:
         i += 12 + length
 
 
-def _decode_compressed(msg: CompressedImage, max_pixels: int) -> tuple[np.ndarray, str]:
-    fmt = _COMPRESSED_FORMATS.get(msg.format.lower())
+def _decode_compressed(name: str, data: memoryview, max_pixels: int) -> tuple[np.ndarray, str]:
+    fmt = _COMPRESSED_FORMATS.get(name.lower())
     if fmt is None:
         raise CodecError(
-            ErrorCode.UNSUPPORTED_ENCODING, f"compressed format {msg.format!r} is not png or jpeg"
+            ErrorCode.UNSUPPORTED_ENCODING, f"compressed format {name!r} is not png or jpeg"
         )
-    width, height = compressed_size_wh(msg.data, fmt)
+    width, height = compressed_size_wh(data, fmt)
     _check_pixels(width, height, max_pixels)
-    image = cv2.imdecode(np.frombuffer(msg.data, np.uint8), cv2.IMREAD_UNCHANGED)
+    image = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_UNCHANGED)
     if image is None or image.shape[:2] != (height, width):
         raise CodecError(ErrorCode.BAD_FRAME, f"{fmt} data of {width}x{height} does not decode")
     if image.dtype == np.uint16:

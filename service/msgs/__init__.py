@@ -24,7 +24,7 @@ from .msgdef import (
     load,
     ros2msg_schema,
 )
-from .type_hash import type_hash
+from .rihs01 import type_hash
 
 #: ROS 2 type of the keypoints messages.
 KEYPOINTS_TYPE = "spherefast_msgs/msg/Keypoints"

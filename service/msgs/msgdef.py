@@ -5,7 +5,7 @@ The definitions live in ``service/msgs/ros2/<package>/msg/<Type>.msg``: spherefa
 types it and the service use (``std_msgs/Header``, ``builtin_interfaces/Time``,
 ``sensor_msgs/Image`` and ``CompressedImage``, Foxglove's ``foxglove_msgs/ImageAnnotations``
 and its parts). One parsed definition feeds the MCAP ``ros2msg`` schemas
-(:func:`ros2msg_schema`), the type hashes (:mod:`.type_hash`) and the CDR codecs' tests.
+(:func:`ros2msg_schema`), the type hashes (:mod:`.rihs01`) and the CDR codecs' tests.
 
 The ``.msg`` grammar handled is the ROS 2 one (design.ros2.org "Interface definition"):
 ``TYPE NAME [DEFAULT]`` fields and ``TYPE NAME=VALUE`` constants, ``#`` comments, the
@@ -21,6 +21,7 @@ References:
 from __future__ import annotations
 
 import re
+from collections.abc import Callable
 from dataclasses import dataclass
 from functools import cache
 from importlib import resources
@@ -179,17 +180,24 @@ def load(type_name: str) -> MessageDefinition:
     return parse_msg(full, text)
 
 
-def dependencies(type_name: str) -> list[str]:
+def dependencies(
+    type_name: str, lookup: Callable[[str], MessageDefinition] | None = None
+) -> list[str]:
     """Every type ``type_name`` uses, directly or not, in depth-first field order.
+
+    Args:
+        type_name: ``"pkg/msg/Type"``.
+        lookup: type name -> definition (default: :func:`load`, the committed ones).
 
     Example:
         >>> dependencies("sensor_msgs/msg/Image")
         ['std_msgs/msg/Header', 'builtin_interfaces/msg/Time']
     """
+    find = lookup or load
     seen: dict[str, None] = {}
 
     def visit(name: str) -> None:
-        for dep in load(name).nested_types:
+        for dep in find(name).nested_types:
             if dep not in seen:
                 seen[dep] = None
                 visit(dep)

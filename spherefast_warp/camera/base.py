@@ -169,6 +169,8 @@ INVERSE_TOLERANCE = 1e-11
 
 #: Largest image side, pixels.
 MAX_SIDE_PX = 65535
+#: Largest image (pixels) a camera model may describe: 2**26, e.g. 8192 x 8192.
+MAX_PIXELS = 1 << 26
 #: Focal lengths (pixels per radian at the axis, or per unit of the normalised plane) are
 #: accepted in this range times the image diagonal; real calibrations have 0.09 .. 0.41.
 FOCAL_PER_DIAGONAL = (1e-3, 1e3)
@@ -216,6 +218,12 @@ def check_size_hw(size_hw: Any) -> tuple[int, int]:
     for side, v in (("height", h), ("width", w)):
         if not (np.isfinite(v) and v == int(v) and 1 <= v <= MAX_SIDE_PX):
             raise CalibrationError(f"{want}; the {side} is {v:g} (size_hw = {size_hw!r:.80})")
+    if h * w > MAX_PIXELS:
+        # the ring tables grow with the pixel count (12 B/px, more for the exact layout)
+        raise CalibrationError(
+            f"image size {int(w)}x{int(h)} has {h * w:.0f} pixels, more than the {MAX_PIXELS} "
+            f"(a {int(MAX_PIXELS**0.5)}x{int(MAX_PIXELS**0.5)} image) a detector can table"
+        )
     return int(h), int(w)
 
 

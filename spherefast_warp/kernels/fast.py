@@ -47,22 +47,27 @@ def has_run(m: int, n: int) -> bool:
 def longest_run(m: int) -> int:
     """``2 * start + length - 1`` of the longest circular run of set bits of a 16-bit mask.
 
-    Ties go to the lowest start; -1 when all 16 bits are set.
+    Ties go to the lowest start; -1 when all 16 bits are set (or none). Without branches:
+    after ``i`` ANDs of the doubled mask with its shifts, bit j is set iff a run of
+    ``i + 1`` starts at j; the last non-empty level gives the length, its lowest bit the
+    start (a window as long as the longest run is a whole run).
     """
-    if m == 0xFFFF:
-        return -1
-    best_len = 0
-    best_start = 0
-    for j in range(16):
-        if ((m >> j) & 1) == 1 and ((m >> ((j + 15) & 15)) & 1) == 0:
-            length = 0
-            for k in range(16):
-                if ((m >> ((j + k) & 15)) & 1) == 1 and length == k:
-                    length += 1
-            if length > best_len:
-                best_len = length
-                best_start = j
-    return 2 * best_start + best_len - 1
+    r = m | ((m & 0x7FFF) << 16)
+    length = wp.int32(0)
+    starts = wp.int32(0)
+    for i in range(16):
+        level = r & 0xFFFF
+        length = wp.where(level != 0, i + 1, length)
+        starts = wp.where(level != 0, level, starts)
+        r = r & (r >> 1)
+    low = starts & (-starts)
+    start = (
+        wp.where((low & 0xFF00) != 0, 8, 0)
+        + wp.where((low & 0xF0F0) != 0, 4, 0)
+        + wp.where((low & 0xCCCC) != 0, 2, 0)
+        + wp.where((low & 0xAAAA) != 0, 1, 0)
+    )
+    return wp.where(length == 16, -1, 2 * start + length - 1)
 
 
 @wp.func
@@ -235,7 +240,7 @@ def even_points_test(layout: str) -> wp.Function:
 
 
 @functools.cache
-def candidate_score_kernel(layout: str) -> wp.Kernel:
+def candidate_score_kernel(layout: str, even_stage: bool = True) -> wp.Kernel:
     """The segment test on the candidates of a pre-filter only (the CPU path).
 
     ``cand`` holds one byte per pixel (non-zero: test it; the pixel's masks are already
@@ -279,8 +284,9 @@ def candidate_score_kernel(layout: str) -> wp.Kernel:
             for b in range(bytes_per_word):
                 if ((word >> wp.uint64(8 * b)) & wp.uint64(255)) != wp.uint64(0):
                     x = 8 * j + b
-                    if not possible(hi_img, lo_img, ring, x, y, int(img[y, x]), t, fp.n):
-                        continue
+                    if wp.static(even_stage):
+                        if not possible(hi_img, lo_img, ring, x, y, int(img[y, x]), t, fp.n):
+                            continue
                     r = corner(img, ring, x, y, fp.n, tt)
                     if r[0] != 0:
                         scores[y, x] = r[0]

@@ -29,10 +29,11 @@ from __future__ import annotations
 
 import hashlib
 import json
+from collections.abc import Callable
 from functools import cache
 from typing import Any
 
-from .msgdef import FieldType, dependencies, full_type_name, load
+from .msgdef import FieldType, MessageDefinition, dependencies, full_type_name, load
 
 RIHS01_PREFIX = "RIHS01_"
 #: .msg primitive -> FieldType id of its IDL type.
@@ -61,15 +62,21 @@ def _field_type(t: FieldType) -> dict[str, Any]:
     }
 
 
-def _individual(type_name: str) -> dict[str, Any]:
+def _individual(definition: MessageDefinition) -> dict[str, Any]:
     return {
-        "type_name": type_name,
-        "fields": [{"name": f.name, "type": _field_type(f.type)} for f in load(type_name).fields],
+        "type_name": definition.type_name,
+        "fields": [{"name": f.name, "type": _field_type(f.type)} for f in definition.fields],
     }
 
 
-def type_description(type_name: str) -> dict[str, Any]:
+def type_description(
+    type_name: str, lookup: Callable[[str], MessageDefinition] = load
+) -> dict[str, Any]:
     """The hashed form of ``type_name``'s ``TypeDescription`` (no default values).
+
+    Args:
+        type_name: ``"pkg/msg/Type"``.
+        lookup: type name -> definition (default: the committed definitions).
 
     Example:
         >>> desc = type_description("builtin_interfaces/msg/Time")["type_description"]
@@ -77,10 +84,17 @@ def type_description(type_name: str) -> dict[str, Any]:
         ('sec', 6)
     """
     full = full_type_name(type_name, "")
+    refs = sorted(dependencies(full, lookup))
     return {
-        "type_description": _individual(full),
-        "referenced_type_descriptions": [_individual(t) for t in sorted(dependencies(full))],
+        "type_description": _individual(lookup(full)),
+        "referenced_type_descriptions": [_individual(lookup(t)) for t in refs],
     }
+
+
+def hash_description(description: dict[str, Any]) -> str:
+    """``RIHS01_`` + the SHA-256 of a :func:`type_description`'s JSON text."""
+    text = json.dumps(description, ensure_ascii=True, separators=(", ", ": "))
+    return RIHS01_PREFIX + hashlib.sha256(text.encode("utf-8")).hexdigest()
 
 
 @cache
@@ -94,5 +108,4 @@ def type_hash(type_name: str) -> str:
         >>> type_hash("std_msgs/msg/Header")
         'RIHS01_f49fb3ae2cf070f793645ff749683ac6b06203e41c891e17701b1cb597ce6a01'
     """
-    text = json.dumps(type_description(type_name), ensure_ascii=True, separators=(", ", ": "))
-    return RIHS01_PREFIX + hashlib.sha256(text.encode("utf-8")).hexdigest()
+    return hash_description(type_description(type_name))

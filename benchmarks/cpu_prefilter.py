@@ -1,0 +1,171 @@
+"""CPU detection against OpenCV's FAST-9, with and without the pre-filter, in one run.
+
+    python benchmarks/cpu_prefilter.py                      # every scene, threads 1 and 2
+    python benchmarks/cpu_prefilter.py --quick --json out.json
+
+For each scene (640x480 and 2048x2048 checkerboard rooms through a 190-degree lens,
+real fisheye frames from ``../shared/datasets`` when present), detector (the default
+fast9 and fast12) and thread count, it checks that the pre-filtered CPU path finds
+exactly the corners of the per-pixel kernel, then times, interleaved round by round so a
+loaded machine slows all three alike: ``SphereFast.detect`` with the pre-filter (the
+default), the same detector with ``cpu_prefilter = False`` (the per-pixel kernel), and
+OpenCV's FAST-9 with NMS at the same threshold on the same image. The table gives the
+medians, the ratio ours / OpenCV (target of issue 18: <= 3) and the share of tested
+pixels the pre-filter passes to the exact test. Speed is never asserted in tests.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import sys
+import time
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import cv2
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from spherefast_warp import EquidistantModel, SphereFast  # noqa: E402
+from spherefast_warp.bench import REAL, synthetic_scene  # noqa: E402
+from spherefast_warp.camera import load  # noqa: E402
+from spherefast_warp.camera.base import CameraModel  # noqa: E402
+from spherefast_warp.evaluation.datasets import shared_datasets_dir  # noqa: E402
+
+#: Target of issue 18: default CPU detect at most this many times OpenCV's FAST-9.
+TARGET_RATIO = 3.0
+DETECTORS = (("fast9", {}), ("fast12", {"n": 12}))
+
+
+def race(fns: dict[str, Callable[[], Any]], rounds: int, inner: int) -> dict[str, float]:
+    """Median seconds per call of each callable, run in turn within every round."""
+    times: dict[str, list[float]] = {k: [] for k in fns}
+    for fn in fns.values():
+        fn()
+    for _ in range(rounds):
+        for name, fn in fns.items():
+            t0 = time.perf_counter()
+            for _ in range(inner):
+                fn()
+            times[name].append((time.perf_counter() - t0) / inner)
+    return {k: float(np.median(v)) for k, v in times.items()}
+
+
+def scenes(quick: bool, folder: Path | None) -> list[tuple[str, CameraModel, np.ndarray]]:
+    sizes = [(480, 640)] if quick else [(480, 640), (2048, 2048)]
+    out = []
+    for h, w in sizes:
+        model = EquidistantModel.from_fov(190.0, size_hw=(h, w))
+        out.append((f"synthetic {w}x{h}", model, synthetic_scene((h, w), folder)))
+    shared = shared_datasets_dir()
+    for name, calib, image in REAL if shared is not None else ():
+        img = cv2.imread(str(shared / image), cv2.IMREAD_GRAYSCALE)
+        if img is not None and not (quick and img.size > 1_000_000):
+            out.append((name, load(shared / calib), img))
+    return out
+
+
+def measure(
+    name: str, model: CameraModel, img: np.ndarray, threads: list[int], rounds: int
+) -> list[dict[str, Any]]:
+    fd = cv2.FastFeatureDetector_create(20, True, cv2.FAST_FEATURE_DETECTOR_TYPE_9_16)
+    inner = max(1, int(2_000_000 // img.size))
+    rows = []
+    for label, opts in DETECTORS:
+        for t in threads:
+            det = SphereFast(model, device="cpu", threads=t, **opts)
+            det.cpu_prefilter = False
+            old = det.detect(img)
+            det.cpu_prefilter = True
+            new = det.detect(img)
+            same = bool(
+                np.array_equal(old.pixels, new.pixels)
+                and np.array_equal(old.xy, new.xy)
+                and np.array_equal(old.scores, new.scores)
+            )
+            ws = det._workspace()
+            h, w = model.size_hw
+            passed = int(np.count_nonzero(ws.cpu_candidates.cand[:, :w]))
+            tested = int(det.lut.mask.sum())
+
+            def run(flag: bool, d: SphereFast = det) -> None:
+                d.cpu_prefilter = flag
+                d.detect(img)
+
+            r = race(
+                {
+                    "opencv": lambda: fd.detect(img),
+                    "ours": lambda: run(True),
+                    "per_pixel": lambda: run(False),
+                },
+                rounds,
+                inner,
+            )
+            det.cpu_prefilter = True
+            det.close()
+            rows.append(
+                {
+                    "scene": name,
+                    "size": f"{w}x{h}",
+                    "detector": label,
+                    "ring": det.ring,
+                    "threads": t,
+                    "keypoints": len(new),
+                    "identical": same,
+                    "passed_share": passed / max(tested, 1),
+                    "opencv_s": r["opencv"],
+                    "ours_s": r["ours"],
+                    "per_pixel_s": r["per_pixel"],
+                    "ratio": r["ours"] / r["opencv"],
+                    "per_pixel_ratio": r["per_pixel"] / r["opencv"],
+                }
+            )
+            print(_line(rows[-1]), flush=True)
+    return rows
+
+
+HEADER = (
+    "| scene | detector | ring | threads | kps | same corners | pre-filter passes "
+    "| OpenCV ms | ours ms | per-pixel ms | ours/OpenCV | per-pixel/OpenCV | <= 3x |\n"
+    "|---|---|---|---|---|---|---|---|---|---|---|---|---|"
+)
+
+
+def _line(r: dict[str, Any]) -> str:
+    return (
+        f"| {r['scene']} | {r['detector']} | {r['ring']} | {r['threads']} | {r['keypoints']} "
+        f"| {'yes' if r['identical'] else 'NO'} | {100 * r['passed_share']:.0f}% "
+        f"| {r['opencv_s'] * 1e3:.2f} | {r['ours_s'] * 1e3:.2f} | {r['per_pixel_s'] * 1e3:.2f} "
+        f"| {r['ratio']:.1f}x | {r['per_pixel_ratio']:.1f}x "
+        f"| {'met' if r['ratio'] <= TARGET_RATIO else 'missed'} |"
+    )
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("--quick", action="store_true", help="640x480 scenes only, fewer rounds")
+    p.add_argument("--threads", type=int, nargs="+", help="thread counts (default: 1, 2, all)")
+    p.add_argument("--rounds", type=int, default=None, help="timing rounds (default 15)")
+    p.add_argument("--scene-dir", type=Path, default=None, help="cache of rendered scenes")
+    p.add_argument("--json", type=Path, default=None, help="write the rows here")
+    args = p.parse_args(argv)
+    cores = os.cpu_count() or 1
+    threads = args.threads or sorted({1, min(2, cores), cores})
+    rounds = args.rounds or (7 if args.quick else 15)
+    print(f"{platform.processor() or platform.machine()}, {cores} cores; OpenCV {cv2.__version__}")
+    print(HEADER, flush=True)
+    rows = []
+    for name, model, img in scenes(args.quick, args.scene_dir):
+        rows += measure(name, model, img, threads, rounds)
+    if args.json is not None:
+        args.json.write_text(json.dumps({"cores": cores, "rows": rows}, indent=1))
+    return 0 if all(r["identical"] for r in rows) else 1
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
