@@ -36,7 +36,6 @@ Precedence: command-line flags > the camera's table > ``[detector]`` > built-in 
 from __future__ import annotations
 
 import os
-import re
 from collections.abc import Iterable, Mapping
 from dataclasses import dataclass, field, fields, replace
 from pathlib import Path
@@ -50,6 +49,7 @@ except ModuleNotFoundError:  # pragma: no cover - Python 3.10
 from spherefast_warp import DetectorConfig, ParameterError
 from spherefast_warp.config import OPTIONS
 
+from .keys import CAMERA_ID, camera_id_problem
 from .zenoh_config import DEFAULT_LISTEN, MODES, ConfigError, ZenohSettings
 
 __all__ = [
@@ -61,7 +61,6 @@ __all__ = [
     "load_config",
 ]
 
-_CAMERA_ID = re.compile(r"^[A-Za-z0-9_][A-Za-z0-9_.-]{0,63}$")
 #: Keys of a ``[[cameras]]`` table besides the detector options.
 _CAMERA_KEYS = ("id", "calibration", "mask")
 #: Keys of ``[detector]`` (and of the ``detector.*`` overrides): the options and a mask.
@@ -97,6 +96,11 @@ class ServiceConfig:
         stream_queue: frames kept per camera on the stream path (older ones are dropped).
         request_queue: queries in flight per camera before new ones get ``busy``.
         max_pixels: largest frame accepted (checked before decoding).
+        max_frame_bytes: largest frame payload accepted, bytes (checked before the payload
+            is copied or decoded; larger ones get ``too_large``); None: twice a camera's
+            raw BGR frame plus 64 KiB. Zenoh's link limit
+            (``transport/link/rx/max_message_size``) is set from it: twice the largest
+            camera's, at least 4 MiB, unless the Zenoh configuration sets it.
         instance: name of this service instance (default: the Zenoh session id).
         cpu_fallback: if the device cannot be used at start (no GPU, a failing one), run
             on the CPU instead of exiting.
@@ -110,6 +114,7 @@ class ServiceConfig:
     stream_queue: int = 2
     request_queue: int = 16
     max_pixels: int = 1 << 26
+    max_frame_bytes: int | None = None
     instance: str | None = None
     cpu_fallback: bool = False
 
@@ -160,8 +165,9 @@ def _camera(
     where = f"camera {table.get('id', '?')!r}"
     _check_keys(table, (*_CAMERA_KEYS, *OPTIONS), where)
     cam_id = _typed(table.get("id"), str, f"{where}: id")
-    if not _CAMERA_ID.match(cam_id):
-        raise ConfigError(f"camera id {cam_id!r} must match {_CAMERA_ID.pattern} (a key chunk)")
+    problem = camera_id_problem(cam_id)
+    if problem is not None:
+        raise ConfigError(f"camera id {cam_id!r} {problem}")
     if "calibration" not in table:
         raise ConfigError(f"{where} has no calibration file")
     detector = _detector(
@@ -289,10 +295,10 @@ def _validate(
         updates["cpu_fallback"] = _typed(data["cpu_fallback"], bool, "cpu_fallback")
     if data.get("instance") is not None:
         inst = _typed(data["instance"], str, "instance")
-        if not _CAMERA_ID.match(inst):
-            raise ConfigError(f"instance {inst!r} must match {_CAMERA_ID.pattern}")
+        if not CAMERA_ID.match(inst):
+            raise ConfigError(f"instance {inst!r} must match {CAMERA_ID.pattern}")
         updates["instance"] = inst
-    for key in ("stream_queue", "request_queue", "max_pixels"):
+    for key in ("stream_queue", "request_queue", "max_pixels", "max_frame_bytes"):
         if data.get(key) is not None:
             value = _typed(data[key], int, key)
             if value < 1:

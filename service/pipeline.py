@@ -231,13 +231,15 @@ class CameraPipeline:
         """Counters: requests, busy (busy.evicted: of them, queued requests that gave
         their slot to a lighter client), stream_frames, stream_dropped, processed,
         errors.<code>, batches and batched_frames (frames detected in batches of two or
-        more), requests_in_flight, clients_in_flight, pending_stream."""
+        more), requests_in_flight, clients_in_flight, pending_stream, ready (frames
+        decoded and waiting for the detector)."""
         with self._stats_lock:
             out = dict(self._stats)
         with self._lock:
             out["requests_in_flight"] = self._requests.in_flight
             out["clients_in_flight"] = self._requests.clients
             out["pending_stream"] = len(self._stream)
+            out["ready"] = len(self._ready)
         return out
 
     def _count(self, key: str, n: int = 1) -> None:

@@ -5,14 +5,23 @@ Three stages overlap, joined by bounded queues so memory stays flat on long file
     reader thread (parse, decompress, decode image)  ->  main thread (detect)
         ->  writer thread (annotations, payload, chunk compression, file I/O)
 
-Detection runs in the main thread so that Ctrl-C lands there; whatever the way out
-(end of input, damaged input, Ctrl-C, SIGTERM, an error), the output is finalised and
-renamed from ``OUT.mcap.partial`` to ``OUT.mcap``. The input is only ever opened for
-reading.
+Detection runs in the main thread so that Ctrl-C lands there. The output is written to a
+temporary file of a fresh, unique name beside it (``OUT.mcap.<random>.partial``, created
+exclusively, so it can never be an existing file such as the input) and renamed to
+``OUT.mcap`` once finalised: at the end of the input, of a damaged input, or on Ctrl-C /
+SIGTERM. Every path given (input, output, calibrations, mask, overlay) is checked up
+front: no output may be an input or another output, and outputs must be writable. The
+inputs are only ever opened for reading.
+
+If the output cannot be written (a full disk, an overlay image that cannot be saved), the
+run stops with a one-line message and exit status 2, and the temporary file is removed:
+the input is untouched, so nothing is lost, and no partial output is left to be mistaken
+for a complete one.
 
 Exit status: 0 done; 1 the input is damaged (what was readable is in the output);
-2 bad arguments, calibration or input file (nothing written); 3 no frame could be
-processed; 130 interrupted (the output holds the frames processed so far).
+2 bad arguments, calibration or input file, or the output could not be written (nothing
+written); 3 no frame could be processed; 130 interrupted (the output holds the frames
+processed so far).
 """
 
 from __future__ import annotations
@@ -20,6 +29,7 @@ from __future__ import annotations
 import argparse
 import os
 import queue
+import secrets
 import signal
 import sys
 import threading
@@ -37,7 +47,8 @@ from spherefast_warp.camera import load
 from spherefast_warp.masks import load_mask
 from spherefast_warp.overlay import draw_keypoints
 
-from .codec import Frame, encode_keypoints
+from .codec import Frame
+from .codec.messages import keypoints_message
 from .mcap_input import (
     ImageMessage,
     McapImageReader,
@@ -47,13 +58,15 @@ from .mcap_input import (
 )
 from .progress import Progress
 from .recorder import KeypointRecorder, RecorderError
+from .rosbag2 import input_profile
 
 EXIT_OK, EXIT_DAMAGED, EXIT_USAGE, EXIT_NOTHING, EXIT_INTERRUPTED = 0, 1, 2, 3, 130
 _END = object()
 
 
 class ProcessError(Exception):
-    """Bad arguments, calibration or input: nothing was written."""
+    """Bad arguments, calibration or input, or the output could not be written: no output
+    was left behind."""
 
 
 @dataclass
@@ -118,6 +131,75 @@ def parse_calib(values: list[str]) -> dict[str | None, str]:
     return out
 
 
+def _check_paths(opts: ProcessOptions) -> None:
+    """Refuse outputs that are inputs (or each other) and outputs that cannot be written.
+
+    Raises:
+        ProcessError: naming the two paths, or the output and why it cannot be written.
+    """
+    inputs = [("the input", opts.input)]
+    inputs += [(f"the calibration {p}", p) for p in dict.fromkeys(opts.calib.values())]
+    if opts.mask is not None:
+        inputs.append(("the mask", opts.mask))
+    outputs = [("-o", opts.output)] + ([("--overlay", opts.overlay)] if opts.overlay else [])
+    for i, (flag, out) in enumerate(outputs):
+        if os.path.isdir(out):
+            raise ProcessError(f"{flag} {out} is a directory; give a file name")
+        folder = os.path.dirname(os.path.abspath(out))
+        if not os.path.isdir(folder):
+            raise ProcessError(f"{flag} {out}: folder {folder} does not exist")
+        if not os.access(folder, os.W_OK | os.X_OK):
+            raise ProcessError(f"{flag} {out}: folder {folder} is not writable")
+        for what, path in inputs + [(f"the {f} file", o) for f, o in outputs[:i]]:
+            if _same_file(out, path):
+                raise ProcessError(f"{flag} {out} is {what} ({path}); it would be overwritten")
+    if opts.overlay and not cv2.haveImageWriter(opts.overlay):
+        raise ProcessError(f"--overlay {opts.overlay}: OpenCV cannot write that image format "
+                           "(use .png or .jpg)")  # fmt: skip
+
+
+def _same_file(a: str, b: str) -> bool:
+    """Same path after resolving links, or the same file under two names (a hard link)."""
+    if os.path.realpath(a) == os.path.realpath(b):
+        return True
+    try:
+        return os.path.samefile(a, b)
+    except OSError:  # one of them does not exist (yet)
+        return False
+
+
+def _temporary_output(output: str) -> str:
+    """Create an empty file of a fresh name beside ``output``; return its path.
+
+    ``O_EXCL`` guarantees a file that did not exist, so never one of the inputs (a run
+    given ``rec.mcap.partial`` as input and ``rec.mcap`` as output used to truncate it).
+
+    Raises:
+        ProcessError: the folder does not take a new file.
+    """
+    for _ in range(100):
+        path = f"{output}.{secrets.token_hex(4)}.partial"
+        try:
+            os.close(os.open(path, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o666))
+            return path
+        except FileExistsError:
+            continue
+        except OSError as exc:
+            raise ProcessError(f"cannot create the output {path}: {exc.strerror}") from exc
+    raise ProcessError(f"cannot find a free temporary name beside {output}")
+
+
+def _remove(path: str) -> str:
+    """Remove ``path`` if it is there; a phrase saying what happened to it."""
+    try:
+        os.remove(path)
+    except FileNotFoundError:
+        pass  # the recorder's discard removed it
+    except OSError as exc:
+        return f"the partial output {path} is left behind ({exc.strerror})"
+    return f"nothing was written (the partial output {os.path.basename(path)} was removed)"
+
+
 def _detectors(opts: ProcessOptions) -> tuple[dict[str, SphereFast], Callable[[str], Any]]:
     """Build one detector per distinct calibration file; returns (by file, lookup)."""
     by_file: dict[str, SphereFast] = {}
@@ -161,7 +243,7 @@ def _reader(source: Iterator[Any], q: queue.Queue, stop: threading.Event,
         _put(q, _END, stop)  # after a stop nobody reads the queue any more
 
 
-def _writer(rec: KeypointRecorder, q: queue.Queue, errors: list[BaseException]) -> None:
+def _writer(rec: Any, q: queue.Queue, errors: list[BaseException]) -> None:
     while True:
         item = q.get()
         if item is _END:
@@ -240,16 +322,11 @@ def run_process(
         RecorderError: the output could not be written.
     """
     say = (lambda msg: print(msg, file=log)) if log is not None else (lambda msg: None)
-    if (
-        os.path.exists(opts.output)
-        and os.path.exists(opts.input)
-        and os.path.samefile(opts.input, opts.output)
-    ):
-        raise ProcessError("the output would overwrite the input")
     try:
         reader = McapImageReader(opts.input, topics=opts.topics, include_raw=opts.copy_input)
     except McapInputError as exc:
         raise ProcessError(str(exc)) from exc
+    _check_paths(opts)
     by_file: dict[str, SphereFast] = {}
     if detector_factory is None:
         if not opts.calib:
@@ -262,8 +339,15 @@ def run_process(
     errors: list[BaseException] = []
     q_in: queue.Queue = queue.Queue(maxsize=opts.queue_size)
     q_out: queue.Queue = queue.Queue(maxsize=opts.queue_size * 4)
-    rec = KeypointRecorder(opts.output, atomic=True)
-    _add_setup_metadata(rec, opts, by_file)
+    partial = _temporary_output(opts.output)
+    rec = None
+    try:
+        rec = KeypointRecorder(partial, profile=input_profile(opts.input))
+        _add_setup_metadata(rec, opts, by_file)
+    except (RecorderError, OSError) as exc:
+        _discard(rec)
+        raise ProcessError(f"cannot write {opts.output}: {_os_reason(exc)}; "
+                           f"{_remove(partial)}") from exc  # fmt: skip
     if progress is None:
         progress = log is not None and log.isatty()
     bar = Progress(total, log or sys.stderr, bool(progress) and log is not None)
@@ -274,6 +358,7 @@ def run_process(
                                 name="mcap-writer", daemon=True)  # fmt: skip
     start = time.perf_counter()
     frame_index: Counter = Counter()
+    failure: BaseException | None = None
     old_term = _sigterm_as_interrupt()
     reader_t.start()
     writer_t.start()
@@ -295,6 +380,8 @@ def run_process(
             bar.update(summary.frames)
     except KeyboardInterrupt:
         summary.interrupted = True
+    except BaseException as exc:  # cleaned up below, then raised
+        failure = exc
     finally:
         stop.set()
         _restore_sigterm(old_term)
@@ -304,19 +391,29 @@ def run_process(
         bar.close(summary.frames)
         summary.elapsed_s = time.perf_counter() - start
         summary.read = reader.report
+        for det in by_file.values():
+            det.close()
+    failure = failure or (writer_errors[0] if writer_errors else None)
+    if failure is None:
         try:
             rec.add_metadata("spherefast.run", {
                 "frames": summary.frames, "keypoints": summary.keypoints,
                 "skipped": dict(summary.skipped), "input_complete": reader.report.complete,
                 "damaged_chunks": len(reader.report.skipped_chunks),
                 "interrupted": summary.interrupted})  # fmt: skip
-        finally:
             rec.close()
-        for det in by_file.values():
-            det.close()
-    if writer_errors:
-        first = writer_errors[0]
-        raise RecorderError(f"writing {opts.output} failed: {first}") from first
+            os.replace(partial, opts.output)
+        except (RecorderError, OSError) as exc:
+            failure = exc
+    if failure is not None:
+        _discard(rec)
+        gone = _remove(partial)
+        if isinstance(failure, ProcessError):
+            raise ProcessError(f"{failure}; {gone}") from failure
+        if isinstance(failure, (RecorderError, OSError)):
+            raise ProcessError(f"writing {opts.output} failed after {summary.frames} frames: "
+                               f"{_os_reason(failure)}; {gone}") from failure  # fmt: skip
+        raise failure
     if errors:
         raise errors[0]
     summary.exit_code = _exit_code(summary)
@@ -324,6 +421,25 @@ def run_process(
         for line in summary.lines():
             say(line)
     return summary
+
+
+def _discard(rec: Any) -> None:
+    """Close a recorder whose output is being thrown away; never raises."""
+    if rec is None:
+        return
+    try:
+        rec.discard()
+    except (RecorderError, OSError):
+        pass
+
+
+def _os_reason(exc: BaseException) -> str:
+    """``[Errno 28] No space left on device`` rather than a chain of wrappers."""
+    while exc.__cause__ is not None and not isinstance(exc, OSError):
+        exc = exc.__cause__
+    if isinstance(exc, OSError) and exc.strerror:
+        return f"{exc.strerror} (errno {exc.errno})"
+    return str(exc)
 
 
 def _detect_one(msg: ImageMessage, factory: Callable[[str], Any], summary: ProcessSummary,
@@ -353,9 +469,11 @@ def _detect_one(msg: ImageMessage, factory: Callable[[str], Any], summary: Proce
     frame = Frame(image=msg.image, frame_id=msg.frame_id, sequence=seq, stamp_ns=msg.stamp_ns)
     timing = {"queue_s": t0 - queued_at, "decode_s": decode_s, "detect_s": t1 - t0,
               "total_s": t1 - queued_at + decode_s}  # fmt: skip
-    payload = encode_keypoints(kps, frame_id=msg.frame_id, sequence=seq, stamp_ns=msg.stamp_ns,
-                               settings=det.settings, timing=timing)  # fmt: skip
-    q_out.put(("write", msg.topic, frame, payload, kps, msg.log_time_ns))
+    payload = keypoints_message(kps, frame_id=msg.frame_id, sequence=seq, stamp_ns=msg.stamp_ns,
+                                settings=det.settings, timing=timing)  # fmt: skip
+    # The outputs keep the input message's times and sequence (log, publish, sequence).
+    q_out.put(("write", msg.topic, frame, payload, kps, msg.log_time_ns,
+               msg.record.publish_time, msg.record.sequence))  # fmt: skip
     summary.frames += 1
     summary.keypoints += len(kps)
     summary.per_topic[msg.topic] += 1
@@ -363,8 +481,16 @@ def _detect_one(msg: ImageMessage, factory: Callable[[str], Any], summary: Proce
 
 
 def _write_overlay(path: str, image: np.ndarray, kps: Any) -> None:
-    """Save ``image`` with its keypoints drawn (:func:`~spherefast_warp.overlay.draw_keypoints`)."""
-    if not cv2.imwrite(path, draw_keypoints(image, kps.xy)):
+    """Save ``image`` with its keypoints drawn (:func:`~spherefast_warp.overlay.draw_keypoints`).
+
+    Raises:
+        ProcessError: OpenCV could not write it (a full disk, a folder gone read-only).
+    """
+    try:
+        ok = cv2.imwrite(path, draw_keypoints(image, kps.xy))
+    except cv2.error as exc:
+        raise ProcessError(f"cannot write the overlay image {path}: {exc}") from exc
+    if not ok:
         raise ProcessError(f"cannot write the overlay image {path}")
 
 

@@ -124,6 +124,51 @@ def _finish(writer: Writer, fh: IO[bytes]) -> None:
         fh.close()
 
 
+class _StickyErrors:
+    """A file whose first write error sticks (a full disk): every later write or flush
+    raises it again at once, so nothing lands after the torn record; :attr:`error`."""
+
+    def __init__(self, fh: IO[bytes]) -> None:
+        self._fh, self.error = fh, None
+
+    def write(self, data: bytes) -> int:
+        return self._guard(self._fh.write, data)
+
+    def flush(self) -> None:
+        self._guard(self._fh.flush)
+
+    def _guard(self, fn: Any, *args: Any) -> Any:
+        if self.error is not None:
+            raise self.error
+        try:
+            return fn(*args)
+        except OSError as exc:
+            self.error = exc
+            raise
+
+    def __getattr__(self, name: str) -> Any:
+        return getattr(self._fh, name)
+
+
+def _salvage(path: str, offset: int, profile: str) -> None:
+    """Cut ``path`` back to ``offset`` (the end of its last successful flush) and end it
+    there with a footer and no summary: a valid MCAP that every reader reads to the end.
+    Cutting frees the torn bytes, so the few bytes of the footer fit on a full disk."""
+    from mcap.data_stream import RecordBuilder
+    from mcap.records import DataEnd, Footer, Header
+
+    magic = b"\x89MCAP0\r\n"
+    b = RecordBuilder()
+    if offset == 0:  # nothing reached the disk: an empty recording
+        Header(profile=profile, library="spherefast").write(b)
+    DataEnd(data_section_crc=0).write(b)
+    Footer(summary_start=0, summary_offset_start=0, summary_crc=0).write(b)
+    with open(path, "r+b") as fh:
+        fh.truncate(offset)
+        fh.seek(offset)
+        fh.write((magic if offset == 0 else b"") + b.end() + magic)
+
+
 def annotations_message(
     kps: Any, stamp_ns: int, *, color: tuple[float, float, float, float] = ANNOTATION_COLOR
 ) -> ImageAnnotations:
@@ -217,9 +262,10 @@ class KeypointRecorder:
         self._atomic = atomic
         self.flush_interval_s = float(flush_interval_s)
         try:
-            self._fh: IO[bytes] = open(self._target, "wb")
+            self._fh: IO[bytes] = _StickyErrors(open(self._target, "wb"))  # type: ignore[assignment]
         except OSError as exc:
             raise RecorderError(f"cannot create {self._target}: {exc.strerror}") from exc
+        self._good_offset = 0  # where the file ended after its last successful flush
         self._writer = Writer(self._fh)
         self._writer.start(profile="ros2" if self._ros2 else "", library="spherefast")
         self._lock = threading.Lock()
@@ -284,7 +330,6 @@ class KeypointRecorder:
         keypoints: KeypointsMessage | bytes,
         kps: Any,
         log_time_ns: int,
-        *,
         publish_time_ns: int | None = None,
         sequence: int | None = None,
     ) -> None:
@@ -395,6 +440,7 @@ class KeypointRecorder:
         if now - self._last_flush >= self.flush_interval_s:
             self._writer.flush()
             self._last_flush = now
+            self._good_offset = self._fh.tell()
 
     def _check_open(self) -> None:
         if self._closed:
@@ -406,12 +452,24 @@ class KeypointRecorder:
         """Finalise the file (summary, footer) and, if atomic, rename it into place.
 
         Idempotent; safe to call from a signal-driven shutdown path.
+
+        Raises:
+            RecorderError: the file could not be written (a full disk): it has been cut
+                back to its last successful flush and ended with a footer there, so it
+                holds every frame up to that flush and every reader reads it.
         """
         with self._lock:
             if self._closed:
                 return
             self._closed = True
-            self._finalizer()
+            try:
+                self._finalizer()
+            except OSError as exc:
+                _salvage(self._target, self._good_offset, "ros2" if self._ros2 else "")
+                raise RecorderError(
+                    f"writing {self._target} failed: {exc.strerror or exc}; it was cut back to "
+                    f"its last flush ({self._good_offset} bytes) and finalised there"
+                ) from exc
             if self._atomic:
                 os.replace(self._target, self.path)
 
@@ -420,6 +478,9 @@ class KeypointRecorder:
         with self._lock:
             if not self._closed:
                 self._closed = True
-                self._finalizer()
+                try:
+                    self._finalizer()
+                except OSError:  # a full disk: the file goes anyway
+                    pass
             if os.path.exists(self._target):
                 os.remove(self._target)

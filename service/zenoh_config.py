@@ -7,7 +7,7 @@ Kept apart from :mod:`spherefast_service.config` (cameras and detectors) so that
 from __future__ import annotations
 
 import json
-from collections.abc import Iterable
+from collections.abc import Iterable, Mapping
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -16,6 +16,11 @@ import zenoh
 
 DEFAULT_LISTEN = "tcp/127.0.0.1:7447"
 MODES = ("peer", "client", "router")
+#: The Zenoh key of the largest message a link reassembles; larger ones are dropped
+#: (Zenoh's default is 1 GiB). The service sets it from its cameras (at least
+#: :data:`MIN_RX_MESSAGE_BYTES`), so a client sending less never has a message dropped.
+RX_MESSAGE_KEY = "transport/link/rx/max_message_size"
+MIN_RX_MESSAGE_BYTES = 4 << 20
 
 
 class ConfigError(ValueError):
@@ -42,9 +47,15 @@ class ZenohSettings:
     options: tuple[tuple[str, Any], ...] = ()
 
     def to_zenoh(
-        self, *, default_mode: str = "peer", default_listen: Iterable[str] = ()
+        self,
+        *,
+        default_mode: str = "peer",
+        default_listen: Iterable[str] = (),
+        defaults: Mapping[str, Any] | None = None,
     ) -> zenoh.Config:
-        """Build the ``zenoh.Config``. Defaults apply only when no config file is given.
+        """Build the ``zenoh.Config``. Mode and listen defaults apply only when no config
+        file is given; each of ``defaults`` (``key/path -> value``) applies unless the
+        file or :attr:`options` sets that key to something other than Zenoh's default.
 
         Raises:
             ConfigError: the file does not load or a value is rejected by Zenoh.
@@ -69,6 +80,10 @@ class ZenohSettings:
                 conf.insert_json5("scouting/multicast/enabled", json.dumps(self.multicast_scouting))
             for key, value in self.options:
                 conf.insert_json5(key, json.dumps(value))
+            given = {k for k, _ in self.options}
+            for key, value in (defaults or {}).items():
+                if key not in given and conf.get_json(key) == zenoh.Config().get_json(key):
+                    conf.insert_json5(key, json.dumps(value))
         except zenoh.ZError as exc:
             raise ConfigError(f"invalid Zenoh configuration: {exc}") from exc
         return conf

@@ -40,7 +40,7 @@ from .errors import ImageShapeError, ParameterError
 from .images import to_gray_u8
 
 #: Half-width of the step a rim point is tested with: ``p(r - d) - p(r + d)``, pixels.
-STEP_HALF_PX = 2.0
+STEP_HALF_PX = 4.0
 #: Profile sampling step along a ray, pixels.
 PROFILE_STEP_PX = 0.5
 #: Distance of an edge point from a circle for it to count as on it, pixels.
@@ -48,9 +48,7 @@ INLIER_PX = 2.0
 #: Candidate rim points kept per ray (the strongest drops).
 CANDIDATES_PER_RAY = 4
 #: Fraction of a circle's in-frame arc that must carry edge points.
-MIN_COVERAGE = 0.5
-#: Fraction of a blind spot's in-frame arc that must carry edge points.
-MIN_COVERAGE_INNER = 0.7
+MIN_COVERAGE = 0.35
 #: Smallest fraction of a circle's circumference inside the frame (about 36 degrees).
 MIN_VISIBLE = 0.1
 #: The dark side of a border: at most this fraction of the bright side's grey level.
@@ -59,6 +57,8 @@ DARK_RATIO = 0.5
 RANSAC_ITERATIONS = 1500
 #: A blind spot lies inside this fraction of the outer circle's radius.
 INNER_MAX_FRACTION = 0.75
+#: A blind spot fills at least this fraction of its convex hull.
+MIN_SOLIDITY = 0.8
 
 
 @dataclass(frozen=True)
@@ -73,6 +73,7 @@ class Circle:
         rms_px: root-mean-square distance of the inlier edge points from the circle.
         edge_px: median 10-90 % width of the grey-level step across the circle, pixels.
         contrast: median grey-level step across the circle (bright side - dark side).
+        dark_grey: median grey level 4-12 px outside the circle (the border, or a halo).
     """
 
     centre_xy: tuple[float, float]
@@ -82,6 +83,7 @@ class Circle:
     rms_px: float
     edge_px: float
     contrast: float
+    dark_grey: float
 
     def describe(self) -> dict[str, Any]:
         return {
@@ -91,6 +93,37 @@ class Circle:
             "visible": round(self.visible, 3),
             "rms_px": round(self.rms_px, 3),
             "edge_px": round(self.edge_px, 2),
+            "contrast": round(self.contrast, 1),
+            "dark_grey": round(self.dark_grey, 1),
+        }
+
+
+@dataclass(frozen=True, eq=False)
+class BlindSpot:
+    """The dark centre of a catadioptric image (the camera seen in its mirror, its mount).
+
+    Not a circle in general (the mount casts its own shadow), so it is kept as the convex
+    hull of the dark region about the centre.
+
+    Attributes:
+        centre_xy: the region's centroid (x = column, y = row), pixels.
+        radius_px: radius of the circle about ``centre_xy`` that encloses the hull, pixels.
+        mean_radius_px: radius of the disc of the region's area, pixels.
+        outline_xy: ``[K, 2]`` float64 vertices of the convex hull, pixels.
+        contrast: median grey level of the band around the hull minus that inside it.
+    """
+
+    centre_xy: tuple[float, float]
+    radius_px: float
+    mean_radius_px: float
+    outline_xy: np.ndarray
+    contrast: float
+
+    def describe(self) -> dict[str, Any]:
+        return {
+            "centre_xy": [round(self.centre_xy[0], 2), round(self.centre_xy[1], 2)],
+            "radius_px": round(self.radius_px, 2),
+            "mean_radius_px": round(self.mean_radius_px, 2),
             "contrast": round(self.contrast, 1),
         }
 
@@ -107,7 +140,7 @@ class CircleFit:
     """
 
     outer: Circle | None
-    inner: Circle | None
+    inner: BlindSpot | None
     reason: str = ""
 
 
@@ -127,21 +160,26 @@ def brightest(frames: Iterable[Any], size_hw: tuple[int, int] | None = None) -> 
 
 
 def fit_image_circle(
-    frames: Iterable[Any] | np.ndarray,
+    frames: np.ndarray | Iterable[np.ndarray],
     *,
     centre_xy: tuple[float, float] | None = None,
     max_centre_offset_px: float | None = None,
+    radius_range_px: tuple[float, float] | None = None,
+    min_coverage: float = MIN_COVERAGE,
     seed: int = 0,
 ) -> CircleFit:
     """Fit the image circle (and a catadioptric blind spot) to one or more frames.
 
     Args:
-        frames: one ``[H, W]`` image (gray, BGR, BGRA) or an iterable of them (the first
-            frames of a camera); their per-pixel maximum is fitted.
-        centre_xy: where rays start, e.g. the calibration's principal point (None: the
-            image centre).
+        frames: one image (``[H, W]`` gray, BGR or BGRA array) or an iterable of them
+            (e.g. the first frames of a camera); their per-pixel maximum is fitted.
+        centre_xy: where the rays start, e.g. the calibration's principal point (None:
+            the image centre).
         max_centre_offset_px: circles whose centre lies farther than this from
             ``centre_xy`` are not considered (None: a quarter of the shorter image side).
+        radius_range_px: (smallest, largest) radius considered for the image circle,
+            pixels (None: 4 px to the image diagonal).
+        min_coverage: fraction of the circle's in-frame arc that must carry edge points.
         seed: seeds the RANSAC sampling (the fit is deterministic for a given seed).
 
     Returns:
@@ -149,7 +187,7 @@ def fit_image_circle(
 
     Raises:
         ImageShapeError: no frames, or frames that are not images of one size.
-        ParameterError: a non-finite centre or a negative offset.
+        ParameterError: a non-finite centre, or a negative offset, radius or coverage.
 
     Example:
         >>> yy, xx = np.mgrid[0:120, 0:160]
@@ -158,35 +196,28 @@ def fit_image_circle(
         >>> round(fit.outer.radius_px), fit.inner is None
         (50, True)
     """
-    img = frames if isinstance(frames, np.ndarray) and frames.ndim == 2 else None
-    if img is None and isinstance(frames, np.ndarray) and frames.ndim == 3:
-        img = to_gray_u8(frames)
-    img = brightest([img] if img is not None else frames)
+    img = brightest([frames] if isinstance(frames, np.ndarray) else frames)
     h, w = img.shape
     cx, cy = ((w - 1) / 2.0, (h - 1) / 2.0) if centre_xy is None else centre_xy
     if not (math.isfinite(cx) and math.isfinite(cy)):
         raise ParameterError(f"centre_xy must be finite, got {centre_xy}")
     max_off = 0.25 * min(h, w) if max_centre_offset_px is None else float(max_centre_offset_px)
-    if not max_off >= 0:
-        raise ParameterError(f"max_centre_offset_px must be >= 0, got {max_centre_offset_px}")
+    r_range = (4.0, math.hypot(h, w)) if radius_range_px is None else radius_range_px
+    if not (max_off >= 0 and 0 <= r_range[0] <= r_range[1] and 0 <= min_coverage <= 1):
+        raise ParameterError(
+            f"need max_centre_offset_px >= 0, 0 <= radius_range_px[0] <= [1] and "
+            f"min_coverage in [0, 1]; got {max_centre_offset_px}, {radius_range_px}, "
+            f"{min_coverage}"
+        )
     smooth = cv2.GaussianBlur(img.astype(np.float32), (0, 0), 1.0)
     rays = _Rays(smooth, (float(cx), float(cy)))
-    rng = np.random.default_rng(seed)
     floor = max(10.0, 0.1 * float(np.percentile(img, 99) - np.percentile(img, 1)))
-    drops = rays.candidates(floor, sign=1.0)
-    outer = _best_circle(rays, drops, max_off, (4.0, math.hypot(h, w)), rng)
-    reason = ""
-    if outer is None:
-        reason = "no circle of dark-outside edge points about the centre"
-    else:
-        outer, reason = _accept(rays, outer, drops, MIN_COVERAGE)
-    r_lim = INNER_MAX_FRACTION * (outer.radius_px if outer is not None else 0.5 * min(h, w))
-    inner = None
-    rises = rays.candidates(floor, sign=-1.0)
-    rises = rises.select(rises.r < r_lim)
-    guess = _best_circle(rays, rises, max_off, (4.0, r_lim), rng)
+    drops = rays.candidates(floor)
+    guess = _best_circle(rays, drops, max_off, r_range, np.random.default_rng(seed))
+    outer, reason = None, "no circle of edge points with a dark outside about the centre"
     if guess is not None:
-        inner, _ = _accept(rays, guess, rises, MIN_COVERAGE_INNER, inside_dark=True)
+        outer, reason = _accept(rays, guess, drops, min_coverage)
+    inner = None if outer is None else _blind_spot(smooth, (float(cx), float(cy)), outer)
     return CircleFit(outer, inner, reason)
 
 
@@ -234,34 +265,50 @@ class _Rays:
         out[(mx < 0) | (mx > w - 1) | (my < 0) | (my > h - 1)] = np.nan
         return out
 
-    def candidates(self, floor: float, *, sign: float) -> _Points:
-        """The strongest steps on each ray: drops (outward dark) for ``sign=1``, rises
-        for ``sign=-1``; each at least ``floor`` grey levels, its dark side at most
-        :data:`DARK_RATIO` of its bright side."""
+    def candidates(self, floor: float) -> _Points:
+        """Edge points on each ray where the grey level drops outwards.
+
+        A step is a local maximum of ``p(r - d) - p(r + d)`` of at least ``floor`` grey
+        levels whose dark side (the mean over ``[r + d, r + 3d]``) is at most
+        :data:`DARK_RATIO` of its bright side. Its strength is the larger of that step
+        and the one over twice the width (a lens's rim can fall off over 30 px). Kept per
+        ray: the :data:`CANDIDATES_PER_RAY` strongest and the two outermost (a fisheye's
+        rim is the last drop before the dark border, however weak).
+        """
         d = int(round(STEP_HALF_PX / PROFILE_STEP_PX))
         p = self.profile
-        n_r = p.shape[1]
+        n_rays, n_r = p.shape
         step = np.full(p.shape, np.nan, np.float32)
-        step[:, d : n_r - d] = sign * (p[:, : n_r - 2 * d] - p[:, 2 * d :])
+        step[:, d : n_r - d] = p[:, : n_r - 2 * d] - p[:, 2 * d :]
+        wide = np.full(p.shape, np.nan, np.float32)
+        wide[:, 2 * d : n_r - 2 * d] = p[:, : n_r - 4 * d] - p[:, 4 * d :]
         # mean grey level of [r - 3d, r - d] and [r + d, r + 3d], by cumulative sums
-        csum = np.concatenate([np.zeros((p.shape[0], 1)), np.cumsum(p, axis=1)], axis=1)
+        csum = np.concatenate([np.zeros((n_rays, 1)), np.cumsum(p, axis=1)], axis=1)
         before = np.full(p.shape, np.nan)
         after = np.full(p.shape, np.nan)
         k = np.arange(3 * d, n_r - 3 * d)
         before[:, k] = (csum[:, k - d + 1] - csum[:, k - 3 * d]) / (2 * d + 1)
         after[:, k] = (csum[:, k + 3 * d + 1] - csum[:, k + d]) / (2 * d + 1)
-        bright, dark = (before, after) if sign > 0 else (after, before)
+        bright, dark = before, after
         with np.errstate(invalid="ignore"):
+            strength = np.fmax(step, wide)
             peak = np.zeros(p.shape, bool)
             peak[:, 1:-1] = (step[:, 1:-1] >= step[:, :-2]) & (step[:, 1:-1] > step[:, 2:])
-            ok = peak & (step >= floor) & (dark <= DARK_RATIO * bright)
-        score = np.where(ok, step, -np.inf)
+            ok = peak & (strength >= floor) & (dark <= DARK_RATIO * bright)
+        score = np.where(ok, strength, -np.inf)
         top = min(CANDIDATES_PER_RAY, n_r)
-        idx = np.argpartition(-score, top - 1, axis=1)[:, :top]
-        rows = np.repeat(np.arange(p.shape[0]), top)
+        strongest = np.argpartition(-score, top - 1, axis=1)[:, :top]
+        # the two outermost: the last two True columns of each row of ``ok``
+        last = n_r - 1 - np.argmax(ok[:, ::-1], axis=1)
+        masked = ok.copy()
+        masked[np.arange(n_rays), last] = False
+        second = n_r - 1 - np.argmax(masked[:, ::-1], axis=1)
+        idx = np.concatenate([strongest, last[:, None], second[:, None]], axis=1)
+        rows = np.repeat(np.arange(n_rays), idx.shape[1])
         cols = idx.ravel()
         keep = np.isfinite(score[rows, cols])
-        rows, cols = rows[keep], cols[keep]
+        pairs = np.unique(np.stack([rows[keep], cols[keep]], axis=1), axis=0)
+        rows, cols = pairs[:, 0], pairs[:, 1]
         # sub-sample position: the vertex of the parabola through the step's peak
         c0, c1, c2 = step[rows, cols - 1], step[rows, cols], step[rows, cols + 1]
         den = c0 - 2 * c1 + c2
@@ -270,7 +317,7 @@ class _Rays:
         r = (cols + np.clip(np.nan_to_num(off), -0.5, 0.5)) * PROFILE_STEP_PX
         ang = self.angle[rows]
         xy = np.stack([self.centre[0] + r * np.cos(ang), self.centre[1] + r * np.sin(ang)], 1)
-        return _Points(rows, r, xy, c1.astype(np.float64))
+        return _Points(rows, r, xy, score[rows, cols].astype(np.float64))
 
 
 # -- fitting --------------------------------------------------------------------------------
@@ -289,18 +336,19 @@ def _circles_through(p: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return centre, np.hypot(a[:, 0] - ux, a[:, 1] - uy)
 
 
-def _scores(pts: _Points, n_rays: int, centres: np.ndarray, radii: np.ndarray) -> np.ndarray:
-    """Sum over rays of the strongest candidate within :data:`INLIER_PX` of each circle."""
+def _scores(pts: _Points, centres: np.ndarray, radii: np.ndarray) -> np.ndarray:
+    """Sum over rays of the strongest candidate within :data:`INLIER_PX` of each circle.
+
+    ``pts`` must be sorted by ray (as :meth:`_Rays.candidates` returns them).
+    """
+    starts = np.flatnonzero(np.r_[True, pts.ray[1:] != pts.ray[:-1]])
     out = np.zeros(len(radii))
     for s in range(0, len(radii), 256):
         c, r = centres[s : s + 256], radii[s : s + 256]
         dist = np.abs(np.hypot(pts.xy[None, :, 0] - c[:, :1], pts.xy[None, :, 1] - c[:, 1:])
                       - r[:, None])  # fmt: skip
         weight = np.where(dist <= INLIER_PX, pts.strength[None, :], 0.0)
-        best = np.zeros((len(r), n_rays))
-        for j in range(len(r)):
-            np.maximum.at(best[j], pts.ray, weight[j])
-        out[s : s + 256] = best.sum(axis=1)
+        out[s : s + 256] = np.maximum.reduceat(weight, starts, axis=1).sum(axis=1)
     return out
 
 
@@ -329,7 +377,7 @@ def _best_circle(
     if not ok.any():
         return None
     centres, radii = centres[ok], radii[ok]
-    best = int(np.argmax(_scores(pts, rays.n, centres, radii)))
+    best = int(np.argmax(_scores(pts, centres, radii)))
     centre, radius = centres[best], float(radii[best])
     for tol in (2 * INLIER_PX, INLIER_PX, INLIER_PX):
         sel = _inliers(pts, rays.n, centre, radius, tol)
@@ -369,52 +417,92 @@ def _refine(xy: np.ndarray, centre: np.ndarray, radius: float) -> tuple[np.ndarr
 
 
 def _accept(
-    rays: _Rays,
-    fit: tuple[np.ndarray, float],
-    pts: _Points,
-    min_coverage: float,
-    *,
-    inside_dark: bool = False,
+    rays: _Rays, fit: tuple[np.ndarray, float], pts: _Points, min_coverage: float
 ) -> tuple[Circle | None, str]:
-    """The fitted circle with its measures, if it passes the acceptance tests."""
+    """The fitted circle with its measures if it passes the acceptance tests, else the
+    reason it failed."""
     centre, radius = fit
     h, w = rays.size_hw
-    n = rays.n
-    ang = rays.angle
-    cx, cy = centre
+    n, ang = rays.n, rays.angle
+    cx, cy = float(centre[0]), float(centre[1])
     margin = 3 * STEP_HALF_PX
     px, py = cx + radius * np.cos(ang), cy + radius * np.sin(ang)
     inside = (px >= margin) & (px <= w - 1 - margin) & (py >= margin) & (py <= h - 1 - margin)
     visible = float(inside.mean())
     sel = _inliers(pts, n, centre, radius, INLIER_PX)
-    # which circle angles carry an edge point (angles about the fitted centre)
+    # which angles about the fitted centre carry an edge point
     a = np.arctan2(pts.xy[sel, 1] - cy, pts.xy[sel, 0] - cx) % (2 * math.pi)
     hit = np.zeros(n, bool)
     hit[np.round(a / (2 * math.pi / n)).astype(int) % n] = True
     coverage = float((hit & inside).sum() / max(1, inside.sum()))
     res = np.hypot(*(pts.xy[sel] - centre).T) - radius
     rms = float(np.sqrt(np.mean(res * res))) if sel.size else math.inf
-    # grey levels across the circle, sampled about the fitted centre on the in-frame arc
+    # grey levels across the circle on its in-frame arc: 4..12 px inside and outside
     offs = np.arange(-12.0, 12.0 + PROFILE_STEP_PX, PROFILE_STEP_PX)
     prof = rays.sample((cx, cy), ang[inside], radius + offs)
-    lo, hi = (prof[:, offs > 4], prof[:, offs < -4])
-    if inside_dark:
-        lo, hi = hi, lo
-    dark, bright = float(np.nanmedian(lo)) if lo.size else math.nan, (
-        float(np.nanmedian(hi)) if hi.size else math.nan
-    )
-    contrast = bright - dark
-    edge = _edge_width(prof if not inside_dark else prof[:, ::-1], offs)
-    circle = Circle((float(cx), float(cy)), radius, coverage, visible, rms, edge, contrast)
+    bright = float(np.nanmedian(prof[:, offs < -4])) if inside.any() else math.nan
+    dark = float(np.nanmedian(prof[:, offs > 4])) if inside.any() else math.nan
+    circle = Circle((cx, cy), float(radius), coverage, visible, rms,
+                    _edge_width(prof, offs), bright - dark, dark)  # fmt: skip
+    where = f"the fitted circle (centre ({cx:.1f}, {cy:.1f}), r {radius:.1f} px)"
     if visible < MIN_VISIBLE:
-        return None, f"only {visible:.0%} of the fitted circle (r {radius:.1f} px) is in the frame"
+        return None, f"only {visible:.0%} of {where} is in the frame"
     if coverage < min_coverage:
-        return None, (f"edge points cover {coverage:.0%} of the fitted circle's in-frame arc "
-                      f"(r {radius:.1f} px; need {min_coverage:.0%})")  # fmt: skip
+        return None, (f"edge points cover {coverage:.0%} of the in-frame arc of {where}; "
+                      f"{min_coverage:.0%} needed")  # fmt: skip
     if not dark <= DARK_RATIO * bright:
-        return None, (f"outside the fitted circle (r {radius:.1f} px) is not dark: grey "
-                      f"{dark:.0f} against {bright:.0f} inside")  # fmt: skip
+        return None, f"outside {where} is not dark: grey {dark:.0f} against {bright:.0f} inside"
     return circle, ""
+
+
+def _blind_spot(image: np.ndarray, hint: tuple[float, float], outer: Circle) -> BlindSpot | None:
+    """The dark region about the centre of a catadioptric image, or None.
+
+    The pixels within :data:`INNER_MAX_FRACTION` of the outer radius are split twice by
+    Otsu's threshold (the second time within the darker class: scene, shadows, then the
+    blind spot). The darkest connected region at the centre is a blind spot when it does
+    not reach that limit (a dark scene region usually does), fills at least
+    :data:`MIN_SOLIDITY` of its convex hull, is at most :data:`DARK_RATIO` as bright as the
+    band around it, and is as dark as the border outside the outer circle (a black
+    object in the scene is not).
+    """
+    h, w = image.shape
+    r_lim = INNER_MAX_FRACTION * outer.radius_px
+    yy, xx = np.mgrid[0:h, 0:w]
+    disc = np.hypot(xx - outer.centre_xy[0], yy - outer.centre_xy[1]) <= r_lim
+    grey = np.clip(np.rint(image), 0, 255).astype(np.uint8)
+    t = 255.0
+    for _ in range(2):
+        vals = grey[disc & (grey <= t)]
+        if vals.size < 100:
+            return None
+        t, _ = cv2.threshold(vals.reshape(-1, 1), 0, 255, cv2.THRESH_BINARY + cv2.THRESH_OTSU)
+    dark = ((grey <= t) & disc).astype(np.uint8)
+    _, labels = cv2.connectedComponents(dark, connectivity=8)
+    col, row = int(round(hint[0])), int(round(hint[1]))
+    if not (0 <= col < w and 0 <= row < h) or labels[row, col] == 0:
+        return None
+    blob = labels == labels[row, col]
+    rim = disc & ~cv2.erode(disc.astype(np.uint8), np.ones((3, 3), np.uint8)).astype(bool)
+    if (blob & rim).any():
+        return None  # it reaches the limit: a dark scene region, not a closed blind spot
+    hull = cv2.convexHull(cv2.findNonZero(blob.astype(np.uint8)))
+    filled = np.zeros((h, w), np.uint8)
+    cv2.fillConvexPoly(filled, hull, 1)
+    area, hull_area = int(blob.sum()), int(filled.sum())
+    band = cv2.dilate(filled, np.ones((21, 21), np.uint8)).astype(bool) & ~filled.astype(bool)
+    inside_grey = float(np.median(image[blob]))
+    band_grey = float(np.median(image[band])) if band.any() else math.nan
+    border_grey = outer.dark_grey
+    as_dark = inside_grey <= max(2.0 * border_grey, border_grey + 8.0)
+    if (area < 50 or area < MIN_SOLIDITY * hull_area or not inside_grey <= DARK_RATIO * band_grey
+            or not as_dark):  # fmt: skip
+        return None
+    ys, xs = np.nonzero(blob)
+    c = (float(xs.mean()), float(ys.mean()))
+    outline = hull.reshape(-1, 2).astype(np.float64)
+    radius = float(np.hypot(*(outline - c).T).max())
+    return BlindSpot(c, radius, math.sqrt(area / math.pi), outline, band_grey - inside_grey)
 
 
 def _edge_width(prof: np.ndarray, offs: np.ndarray) -> float:

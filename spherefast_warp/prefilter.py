@@ -1,25 +1,30 @@
-"""The CPU pre-filter: a conservative compass test on 2x2 min/max images (host, OpenCV).
+"""The CPU pre-filter: a conservative FAST test on 2x2 min/max images (host, OpenCV).
 
 A bilinear ring sample is a convex combination of its 2x2 source pixels, so it lies
 between their minimum and maximum; in the kernels' fixed point ``256 * min <= s <= 256 *
 max`` exactly (:func:`~spherefast_warp.kernels.sampling.ring_sample`). A ring point can
 therefore only be brighter than ``c + t`` where the maximum of its source pixels is, and
 darker than ``c - t`` where their minimum is. Per frame :func:`cv2.dilate` /
-:func:`cv2.erode` give those maxima and minima for every pixel at once (SIMD), and the
-compass test of Rosten's FAST becomes a handful of whole-image comparisons: an arc of
-``n`` contiguous points (of 16) holds ``n // 4`` adjacent points of the compass 0, 4, 8,
-12. A pixel that fails cannot be a corner; the exact bilinear test
-(:func:`~spherefast_warp.kernels.fast.candidate_score_kernel`) runs on the rest only,
-so the corners are bit-identical to the per-pixel kernel's.
+:func:`cv2.erode` give those maxima and minima for every pixel at once (SIMD), and a
+necessary condition for a corner becomes a few dozen whole-image min / max / compare
+operations: an arc of ``n`` contiguous points (of 16) covers ``n // 2`` contiguous even
+points and ``n // 4`` adjacent compass points (0, 4, 8, 12), each of which must then be
+possibly bright (or each possibly dark). A pixel that fails cannot be a corner; the
+exact bilinear test (:func:`~spherefast_warp.kernels.fast.candidate_score_kernel`) runs
+on the rest only, so the corners are bit-identical to the per-pixel kernel's.
 
-Rings whose sample positions vary per pixel (affine, radial, exact layouts) use, for
-each compass point, the box of source pixels that covers that point's integer position
-over the whole image (bounded once per ring by
-:func:`~spherefast_warp.kernels.corner_list.floor_bounds_kernel`): still conservative,
-only weaker. "Adjacent" needs no per-pixel logic either: over the 4-cycle of compass
-values ``a, b, c, d``, the best pair ``max(min(a, b), min(b, c), min(c, d), min(d, a))``
-is ``min(max(a, c), max(b, d))``, the best triple is the second smallest value and the
-best quadruple the smallest (the dark test takes the mirror images).
+"Contiguous" needs no per-pixel logic: over a cycle of values, the best window of ``m``
+(the largest window minimum) is a min / max network, e.g. for the 4-cycle ``a, b, c, d``
+the best pair ``max(min(a, b), min(b, c), min(c, d), min(d, a))`` is ``min(max(a, c),
+max(b, d))``, the best triple the second smallest value (:func:`best_window`).
+
+A uniform ring tests its 8 even points: their source pixels sit at one offset for every
+pixel, so each point is a shifted view of the 2x2 images. Rings whose sample positions
+vary per pixel (affine, radial, exact layouts) test the 4 compass points on the box of
+source pixels that covers each point's integer positions over the whole image (bounded
+once per ring by :func:`~spherefast_warp.kernels.corner_list.floor_bounds_kernel`):
+still conservative, only weaker; the even points on such boxes would cost more than
+they save.
 
 References: E. Rosten and T. Drummond, "Machine learning for high-speed corner
 detection", ECCV 2006 (the compass pre-test).
@@ -27,6 +32,7 @@ detection", ECCV 2006 (the compass pre-test).
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import cv2
@@ -37,14 +43,19 @@ from .kernels.corner_list import floor_bounds_kernel
 from .kernels.sampling import RingTable
 from .ring import RingLUT
 
-#: The compass points of the 16-point ring, in ring order.
+#: The compass points and the even points of the 16-point ring, in ring order.
 COMPASS = (0, 4, 8, 12)
+EVEN = (0, 2, 4, 6, 8, 10, 12, 14)
 _BIG = 1 << 20
+#: Scratch planes one band's test needs at most (8 window values and their temporaries).
+_PLANES = 16
+
+MinMax = Callable[..., np.ndarray]
 
 
 @dataclass(frozen=True)
 class _Box:
-    """The source pixels of one compass point: offsets ``dx .. dx + kw - 1`` (columns)
+    """The source pixels of one ring point: offsets ``dx .. dx + kw - 1`` (columns)
     and ``dy .. dy + kh - 1`` (rows) from the tested pixel, for every tested pixel."""
 
     dx: int
@@ -53,14 +64,15 @@ class _Box:
     kh: int
 
 
-def ring_floor_bounds(lut: RingLUT, ring: RingTable, layout: str) -> np.ndarray:
+def ring_floor_bounds(lut: RingLUT, ring: RingTable | None, layout: str) -> np.ndarray:
     """``[16, 4]`` int (min dx, max dx, min dy, max dy) of each ring point's integer sample
-    position over the tested pixels of ``lut`` (``ring``: its CPU device table).
+    position over the tested pixels of ``lut`` (``ring``: its table on the CPU device; not
+    used for the uniform layout).
 
     Raises:
         ValueError: the table tests no pixel.
     """
-    h, w = lut.size_hw
+    h = lut.size_hw[0]
     if not lut.mask.any():
         raise ValueError("the ring table tests no pixel")
     if layout == "uniform":
@@ -79,25 +91,78 @@ def ring_floor_bounds(lut: RingLUT, ring: RingTable, layout: str) -> np.ndarray:
 
 
 class Scratch:
-    """One row band's buffers for :meth:`CompassPrefilter.candidates` (no allocation per
-    frame). ``hi2`` / ``lo2`` are full-size 2x2 max / min images of which the band fills
-    the rows it needs (the CPU score kernel reads them too); ``boxes`` the same for any
-    larger compass box; ``tmp`` the temporaries of the compass test."""
+    """One row band's buffers for :meth:`RingPrefilter.candidates` (nothing is allocated
+    per frame): the band's rows of the max / min image of each box size, and planes for
+    the network's intermediate images."""
 
-    def __init__(self, pre: CompassPrefilter, row0: int, row1: int) -> None:
+    def __init__(self, pre: RingPrefilter, row0: int, row1: int) -> None:
         h, w = pre.size_hw
-        self.hi2 = np.zeros((h, w), np.uint8)
-        self.lo2 = np.zeros((h, w), np.uint8)
-        self.boxes = {
-            key: (np.zeros((h, w), np.uint8), np.zeros((h, w), np.uint8))
-            for key in pre.kernels
-            if key != (2, 2)
+        self.images = {
+            key: (np.zeros((h, w), np.uint8), np.zeros((h, w), np.uint8)) for key in pre.kernels
         }
-        self.tmp = np.zeros((8, max(row1 - row0, 1), w), np.uint8)
+        self.planes = np.zeros((_PLANES, max(row1 - row0, 1), w), np.uint8)
 
 
-class CompassPrefilter:
-    """The conservative compass test of one ring table, on the host.
+class _Pool:
+    """Hands out the scratch planes of one test, cropped to its shape."""
+
+    def __init__(self, planes: np.ndarray, shape: tuple[int, int]) -> None:
+        self.free = [p[: shape[0], : shape[1]] for p in planes]
+
+    def take(self) -> np.ndarray:
+        return self.free.pop()
+
+
+def best_window(x: list[np.ndarray], m: int, low: MinMax, high: MinMax, pool: _Pool) -> np.ndarray:
+    """The best window of ``m`` consecutive images of the cycle ``x`` (4 or 8 images):
+    ``high`` over the cycle's windows of ``low`` over each window (``low=cv2.min``,
+    ``high=cv2.max``: the largest window minimum), as a min / max network."""
+    k = len(x)
+    if m == k:  # one window: all of them
+        out = low(x[0], x[1], dst=pool.take())
+        for v in x[2:]:
+            low(out, v, dst=out)
+        return out
+    if m == k - 1:  # every window but one element: the second lowest
+        return _second(x, low, high, pool)
+    if k == 4:  # m == 2: adjacent pairs
+        a = high(x[0], x[2], dst=pool.take())
+        return low(a, high(x[1], x[3], dst=pool.take()), dst=a)
+    pairs = [low(x[j], x[(j + 1) % 8], dst=pool.take()) for j in range(8)]
+    if m % 2 == 0:  # windows of m / 2 pairs two apart: two 4-cycles of pairs
+        a = best_window(pairs[0::2], m // 2, low, high, pool)
+        return high(a, best_window(pairs[1::2], m // 2, low, high, pool), dst=a)
+    # m == 5: a window of 4 (two pairs) and the point after it
+    out = None
+    for s in range(8):
+        w = low(pairs[s], pairs[(s + 2) % 8], dst=pool.take())
+        low(w, x[(s + 4) % 8], dst=w)
+        out = w if out is None else high(out, w, dst=out)
+    assert out is not None
+    return out
+
+
+def _second(x: list[np.ndarray], low: MinMax, high: MinMax, pool: _Pool) -> np.ndarray:
+    """The second lowest of 4 or 8 images (``low=cv2.min``: the second smallest), from
+    the lowest and second lowest of each half: ``low(high(l1, l2), low(s1, s2))``."""
+    if len(x) == 2:
+        return high(x[0], x[1], dst=pool.take())
+    half = len(x) // 2
+    lows = [_lowest(x[:half], low, pool), _lowest(x[half:], low, pool)]
+    seconds = [_second(x[:half], low, high, pool), _second(x[half:], low, high, pool)]
+    out = high(lows[0], lows[1], dst=lows[0])
+    return low(out, low(seconds[0], seconds[1], dst=seconds[0]), dst=out)
+
+
+def _lowest(x: list[np.ndarray], low: MinMax, pool: _Pool) -> np.ndarray:
+    out = low(x[0], x[1], dst=pool.take())
+    for v in x[2:]:
+        low(out, v, dst=out)
+    return out
+
+
+class RingPrefilter:
+    """The conservative test of one ring table, on the host.
 
     Args:
         lut: the ring table (its mask is applied to the candidates).
@@ -108,7 +173,7 @@ class CompassPrefilter:
         >>> from spherefast_warp import EquidistantModel, build_lut
         >>> cam = EquidistantModel.from_fov(190.0, size_hw=(60, 80))
         >>> lut = build_lut(cam, ring="planar", rc=3.0, cache=False)
-        >>> pre = CompassPrefilter(lut, ring_floor_bounds(lut, None, "uniform"))
+        >>> pre = RingPrefilter(lut, ring_floor_bounds(lut, None, "uniform"))
         >>> img = np.zeros((60, 80), np.uint8); img[20:40, 30:50] = 200
         >>> out = np.zeros((60, 80), np.uint8)
         >>> pre.candidates(img, out, 0, 60, pre.scratch(0, 60), threshold=40, n=9)
@@ -117,8 +182,8 @@ class CompassPrefilter:
     """
 
     def __init__(self, lut: RingLUT, bounds: np.ndarray) -> None:
-        h, w = lut.size_hw
-        self.size_hw = (h, w)
+        self.size_hw = lut.size_hw
+        self.points = EVEN if lut.layout == "uniform" else COMPASS
         self.boxes = [
             _Box(
                 int(bounds[k, 0]),
@@ -126,18 +191,17 @@ class CompassPrefilter:
                 int(bounds[k, 1] - bounds[k, 0]) + 2,
                 int(bounds[k, 3] - bounds[k, 2]) + 2,
             )
-            for k in COMPASS
+            for k in self.points
         ]
         self.kernels = {(b.kh, b.kw): np.ones((b.kh, b.kw), np.uint8) for b in self.boxes}
-        self.kernels[(2, 2)] = np.ones((2, 2), np.uint8)
-        # rows / columns of pixels whose every compass box starts inside the image
+        # rows / columns of pixels whose every box starts inside the image
         self.top = max(0, -min(b.dy for b in self.boxes))
         self.bottom = max(0, max(b.dy for b in self.boxes))
         self.left = max(0, -min(b.dx for b in self.boxes))
         self.right = max(0, max(b.dx for b in self.boxes))
-        # source rows a band's images need above / below it (any box, any ring point)
-        self.up = max(0, -int(bounds[:, 2].min()), -min(b.dy for b in self.boxes))
-        self.down = max(int(bounds[:, 3].max()) + 2, max(b.dy + b.kh for b in self.boxes))
+        # source rows a band's max / min images read beyond its own rows
+        self.up = self.top
+        self.down = max(b.dy + b.kh for b in self.boxes)
         self.mask255 = np.where(lut.mask != 0, 255, 0).astype(np.uint8)
 
     def scratch(self, row0: int, row1: int) -> Scratch:
@@ -158,32 +222,38 @@ class CompassPrefilter:
     ) -> None:
         """Write rows ``row0 .. row1 - 1`` of ``out`` (``[H, W]`` uint8, may be a view):
         non-zero where a pixel is tested and may be a corner, 0 where it cannot be one.
-        Also fills the rows of ``scratch.hi2`` / ``lo2`` that the band's ring points read."""
+
+        Args:
+            img: ``[H, W]`` uint8 frame.
+            out: ``[H, W]`` uint8 candidates (only rows ``row0 .. row1 - 1`` are written).
+            row0, row1: the rows to test.
+            scratch: :meth:`scratch` of these rows.
+            threshold: FAST threshold t (intensity units).
+            n: arc length (9..16).
+            frame_mask: optional ``[H, W]`` uint8, non-zero where detection is allowed.
+        """
         h, w = self.size_hw
-        a, b = max(0, row0 - self.up), min(h, row1 + self.down)
-        src = img[a:b]
-        cv2.dilate(src, self.kernels[(2, 2)], dst=scratch.hi2[a:b], anchor=(0, 0))
-        cv2.erode(src, self.kernels[(2, 2)], dst=scratch.lo2[a:b], anchor=(0, 0))
-        for key, (hi, lo) in scratch.boxes.items():
-            cv2.dilate(src, self.kernels[key], dst=hi[a:b], anchor=(0, 0))
-            cv2.erode(src, self.kernels[key], dst=lo[a:b], anchor=(0, 0))
         band = out[row0:row1]
         ya, yb = max(row0, self.top), min(row1, h - self.bottom)
         xa, xb = self.left, w - self.right
         if ya < yb and xa < xb:
-            band[: ya - row0].fill(255)
+            band[: ya - row0].fill(255)  # a box reaches out of the image: let them through
             band[yb - row0 :].fill(255)
             band[:, :xa].fill(255)
             band[:, xb:].fill(255)
+            a, b = ya - self.up, min(h, yb + self.down)
+            for key, (hi, lo) in scratch.images.items():
+                cv2.dilate(img[a:b], self.kernels[key], dst=hi[a:b], anchor=(0, 0))
+                cv2.erode(img[a:b], self.kernels[key], dst=lo[a:b], anchor=(0, 0))
             inner = band[ya - row0 : yb - row0, xa:xb]
-            self._compass(img, inner, scratch, ya, yb, xa, xb, threshold, n)
+            self._test(img, inner, scratch, ya, yb, xa, xb, threshold, n)
         else:
             band.fill(255)
         cv2.bitwise_and(band, self.mask255[row0:row1], dst=band)
         if frame_mask is not None:
             cv2.min(band, frame_mask[row0:row1], dst=band)
 
-    def _compass(
+    def _test(
         self,
         img: np.ndarray,
         out: np.ndarray,
@@ -195,53 +265,15 @@ class CompassPrefilter:
         threshold: int,
         n: int,
     ) -> None:
-        def view(b: _Box, hi: bool) -> np.ndarray:
-            key = (b.kh, b.kw)
-            pair = (scratch.hi2, scratch.lo2) if key == (2, 2) else scratch.boxes[key]
-            return pair[0 if hi else 1][ya + b.dy : yb + b.dy, xa + b.dx : xb + b.dx]
+        def view(b: _Box, side: int) -> np.ndarray:
+            image = scratch.images[(b.kh, b.kw)][side]
+            return image[ya + b.dy : yb + b.dy, xa + b.dx : xb + b.dx]
 
-        v = [view(b, True) for b in self.boxes]
-        u = [view(b, False) for b in self.boxes]
-        t = [m[: yb - ya, : xb - xa] for m in scratch.tmp]
-        need = n // 4
-        if need == 2:
-            bright = _best_pair(v, cv2.min, cv2.max, t[0], t[1])
-            dark = _best_pair(u, cv2.max, cv2.min, t[2], t[3])
-        elif need == 3:
-            bright = _second(v, cv2.min, cv2.max, t[0:4])
-            dark = _second(u, cv2.max, cv2.min, t[4:8])
-        else:
-            bright = _best_all(v, cv2.min, t[0])
-            dark = _best_all(u, cv2.max, t[2])
+        pool = _Pool(scratch.planes, (yb - ya, xb - xa))
+        m = n * len(self.points) // 16  # the points every arc of n covers contiguously
+        bright = best_window([view(b, 0) for b in self.boxes], m, cv2.min, cv2.max, pool)
+        dark = best_window([view(b, 1) for b in self.boxes], m, cv2.max, cv2.min, pool)
         c = img[ya:yb, xa:xb]
-        cv2.compare(bright, cv2.add(c, threshold, dst=t[6]), cv2.CMP_GT, dst=bright)
-        cv2.compare(dark, cv2.subtract(c, threshold, dst=t[7]), cv2.CMP_LT, dst=dark)
+        cv2.compare(bright, cv2.add(c, threshold, dst=pool.take()), cv2.CMP_GT, dst=bright)
+        cv2.compare(dark, cv2.subtract(c, threshold, dst=pool.take()), cv2.CMP_LT, dst=dark)
         cv2.bitwise_or(bright, dark, dst=out)
-
-
-def _best_pair(x: list[np.ndarray], low, high, t0: np.ndarray, t1: np.ndarray) -> np.ndarray:
-    """``max(low(x0, x1), low(x1, x2), low(x2, x3), low(x3, x0))`` (``low=cv2.min``):
-    the best of the four adjacent pairs of the compass cycle, as ``low(high(x0, x2),
-    high(x1, x3))``."""
-    high(x[0], x[2], dst=t0)
-    high(x[1], x[3], dst=t1)
-    return low(t0, t1, dst=t0)
-
-
-def _second(x: list[np.ndarray], low, high, t: list[np.ndarray]) -> np.ndarray:
-    """The second ``low``-est of four images (``low=cv2.min``: the second smallest), the
-    best of the compass cycle's four triples."""
-    low(x[0], x[1], dst=t[0])
-    high(x[0], x[1], dst=t[1])
-    low(x[2], x[3], dst=t[2])
-    high(x[2], x[3], dst=t[3])
-    high(t[0], t[2], dst=t[0])
-    low(t[1], t[3], dst=t[1])
-    return low(t[0], t[1], dst=t[0])
-
-
-def _best_all(x: list[np.ndarray], low, t0: np.ndarray) -> np.ndarray:
-    """``low`` of all four images (the only compass quadruple)."""
-    low(x[0], x[1], dst=t0)
-    low(t0, x[2], dst=t0)
-    return low(t0, x[3], dst=t0)

@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 from foxglove_schemas_protobuf.ImageAnnotations_pb2 import ImageAnnotations
 from mcap.reader import make_reader
+from mcap_ros2.decoder import DecoderFactory as Ros2DecoderFactory
 from test_mcap_fixtures import (
     KINDS,
     PERIOD,
@@ -24,7 +25,7 @@ from test_mcap_fixtures import (
 )
 
 from spherefast_service.cli import main
-from spherefast_service.codec import decode_keypoints
+from spherefast_service.codec.messages import decode_keypoints_cdr, decode_keypoints_proto
 from spherefast_service.process import (
     EXIT_DAMAGED,
     EXIT_INTERRUPTED,
@@ -54,10 +55,37 @@ def _read_output(path: Path) -> tuple[dict[str, list], dict[str, list[dict]]]:
         reader = make_reader(fh)
         for _, channel, msg in reader.iter_messages():
             by_topic.setdefault(channel.topic, []).append((msg.log_time, msg.data))
+        _KIND.update({ch.topic: reader.get_summary().schemas[ch.schema_id].name
+                      for ch in reader.get_summary().channels.values()})  # fmt: skip
         meta: dict[str, list[dict]] = {}
         for m in reader.iter_metadata():
             meta.setdefault(m.name, []).append(dict(m.metadata))
     return by_topic, meta
+
+
+_KIND: dict[str, str] = {}  # topic -> schema name of the last output read
+
+
+def _keypoints(topic: str, data: bytes):
+    """Decode a keypoints message of either profile (by its channel's schema)."""
+    cdr = _KIND[topic] == "spherefast_msgs/msg/Keypoints"
+    return decode_keypoints_cdr(data) if cdr else decode_keypoints_proto(data)
+
+
+def _annotation_points(topic: str, data: bytes):
+    """(points [N, 2], stamp_ns) of an annotations message of either profile."""
+    if _KIND[topic] == "foxglove.ImageAnnotations":
+        ann = ImageAnnotations.FromString(data).points[0]
+        return np.array([(p.x, p.y) for p in ann.points]), ann.timestamp.ToNanoseconds()
+    from mcap.records import Schema
+
+    from spherefast_service.msgs import ANNOTATIONS_TYPE, ros2msg_schema
+
+    schema = Schema(id=1, name=ANNOTATIONS_TYPE, encoding="ros2msg",
+                    data=ros2msg_schema(ANNOTATIONS_TYPE).encode())  # fmt: skip
+    ann = Ros2DecoderFactory().decoder_for("cdr", schema)(data).points[0]
+    stamp = ann.timestamp.sec * 10**9 + ann.timestamp.nanosec
+    return np.array([(p.x, p.y) for p in ann.points]), stamp
 
 
 def _opts(src: Path, out: Path, calib_path: Path, **kw) -> ProcessOptions:
@@ -81,16 +109,18 @@ def test_round_trip_matches_in_process_detect(tmp_path: Path, calib: Path, kind:
         zip(msgs[f"{topic}/keypoints"], msgs[f"{topic}/annotations"], strict=True)
     ):
         ref = det.detect(imgs[i])
-        got = decode_keypoints(kp_data)
+        got = _keypoints(f"{topic}/keypoints", kp_data)
         assert len(ref) > 0
         np.testing.assert_array_equal(got.xy, ref.xy)
         np.testing.assert_array_equal(got.bearings, ref.bearings)
         np.testing.assert_array_equal(got.scores, ref.scores)
         assert (got.sequence, got.stamp_ns, got.frame_id) == (i, T0 + i * PERIOD + 7, "cam")
-        ann = ImageAnnotations.FromString(ann_data)
-        pts = np.array([(p.x, p.y) for p in ann.points[0].points])
+        pts, stamp = _annotation_points(f"{topic}/annotations", ann_data)
         np.testing.assert_allclose(pts, ref.xy + 0.5, atol=1e-5)  # Foxglove: corner origin
-        assert ann.points[0].timestamp.ToNanoseconds() == T0 + i * PERIOD + 7
+        assert stamp == T0 + i * PERIOD + 7
+    ros2 = kind.startswith("ros2")
+    assert _KIND[f"{topic}/keypoints"] == (
+        "spherefast_msgs/msg/Keypoints" if ros2 else "spherefast.v1.Keypoints")  # fmt: skip
     assert meta["spherefast.detector"][0]["threshold"] == "20"
     assert meta["spherefast.calibration"][0]["calib_results.txt"] == calib.read_text()
     assert not (tmp_path / "out.mcap.partial").exists()
@@ -207,13 +237,13 @@ def test_cli_errors_and_quiet(tmp_path: Path, calib: Path, capsys) -> None:
                 "--overlay", str(tmp_path / "o.png")) == EXIT_OK  # fmt: skip
     assert capsys.readouterr().err == "" and (tmp_path / "o.png").stat().st_size > 0
     cases = [
-        ((str(src), "-o", str(src), "--calib", str(calib)), "would overwrite the input"),
+        ((str(src), "-o", str(src), "--calib", str(calib)), "is the input"),
         ((str(calib), "-o", str(out), "--calib", str(calib)), "is not an MCAP file"),
         ((str(src), "-o", str(out), "--calib", str(tmp_path / "no.txt")), "cannot read"),
         ((str(src), "-o", str(out), "--calib", str(calib), "--topic", "/nope"),
          "topic(s) /nope not in"),
         ((str(src), "-o", str(tmp_path / "no" / "o.mcap"), "--calib", str(calib)),
-         "cannot create"),
+         "does not exist"),
     ]  # fmt: skip
     for argv, message in cases:
         assert _cli(*argv, "--device", "cpu") == EXIT_USAGE
@@ -232,7 +262,7 @@ def test_cli_detector_flags_reach_the_detector_and_the_metadata(tmp_path: Path,
     det = SphereFast(small_model(), config, device="cpu")
     msgs, meta = _read_output(out)
     for (_, data), img in zip(msgs["/cam/image_raw/keypoints"], imgs, strict=True):
-        got, ref = decode_keypoints(data), det.detect(img)
+        got, ref = _keypoints("/cam/image_raw/keypoints", data), det.detect(img)
         np.testing.assert_array_equal(got.xy, ref.xy)
         assert got.settings == det.settings
     written = meta["spherefast.detector"][0]

@@ -156,3 +156,33 @@ def test_annotations_without_keypoints() -> None:
     msg = ImageAnnotations.FromString(annotations_message(_kps(0), 7).SerializeToString())
     assert len(msg.points) == 1 and len(msg.points[0].points) == 0
     assert msg.points[0].timestamp.ToNanoseconds() == 7
+
+
+def test_ros2_profile_records_a_bag_with_frames_as_sensor_msgs(tmp_path: Path) -> None:
+    """The service's ``--record`` in the ROS 2 profile: frames become sensor_msgs images."""
+    from rosbags.highlevel import AnyReader
+
+    out = tmp_path / "rec.mcap"
+    img = frames(1)[0]
+    schema_name, _, png = split_frame(encode_compressed_frame(img, "png", stamp_ns=9))
+    kps = _kps(3)
+    with KeypointRecorder(out, record_frames=True, profile="ros2") as rec:
+        rec.write("front", Frame(image=img, stamp_ns=9, frame_id="f", schema=schema_name,
+                                 message=png), keypoints_message(kps), kps, 10)  # fmt: skip
+        rec.write("rear", _frame(1), keypoints_message(kps, sequence=1), kps, 11)
+    with AnyReader([out]) as bag:
+        got = {c.topic: bag.deserialize(raw, c.msgtype) for c, _, raw in bag.messages()}
+        types = {c.topic: c.msgtype for c in bag.connections}
+    assert types["/front"] == "sensor_msgs/msg/CompressedImage"
+    assert types["/rear"] == "sensor_msgs/msg/Image"
+    assert types["/front/keypoints"] == "spherefast_msgs/msg/Keypoints"
+    assert got["/front"].format == "png"
+    assert got["/front"].data.tobytes() == CompressedImage.FromString(png).data
+    np.testing.assert_array_equal(got["/rear"].data.reshape(48, 64), _frame(1).image)
+    assert got["/rear"].encoding == "mono8" and got["/rear"].header.frame_id == "cam"
+    np.testing.assert_array_equal(got["/rear/keypoints"].positions.reshape(-1, 2), kps.xy)
+
+
+def test_unknown_profile_is_refused(tmp_path: Path) -> None:
+    with pytest.raises(ValueError, match="profile is 'ros1', expected one of foxglove, ros2"):
+        KeypointRecorder(tmp_path / "x.mcap", profile="ros1")

@@ -77,7 +77,7 @@ def test_camera_flags_add_or_replace_calibration(tmp_path, calibs):
     [
         ("", "no camera configured"),
         ('colour = "red"\n', r"unknown key\(s\) \['colour'\]"),
-        ('[[cameras]]\nid = "a/b"\ncalibration = "front.txt"\n', "must match"),
+        ('[[cameras]]\nid = "a/b"\ncalibration = "front.txt"\n', "contains '/'"),
         (
             '[[cameras]]\nid = "a"\ncalibration = "front.txt"\nthreshold = "x"\n',
             "camera 'a': threshold must be an integer, got 'x'",

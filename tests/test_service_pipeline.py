@@ -1,4 +1,5 @@
-"""The per-camera pipeline on its own (a fake detector and sink, no Zenoh)."""
+"""The per-camera pipeline on its own (a fake detector and sink, no Zenoh): stages,
+shutdown, the fair share per client and the frame memory it hands the detector."""
 
 from __future__ import annotations
 
@@ -10,6 +11,7 @@ import numpy as np
 
 from spherefast_service.codec import ErrorCode, decode_keypoints, encode_raw_frame
 from spherefast_service.pipeline import CameraPipeline, Job
+from spherefast_service.request_queue import FairRequestQueue
 
 SIZE_HW = (8, 10)
 
@@ -104,3 +106,102 @@ def test_requests_and_stream_alternate_when_both_wait():
     # After r0: the hand-over already holds r1; then the paths take turns.
     assert order[0] == "r0" and sorted(order) == sorted(["r0", "r1", "r2", "r3", "s1", "s2", "s3"])
     assert order.index("s1") < order.index("r3")
+
+
+# Fair share ---------------------------------------------------------------------------
+
+
+def test_clients_are_served_round_robin():
+    q = FairRequestQueue(capacity=16)
+    for client, item in [("g", 1), ("g", 2), ("g", 3), ("a", 4), ("b", 5), ("a", 6)]:
+        assert q.admit(client, item)
+    assert [q.pop() for _ in range(6)] == [
+        ("g", 1), ("a", 4), ("b", 5), ("g", 2), ("a", 6), ("g", 3)
+    ]  # fmt: skip
+    assert (len(q), q.in_flight, q.clients) == (0, 6, 3)  # popped is still in flight
+    for client in "gggaab":
+        q.release(client)
+    assert (q.in_flight, q.clients) == (0, 0)
+
+
+def test_a_greedy_client_gives_its_newest_slot_to_a_polite_one():
+    det, sink = FakeDetector(), QueueSink()
+    pipe = CameraPipeline("cam", det, sink, request_queue=4)
+    det.gate.clear()
+    try:
+        greedy = [Job("request", frame(i, i), token=f"g{i}", client="g") for i in range(5)]
+        assert pipe.submit_request(greedy[0]) is None
+        det.entered.get(timeout=10)  # g0 holds the detector
+        assert [pipe.submit_request(j) for j in greedy[1:4]] == [None] * 3  # the queue is full
+        assert pipe.submit_request(greedy[4]) is ErrorCode.BUSY  # alone: nothing to take
+        polite = Job("request", frame(9, 9), token="p", client="p")
+        assert pipe.submit_request(polite) is None  # takes g3's slot: g3 is answered busy
+        assert sink.out.get(timeout=10) == ("err", "g3", ErrorCode.BUSY)
+        second = Job("request", frame(8, 8), token="p2", client="p")
+        assert pipe.submit_request(second) is None  # g holds 3, p 1: one more moves over
+        assert sink.out.get(timeout=10) == ("err", "g2", ErrorCode.BUSY)
+        third = Job("request", frame(7, 7), token="p3", client="p")
+        assert pipe.submit_request(third) is ErrorCode.BUSY  # 2 and 2: a fair share each
+        det.gate.set()
+        done = {sink.out.get(timeout=10)[1] for _ in range(4)}
+        assert done == {"g0", "g1", "p", "p2"}
+        stats = pipe.stats()
+        assert (stats["busy"], stats["busy.evicted"], stats["requests_in_flight"]) == (4, 2, 0)
+    finally:
+        det.gate.set()
+        pipe.close()
+
+
+# Frame memory -------------------------------------------------------------------------
+
+
+class TransportPayload:
+    """Stands for Zenoh's ZBytes: ``to_bytes()`` is the one copy, into immutable bytes."""
+
+    def __init__(self, data: bytes) -> None:
+        self.data = bytes(data)
+
+    def to_bytes(self) -> bytes:
+        return self.data
+
+
+class KeepingSink(QueueSink):
+    """Keeps each delivered job's frame, as the recorder does after the reply."""
+
+    def deliver(self, camera, job, payload):
+        self.out.put(("ok", job.token, job.frame))
+
+
+def test_the_detector_sees_a_view_of_the_payload_bytes():
+    seen: queue.Queue = queue.Queue()
+
+    class Viewing(FakeDetector):
+        def detect(self, image, threshold=None, n=None):
+            seen.put(image)
+            return super().detect(image, threshold, n)
+
+    det, sink = Viewing(), QueueSink()
+    pipe = CameraPipeline("cam", det, sink)
+    payload = TransportPayload(frame(5, 1))
+    try:
+        pipe.submit_request(Job("request", payload, token="t"))
+        assert sink.out.get(timeout=10)[0] == "ok"
+    finally:
+        pipe.close()
+    image = seen.get(timeout=1)
+    assert np.shares_memory(image, np.frombuffer(payload.data, np.uint8))  # zero copies
+    assert not image.flags.writeable
+
+
+def test_a_frame_kept_after_the_reply_never_aliases_a_reused_buffer():
+    det, sink = FakeDetector(), KeepingSink()
+    pipe = CameraPipeline("cam", det, sink)
+    buffer = bytearray(frame(5, 1))  # a buffer its owner reuses once the job is answered
+    try:
+        pipe.submit_request(Job("request", buffer, token="t"))
+        kind, _, kept = sink.out.get(timeout=10)
+    finally:
+        pipe.close()
+    buffer[:] = bytes(len(buffer))
+    assert kind == "ok" and int(kept.image[0, 0]) == 5 and kept.image.shape == SIZE_HW
+    assert bytes(kept.message)[-5:] == bytes([5] * 5)

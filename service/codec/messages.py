@@ -205,9 +205,10 @@ def encode_keypoints_proto(msg: KeypointsMessage) -> bytes:
     """
     pb = KeypointsProto(frame_id=msg.frame_id, height=msg.image_size_hw[0],
                         width=msg.image_size_hw[1], sequence=msg.sequence,
-                        truncated=msg.truncated, settings=_settings_json(msg.settings),
-                        **{k: msg.timing.get(k, 0.0) for k in TIMING_FIELDS})  # fmt: skip
+                        truncated=msg.truncated, settings=_settings_json(msg.settings))  # fmt: skip
     pb.timestamp.FromNanoseconds(msg.stamp_ns)
+    for name in TIMING_FIELDS:
+        setattr(pb, name, msg.timing.get(name, 0.0))
     arrays = (msg.xy, msg.bearings, msg.scores)
     return pb.SerializeToString() + b"".join(map(_packed_floats, _ARRAY_FIELDS, arrays))
 
