@@ -90,7 +90,11 @@ def measure(
             )
             ws = det._workspace()
             h, w = model.size_hw
-            passed = int(np.count_nonzero(ws.cpu_candidates.cand[:, :w]))
+            cand = ws.cpu_candidates.cand
+            passed = sum(
+                int(np.count_nonzero(c[r0 - max(r0 - 1, 0) :][: r1 - r0, :w]))
+                for c, (r0, r1) in zip(cand, det._bands)
+            )
             tested = int(det.lut.mask.sum())
 
             def run(flag: bool, d: SphereFast = det) -> None:

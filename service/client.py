@@ -12,6 +12,7 @@ from __future__ import annotations
 import itertools
 import json
 import logging
+import random
 import threading
 import time
 from collections.abc import Callable, Iterable
@@ -28,8 +29,8 @@ from .codec import (
     encode_compressed_frame,
     encode_raw_frame,
 )
-from .keys import key, liveliness_key
-from .zenoh_config import ZenohSettings
+from .keys import camera_id_problem, key, liveliness_key
+from .zenoh_config import MIN_RX_MESSAGE_BYTES, ZenohSettings
 
 log = logging.getLogger("spherefast.client")
 
@@ -54,6 +55,41 @@ class DetectTimeoutError(ServiceError, TimeoutError):
     """No service answered in time (none is up, or it is overloaded)."""
 
     code = "timeout"
+
+
+class ServiceUnreachableError(DetectTimeoutError):
+    """No spherefast service is reachable on the client's endpoints: none has announced
+    itself since the client opened (a wrong endpoint, or the service is not running).
+
+    Raised within about :attr:`DetectorClient.discovery_s` of opening, instead of waiting
+    for the whole timeout. A subclass of :class:`DetectTimeoutError`.
+    """
+
+    code = "unreachable"
+
+
+class Backoff:
+    """Jittered exponential back-off: the k-th delay is uniform in
+    ``[0, min(cap, base * 2**k)]`` ("full jitter"), so clients refused at the same moment
+    do not come back at the same moment.
+
+    Example:
+        >>> b = Backoff(base=0.01, cap=0.5, rng=random.Random(0))
+        >>> [round(b.next(), 4) for _ in range(4)]
+        [0.0084, 0.0152, 0.0168, 0.0207]
+    """
+
+    def __init__(self, base: float = 0.01, cap: float = 0.5,
+                 rng: random.Random | None = None) -> None:  # fmt: skip
+        self.base, self.cap = base, cap
+        self.attempts = 0
+        self._rng = rng or random.Random()
+
+    def next(self) -> float:
+        """The next delay, seconds."""
+        ceiling = min(self.cap, self.base * 2 ** min(self.attempts, 60))
+        self.attempts += 1
+        return self._rng.uniform(0.0, ceiling)
 
 
 def _error_class(code: str) -> type[ServiceError]:
@@ -123,6 +159,13 @@ class DetectorClient:
         zenoh_config: a Zenoh JSON5 file (TLS, credentials), passed through unchanged.
         multicast_scouting: None leaves Zenoh's default.
         timeout: default request timeout, seconds.
+        discovery_s: how long after opening to wait for a service to announce itself
+            before saying that none is reachable (:class:`ServiceUnreachableError`).
+
+    A request refused with ``busy`` (or ``shutting_down``) is retried after a jittered,
+    exponentially growing pause until its timeout, not at once into the overload; one that
+    finds no service is retried the same way while a service has been seen (it may be
+    restarting), and fails at once with :class:`ServiceUnreachableError` if none has.
 
     Raises:
         ConfigError: the Zenoh configuration is rejected.
@@ -137,8 +180,10 @@ class DetectorClient:
         zenoh_config: str | None = None,
         multicast_scouting: bool | None = False,
         timeout: float = 5.0,
+        discovery_s: float = 1.0,
     ) -> None:
         endpoints = (connect,) if isinstance(connect, str) else tuple(connect or ())
+        self.endpoints = endpoints
         settings = ZenohSettings(
             mode=mode,
             connect=endpoints or None,
@@ -147,9 +192,19 @@ class DetectorClient:
         )
         self._session = zenoh.open(settings.to_zenoh())
         self.timeout = float(timeout)
+        self.discovery_s = float(discovery_s)
+        self._opened = time.monotonic()
         self._seq = itertools.count()
         self._seq_lock = threading.Lock()
         self._publishers: dict[str, zenoh.Publisher] = {}
+        self._limits: dict[str, int | None] = {}
+        # Instances whose liveliness token is up, kept by a liveliness subscriber.
+        self._alive: set[str] = set()
+        self._seen_service = threading.Event()
+        self._alive_lock = threading.Lock()
+        self._liveliness = self._session.liveliness().declare_subscriber(
+            liveliness_key("*"), self._on_token, history=True
+        )
 
     def __enter__(self) -> DetectorClient:
         return self
@@ -161,6 +216,89 @@ class DetectorClient:
         """Close the session (idempotent)."""
         if not self._session.is_closed():
             self._session.close()
+
+    def _on_token(self, sample: zenoh.Sample) -> None:
+        instance = str(sample.key_expr).rsplit("/", 1)[1]
+        with self._alive_lock:
+            if sample.kind == zenoh.SampleKind.PUT:
+                self._alive.add(instance)
+                self._seen_service.set()
+            else:
+                self._alive.discard(instance)
+
+    def _where(self) -> str:
+        return ", ".join(self.endpoints) or "the Zenoh network (no endpoint given)"
+
+    def _require_service(self, deadline: float) -> None:
+        """Return if a service has announced itself since the client opened; wait for
+        one up to :attr:`discovery_s` after opening (and not past ``deadline``).
+
+        Raises:
+            ServiceUnreachableError: none did.
+        """
+        wait = min(self._opened + self.discovery_s, deadline) - time.monotonic()
+        if self._seen_service.is_set() or self._seen_service.wait(max(0.0, wait)):
+            return
+        raise ServiceUnreachableError(
+            f"no spherefast service is reachable on {self._where()}: none announced itself "
+            f"(liveliness {liveliness_key('*')}) within {self.discovery_s:g} s of connecting"
+        )
+
+    def _query(self, selector: Any, what: str, timeout: float, **get: Any) -> Any:
+        """The first ok reply's payload bytes for ``selector``; error replies raise their
+        typed error, ``busy`` / ``shutting_down`` and no reply are retried with
+        :class:`Backoff` until ``timeout`` (see the class docstring).
+
+        Raises:
+            ServiceError subclasses, DetectTimeoutError, ServiceUnreachableError.
+        """
+        deadline = time.monotonic() + timeout
+        backoff = Backoff()
+        last: ServiceError | None = None
+        while True:
+            remaining = deadline - time.monotonic()
+            if remaining <= 0:
+                if isinstance(last, BusyError):
+                    raise BusyError(f"{last.message} (still busy after {backoff.attempts + 1} "
+                                    f"tries over {timeout:g} s)")  # fmt: skip
+                said = f"; the last reply was {last}" if last is not None else ""
+                raise DetectTimeoutError(f"no service answered {what} within {timeout:g} s{said}")
+            replies = list(self._session.get(selector, timeout=remaining, **get))
+            for reply in replies:
+                if reply.ok is not None:
+                    return reply.ok.payload.to_bytes()
+            errors = [error_from_reply(r.err.payload.to_bytes()) for r in replies]
+            if errors:
+                last = errors[0]
+                if last.code not in ("busy", "shutting_down", "unknown"):
+                    raise last
+                if last.code == "unknown":  # Zenoh's own "Timeout": the loop ends it
+                    last = None
+            else:  # no queryable at all: no service, or one restarting
+                self._require_service(deadline)
+            time.sleep(min(backoff.next(), max(0.0, deadline - time.monotonic())))
+
+    def _check_camera(self, camera: str) -> None:
+        problem = camera_id_problem(camera)
+        if problem is not None:
+            raise BadRequestError(f"camera name {camera!r} {problem}")
+
+    def _check_size(self, camera: str, payload: bytes, timeout: float) -> None:
+        """Refuse a payload the camera cannot take before sending it: past the service's
+        link limit Zenoh would drop it unanswered. Only payloads over the smallest link
+        limit cost a look-up (of ``info``, once per camera)."""
+        if len(payload) <= MIN_RX_MESSAGE_BYTES:
+            return
+        if camera not in self._limits:
+            try:
+                limits = self.info(camera, timeout=timeout).get("limits", {})
+                self._limits[camera] = limits.get("max_frame_bytes")
+            except ServiceError:
+                return  # the request itself says what is wrong
+        limit = self._limits[camera]
+        if limit is not None and len(payload) > limit:
+            raise TooLargeError(f"frame payload is {len(payload)} bytes, more than the {limit} "
+                                f"camera {camera!r} accepts (not sent)")  # fmt: skip
 
     def _next_sequence(self) -> int:
         with self._seq_lock:
@@ -217,35 +355,24 @@ class DetectorClient:
             The keypoints, with the frame's sequence and timestamp echoed.
 
         Raises:
-            ServiceError: a subclass per error code (``BusyError``, ``BadFrameError``,
-                ``UnknownCameraError``, ``SizeMismatchError``, ...).
+            ServiceError: a subclass per error code (``BadFrameError``,
+                ``UnknownCameraError``, ``SizeMismatchError``, ...); ``BusyError`` once
+                the timeout is spent on retries; ``BadRequestError`` at once for a camera
+                name that is not an id (``"rig/left"``); ``TooLargeError`` at once for a
+                payload larger than the camera accepts.
             DetectTimeoutError: no answer within ``timeout``.
+            ServiceUnreachableError: no service is reachable at all (quickly).
             CodecError: the image cannot be encoded, or the reply does not decode.
         """
+        self._check_camera(camera)
         payload, _ = self._payload(image, format, sequence, stamp_ns, frame_id)
         given = {"threshold": threshold, "n": n, **options}
         params = {k: _parameter(v) for k, v in given.items() if v is not None}
         selector = zenoh.Selector(key(camera, "detect"), params)
         timeout = self.timeout if timeout is None else float(timeout)
-        deadline = time.monotonic() + timeout
-        while True:
-            remaining = deadline - time.monotonic()
-            if remaining <= 0:
-                raise DetectTimeoutError(
-                    f"no service answered {key(camera, 'detect')} within {timeout:g} s"
-                )
-            replies = list(self._session.get(selector, payload=payload, timeout=remaining))
-            errors = []
-            for reply in replies:
-                if reply.ok is not None:
-                    return decode_keypoints(reply.ok.payload.to_bytes())
-                errors.append(reply.err.payload.to_bytes())
-            if errors:
-                err = error_from_reply(errors[0])
-                if err.code not in ("shutting_down", "unknown"):
-                    raise err
-            # No queryable (service down or restarting): try again shortly.
-            time.sleep(min(0.05, max(0.0, deadline - time.monotonic())))
+        self._check_size(camera, payload, timeout)
+        data = self._query(selector, key(camera, "detect"), timeout, payload=payload)
+        return decode_keypoints(data)
 
     def publish(
         self,
@@ -261,7 +388,11 @@ class DetectorClient:
 
         Returns:
             The frame's sequence number (-1 for a pre-encoded payload).
+
+        Raises:
+            BadRequestError: ``camera`` is not a camera id.
         """
+        self._check_camera(camera)
         payload, seq = self._payload(image, format, sequence, stamp_ns, frame_id)
         pub = self._publishers.get(camera)
         if pub is None:
@@ -287,26 +418,36 @@ class DetectorClient:
         return Subscription(self._session.declare_subscriber(key(camera, "keypoints"), on_sample))
 
     def info(self, camera: str, *, timeout: float | None = None) -> dict[str, Any]:
-        """The camera's model, image size, detector settings and counters.
+        """The camera's model, image size, detector settings, limits and counters.
 
         Raises:
-            UnknownCameraError, DetectTimeoutError.
+            UnknownCameraError, BadRequestError, DetectTimeoutError,
+            ServiceUnreachableError.
         """
-        replies = list(self._session.get(key(camera, "info"), timeout=timeout or self.timeout))
-        for reply in replies:
-            if reply.ok is not None:
-                return json.loads(reply.ok.payload.to_bytes())
-        if replies:
-            raise error_from_reply(replies[0].err.payload.to_bytes())
-        raise DetectTimeoutError(f"no service answered {key(camera, 'info')}")
+        self._check_camera(camera)
+        timeout = self.timeout if timeout is None else float(timeout)
+        return json.loads(self._query(key(camera, "info"), key(camera, "info"), timeout))
 
     def services(self, *, timeout: float = 1.0) -> list[str]:
-        """Instance names of the services whose liveliness token is up."""
+        """Instance names of the services whose liveliness token is up (waiting up to the
+        discovery window after opening for the first to show)."""
+        wait = min(self._opened + self.discovery_s - time.monotonic(), timeout)
+        self._seen_service.wait(max(0.0, wait))
         replies = self._session.liveliness().get(liveliness_key("*"), timeout=timeout)
-        return sorted(str(r.ok.key_expr).rsplit("/", 1)[1] for r in replies if r.ok is not None)
+        found = {str(r.ok.key_expr).rsplit("/", 1)[1] for r in replies if r.ok is not None}
+        # A liveliness get just after the subscriber's declaration may come back empty
+        # (seen with client-mode sessions): the subscriber's view covers that moment.
+        with self._alive_lock:
+            return sorted(found | self._alive)
 
     def cameras(self, *, timeout: float = 1.0) -> dict[str, dict[str, Any]]:
-        """Every camera served by a live service: ``{camera id: info}``."""
+        """Every camera served by a live service: ``{camera id: info}`` (one entry per
+        camera; replicas of a camera give the same settings).
+
+        Raises:
+            ServiceUnreachableError: no service is reachable (rather than ``{}``).
+        """
+        self._require_service(time.monotonic() + timeout)
         alive = set(self.services(timeout=timeout))
         replies = self._session.get(
             key("*", "info"),

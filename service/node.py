@@ -8,17 +8,32 @@ Key expressions (``<camera>`` is a configured camera id; built by :mod:`spherefa
   selector parameters override the detector's per-frame options for that request
   (``threshold``, ``n``, ...: :data:`spherefast_warp.config.FRAME_KEYS`);
 * ``spherefast/<camera>/info``: queryable; JSON with the model, size, settings, counters;
-* ``spherefast/*/detect`` and ``spherefast/*/info``: non-complete catch-alls that answer
-  ``unknown_camera`` for cameras no instance serves (Zenoh routes a query to a complete
-  queryable when one exists, so instances never answer for each other's cameras);
-* liveliness token ``spherefast/service/<instance>``.
+* ``spherefast/**/detect`` and ``spherefast/**/info``: non-complete catch-alls for the
+  queries no camera's queryable takes (Zenoh routes a query to a complete queryable when
+  one exists, so instances never answer for each other's cameras). A name that is not a
+  camera id (a ``/`` in it, empty) gets ``bad_request``; a camera nobody announces gets
+  ``unknown_camera``; a camera some instance announced earlier but none announces now
+  gets ``shutting_down`` (retry: its instance is stopping or restarting);
+* liveliness tokens ``spherefast/service/<instance>`` and, per camera,
+  ``spherefast/<camera>/service/<instance>``: who serves what.
 
-Callbacks never block and never call Zenoh: they queue work for a camera's pipeline or
-for the control thread, which sends the replies that need no detector (errors, info).
+Every query gets a reply: callbacks never block and never call Zenoh, except that when
+the control queue is full a refusal (``busy``) is sent from the callback itself rather
+than dropping the query. Frames larger than the camera accepts are refused before their
+payload is copied (``too_large``), and Zenoh's link limit
+(``transport/link/rx/max_message_size``) is set from the cameras, so no peer can make the
+service reassemble a message of more than a few frames' size.
+
+Two instances may serve the same camera id only with identical calibration, mask and
+detector settings (replicas: Zenoh routes each query to one of them, and they answer
+alike). An instance that finds the camera already served with other settings refuses to
+start (:class:`CameraClashError`).
 """
 
 from __future__ import annotations
 
+import collections
+import hashlib
 import itertools
 import json
 import logging
@@ -40,12 +55,36 @@ from .codec import ErrorCode, encode_error
 from .codec.frames import FRAME_VERSION
 from .codec.keypoints import KEYPOINTS_VERSION
 from .config import DEFAULT_LISTEN, CameraConfig, ServiceConfig
-from .keys import key, liveliness_key
+from .keys import (
+    camera_id_problem,
+    camera_liveliness_key,
+    key,
+    liveliness_key,
+    parse_camera_liveliness,
+)
 from .pipeline import CameraPipeline, Job
+from .zenoh_config import MIN_RX_MESSAGE_BYTES, RX_MESSAGE_KEY
 
 log = logging.getLogger("spherefast.service")
 
 _CONTROL_QUEUE = 1024
+#: How long the start waits for other instances' ``info`` replies (the clash check).
+_DISCOVERY_S = 2.0
+#: Settings that may differ between replicas (where it runs, what it costs).
+_REPLICA_FREE_KEYS = frozenset({"device", "lut_bytes_per_pixel"})
+
+
+class CameraClashError(RuntimeError):
+    """Another instance already serves one of this instance's camera ids with other
+    settings: this one refuses to start (it would answer differently)."""
+
+
+def frame_limit(size_hw: tuple[int, int]) -> int:
+    """The largest frame payload a camera of ``size_hw`` accepts by default, bytes:
+    twice its raw BGR frame (a noisy PNG or JPEG can exceed the raw size) plus 64 KiB of
+    envelope (frame id, metadata)."""
+    h, w = size_hw
+    return 2 * h * w * 3 + 65536
 
 
 def build_detector(cam: CameraConfig, device: str | None) -> Any:
@@ -99,6 +138,7 @@ class DetectionService:
         self._recorder = recorder
         self._session: zenoh.Session | None = None
         self._declared: list[Any] = []
+        self._tokens: list[Any] = []
         self._publishers: dict[str, zenoh.Publisher] = {}
         self.pipelines: dict[str, CameraPipeline] = {}
         self._control: queue.Queue[Any] = queue.Queue(maxsize=_CONTROL_QUEUE)
@@ -107,6 +147,17 @@ class DetectionService:
         self._stopped = threading.Event()
         self._closed = False
         self.instance = config.instance or ""
+        self.started_ns = 0
+        self.frame_limits: dict[str, int] = {}
+        self._mask_digests: dict[str, str | None] = {}
+        # Liveliness: camera -> instances announcing it now; cameras ever announced.
+        self._announced: dict[str, set[str]] = collections.defaultdict(set)
+        self._was_announced: dict[str, str] = {}
+        self._announce_lock = threading.Lock()
+        self._oversize: collections.Counter[str] = collections.Counter()
+        self._record_error: OSError | None = None
+        self._unrecorded = 0
+        self._last_record_log = -float("inf")
 
     # Lifecycle ------------------------------------------------------------------------
 
@@ -125,6 +176,10 @@ class DetectionService:
         """
         try:
             detectors = {c.id: self._build_detector(c) for c in self.config.cameras}
+            for cam in self.config.cameras:
+                size_hw = tuple(int(v) for v in detectors[cam.id].model.size_hw)
+                self.frame_limits[cam.id] = self.config.max_frame_bytes or frame_limit(size_hw)
+                self._mask_digests[cam.id] = _digest(cam.mask)
             if self._recorder is None and self.config.record is not None:
                 from .recorder import KeypointRecorder
 
@@ -132,8 +187,14 @@ class DetectionService:
                 self._recorder = KeypointRecorder(
                     self.config.record, record_frames=self.config.record_frames
                 )
-            self._session = zenoh.open(self.config.zenoh.to_zenoh(default_listen=[DEFAULT_LISTEN]))
+            rx_limit = max(MIN_RX_MESSAGE_BYTES, 2 * max(self.frame_limits.values()))
+            self._session = zenoh.open(
+                self.config.zenoh.to_zenoh(
+                    default_listen=[DEFAULT_LISTEN], defaults={RX_MESSAGE_KEY: rx_limit}
+                )
+            )
             self.instance = self.instance or str(self._session.zid())
+            self.started_ns = time.time_ns()
             for cam_id, det in detectors.items():
                 self.pipelines[cam_id] = CameraPipeline(
                     cam_id,
@@ -146,6 +207,8 @@ class DetectionService:
             self._spawn(self._control_loop, "sf-control")
             if self._recorder is not None:
                 self._spawn(self._record_loop, "sf-record")
+            self._announce()
+            self._check_replicas()
             self._declare()
         except BaseException:
             self.close()
@@ -179,6 +242,26 @@ class DetectionService:
         t.start()
         self._threads.append(t)
 
+    def _announce(self) -> None:
+        """Follow who announces which camera; announce this instance, its cameras and
+        their ``info`` (which the clash check of a later instance reads)."""
+        s = self._session
+        live = s.liveliness()
+        self._declared.append(
+            live.declare_subscriber(camera_liveliness_key("*", "*"), self._on_token, history=True)
+        )
+        for cam_id in self.pipelines:
+            self._declared.append(
+                s.declare_queryable(key(cam_id, "info"), self._on_info(cam_id), complete=True)
+            )
+        for leaf in ("detect", "info"):
+            self._declared.append(
+                s.declare_queryable(key("**", leaf), self._on_other(leaf), complete=False)
+            )
+        self._tokens.append(live.declare_token(liveliness_key(self.instance)))
+        for cam_id in self.pipelines:
+            self._tokens.append(live.declare_token(camera_liveliness_key(cam_id, self.instance)))
+
     def _declare(self) -> None:
         s = self._session
         for cam_id in self.pipelines:
@@ -186,13 +269,53 @@ class DetectionService:
             self._declared += [
                 s.declare_subscriber(key(cam_id, "image"), self._on_image(cam_id)),
                 s.declare_queryable(key(cam_id, "detect"), self._on_detect(cam_id), complete=True),
-                s.declare_queryable(key(cam_id, "info"), self._on_info(cam_id), complete=True),
             ]
-        for leaf in ("detect", "info"):
-            self._declared.append(
-                s.declare_queryable(key("*", leaf), self._on_other, complete=False)
+
+    def _check_replicas(self) -> None:
+        """Refuse to start if an older instance serves one of our cameras differently.
+
+        Of two instances with the same camera id and different settings, the one that
+        started later refuses (the earlier one only logs it), so exactly one keeps the id
+        even when both start at once.
+
+        Raises:
+            CameraClashError: naming the camera, the other instance and the differences.
+        """
+        for cam_id in self.pipelines:
+            mine = self._replica_identity(cam_id)
+            replies = self._session.get(
+                key(cam_id, "info"),
+                target=zenoh.QueryTarget.ALL,
+                consolidation=zenoh.ConsolidationMode.NONE,
+                timeout=_DISCOVERY_S,
             )
-        self._declared.append(s.liveliness().declare_token(liveliness_key(self.instance)))
+            for reply in replies:
+                if reply.ok is None:
+                    continue
+                try:
+                    other = json.loads(reply.ok.payload.to_bytes())
+                    theirs = _identity_of(other)
+                    who = str(other["instance"])
+                    started = int(other.get("started_ns", 0))
+                except (ValueError, KeyError, TypeError):
+                    continue
+                if who == self.instance:
+                    continue
+                diff = _differences(theirs, mine)
+                if not diff:
+                    log.info("camera %s: replica of instance %s (same settings)", cam_id, who)
+                    continue
+                text = (
+                    f"camera {cam_id!r} is already served by instance {who!r} with other "
+                    f"settings ({'; '.join(diff)}): give this camera another id, or the same "
+                    "calibration, mask and detector settings to run a replica"
+                )
+                if (started, who) < (self.started_ns, self.instance):
+                    raise CameraClashError(text)
+                log.warning("%s (instance %s started later and should refuse)", text, who)
+
+    def _replica_identity(self, cam_id: str) -> dict[str, Any]:
+        return _identity_of(self.camera_info(cam_id))
 
     def wait(self, timeout: float | None = None) -> bool:
         """Block until :meth:`close` (e.g. from a signal handler); True if closed."""
@@ -202,12 +325,17 @@ class DetectionService:
         """Stop intake, answer what is queued, finalise the recording, close the session.
 
         Idempotent; safe to call from another thread than the one that started it.
+
+        Raises:
+            RecorderError: the recording could not be written completely (a full disk);
+                everything else is closed first. ``serve`` then exits with status 1.
         """
         if self._closed:
             return
         self._closed = True
-        for obj in reversed(self._declared):  # liveliness first: clients see us go
+        for obj in [*self._tokens, *reversed(self._declared)]:  # tokens first: clients see us go
             _quietly(obj.undeclare)
+        self._tokens.clear()
         self._declared.clear()
         deadline = time.monotonic() + timeout
         for pipe in self.pipelines.values():
@@ -218,41 +346,62 @@ class DetectionService:
         for t in self._threads:
             (self._control if t.name == "sf-control" else self._record_q).put(None)
             t.join(max(0.1, deadline - time.monotonic()))
+        record_failure: Exception | None = None
         if self._recorder is not None:
-            _quietly(self._recorder.close)
+            try:
+                self._recorder.close()
+            except Exception as exc:  # raised below, once everything else is closed
+                record_failure = exc
         for pub in self._publishers.values():
             _quietly(pub.undeclare)
         if self._session is not None:
             _quietly(self._session.close)
         self._stopped.set()
         log.info("service %s stopped", self.instance)
+        if self._record_error is not None or record_failure is not None:
+            from .recorder import RecorderError
+
+            why = self._record_error or record_failure
+            raise RecorderError(
+                f"the recording {self.config.record or ''} is incomplete: "
+                f"{getattr(why, 'strerror', None) or why}; {self._unrecorded} answered frame(s) "
+                "were not recorded; the file holds the frames up to its last flush and is "
+                "finalised there"
+            ) from why
 
     # Callbacks (Zenoh threads: queue and return) ------------------------------------
 
     def _on_image(self, cam_id: str) -> Callable[[zenoh.Sample], None]:
         pipe = self.pipelines[cam_id]
+        limit = self.frame_limits[cam_id]
 
         def callback(sample: zenoh.Sample) -> None:
+            if len(sample.payload) > limit:  # refused before its payload is copied
+                self._count_oversize(cam_id, len(sample.payload), limit)
+                return
             pipe.submit_stream(Job("stream", sample.payload))
 
         return callback
 
     def _on_detect(self, cam_id: str) -> Callable[[zenoh.Query], None]:
         pipe = self.pipelines[cam_id]
+        limit = self.frame_limits[cam_id]
 
         def callback(query: zenoh.Query) -> None:
-            if query.payload is None:
+            payload = query.payload
+            if payload is None:
                 self._to_control(query, ErrorCode.BAD_FRAME, "the query carries no frame payload")
                 return
-            params = dict(query.parameters)
-            refused = pipe.submit_request(Job("request", query.payload, query, params))
+            if len(payload) > limit:
+                self._count_oversize(cam_id, len(payload), limit)
+                self._to_control(query, ErrorCode.TOO_LARGE,
+                                 f"frame payload is {len(payload)} bytes, more than the "
+                                 f"{limit} camera {cam_id!r} accepts")  # fmt: skip
+                return
+            job = Job("request", payload, query, dict(query.parameters), client=_client_of(query))
+            refused = pipe.submit_request(job)
             if refused is not None:
-                why = {
-                    ErrorCode.BUSY: f"camera {cam_id!r} has {self.config.request_queue} "
-                    "requests in flight",
-                    ErrorCode.SHUTTING_DOWN: "the service is stopping",
-                }
-                self._to_control(query, refused, why[refused])
+                self._to_control(query, refused, job.refusal or f"refused: {refused.value}")
 
         return callback
 
@@ -262,24 +411,73 @@ class DetectionService:
 
         return callback
 
-    def _on_other(self, query: zenoh.Query) -> None:
-        parts = str(query.key_expr).split("/")
-        camera = parts[1] if len(parts) == 3 else str(query.key_expr)
-        if camera in self.pipelines or "*" in camera or "$" in camera:
-            query.drop()  # a complete queryable answers (every camera, for a wildcard query)
+    def _on_other(self, leaf: str) -> Callable[[zenoh.Query], None]:
+        """The catch-all of ``spherefast/**/<leaf>``: answers what no camera's queryable
+        takes (see the module docstring)."""
+
+        def callback(query: zenoh.Query) -> None:
+            selector = str(query.key_expr)
+            parts = selector.split("/")
+            name = "/".join(parts[1:-1]) if parts[-1] == leaf else selector
+            wildcard = "*" in selector or "$" in selector
+            with self._announce_lock:
+                known = set(self.pipelines) | {c for c, who in self._announced.items() if who}
+                served_by = sorted(self._announced.get(name, ()))
+                was = self._was_announced.get(name)
+            if wildcard:
+                expr = zenoh.KeyExpr(selector)
+                if any(expr.intersects(zenoh.KeyExpr(key(c, leaf))) for c in known):
+                    query.drop()  # the complete queryables of those cameras answer
+                    return
+                code, text = ErrorCode.UNKNOWN_CAMERA, f"no camera matches {selector!r}"
+            elif name in self.pipelines or served_by:
+                query.drop()  # its (complete) queryable answers; we only saw it too
+                return
+            elif (problem := camera_id_problem(name)) is not None:
+                code, text = ErrorCode.BAD_REQUEST, f"camera name {name!r} {problem}"
+            elif was is not None:
+                code, text = (ErrorCode.SHUTTING_DOWN,
+                              f"camera {name!r} is not served now: instance {was!r} served it "
+                              "and has gone (stopping or restarting); retry")  # fmt: skip
+            else:
+                code = ErrorCode.UNKNOWN_CAMERA
+                text = (f"no camera {name!r} on this network (announced: "
+                        f"{sorted(known) or 'none'})")  # fmt: skip
+            self._to_control(query, code, text)
+
+        return callback
+
+    def _on_token(self, sample: zenoh.Sample) -> None:
+        parsed = parse_camera_liveliness(str(sample.key_expr))
+        if parsed is None:
             return
-        self._to_control(
-            query,
-            ErrorCode.UNKNOWN_CAMERA,
-            f"no camera {camera!r} on this service (serves {sorted(self.pipelines)})",
-        )
+        camera, instance = parsed
+        with self._announce_lock:
+            if sample.kind == zenoh.SampleKind.PUT:
+                self._announced[camera].add(instance)
+                self._was_announced[camera] = instance
+            else:
+                self._announced[camera].discard(instance)
 
     def _to_control(self, query: zenoh.Query, code: ErrorCode | None, text: str) -> None:
         try:
             self._control.put_nowait((query, code, text))
         except queue.Full:
-            log.warning("control queue full: dropping a query on %s", query.key_expr)
-            query.drop()
+            # Never silence: a refusal straight from the callback. It is small, and rare
+            # (the control thread is behind by _CONTROL_QUEUE replies).
+            try:
+                with query:
+                    query.reply_err(encode_error(
+                        ErrorCode.BUSY, f"the service is behind ({_CONTROL_QUEUE} replies "
+                        "waiting); retry later"))  # fmt: skip
+            except Exception as exc:  # the querier may be gone
+                log.debug("busy reply to %s failed: %s", query.key_expr, exc)
+
+    def _count_oversize(self, cam_id: str, size: int, limit: int) -> None:
+        self._oversize[cam_id] += 1
+        if self._oversize[cam_id] in (1, 10, 100) or self._oversize[cam_id] % 1000 == 0:
+            log.warning("camera %s: refused a %d-byte frame (limit %d; %d so far)",
+                        cam_id, size, limit, self._oversize[cam_id])  # fmt: skip
 
     # Worker-side ----------------------------------------------------------------------
 
@@ -298,10 +496,24 @@ class DetectionService:
 
     def _record_loop(self) -> None:
         while (item := self._record_q.get()) is not None:
+            if self._record_error is not None:
+                self._unrecorded += 1
+                continue
             try:
                 self._recorder.write(*item)
-            except Exception:
-                log.exception("recording a frame failed")
+            except OSError as exc:  # a full disk: say it once, stop writing, keep serving
+                self._record_error = exc
+                self._unrecorded += 1
+                log.error("recording to %s failed: %s; recording stopped (the file keeps the "
+                          "frames up to its last flush), detection goes on",
+                          self.config.record or "the recorder", exc.strerror or exc)  # fmt: skip
+            except Exception as exc:  # one frame's problem: logged at most every 10 s
+                self._unrecorded += 1
+                now = time.monotonic()
+                if now - self._last_record_log >= 10.0:
+                    self._last_record_log = now
+                    log.error("recording a frame failed (%d not recorded so far): %s: %s",
+                              self._unrecorded, type(exc).__name__, exc)  # fmt: skip
 
     def deliver(self, camera: str, job: Job, payload: bytes) -> None:
         """Pipeline sink: reply or publish the keypoints, then queue them for recording."""
@@ -311,7 +523,10 @@ class DetectionService:
         else:
             self._publishers[camera].put(payload)
         if self._recorder is not None:
-            self._record_q.put((camera, job.frame, payload, job.kps, time.time_ns()))
+            if self._record_error is not None:
+                self._unrecorded += 1
+            else:
+                self._record_q.put((camera, job.frame, payload, job.kps, time.time_ns()))
 
     def fail(self, camera: str, job: Job, code: ErrorCode, message: str) -> None:
         """Pipeline sink: an error reply for a request, a log line for a stream frame."""
@@ -328,17 +543,70 @@ class DetectionService:
             "camera": cam_id,
             "instance": self.instance,
             "version": __version__,
+            "started_ns": self.started_ns,
             "model": det.model.params(),
             "image_size_hw": list(pipe.size_hw),
             "detector": dict(det.settings),
-            "stats": pipe.stats(),
+            "mask_sha256": self._mask_digests.get(cam_id),
+            "stats": self._stats(cam_id),
             "limits": {
                 "max_pixels": self.config.max_pixels,
+                "max_frame_bytes": self.frame_limits.get(cam_id),
                 "stream_queue": self.config.stream_queue,
                 "request_queue": self.config.request_queue,
             },
             "wire": {"frame_version": FRAME_VERSION, "keypoints_version": KEYPOINTS_VERSION},
         }
+
+    def _stats(self, cam_id: str) -> dict[str, Any]:
+        stats: dict[str, Any] = self.pipelines[cam_id].stats()
+        if self._oversize[cam_id]:
+            stats["errors.too_large"] = stats.get("errors.too_large", 0) + self._oversize[cam_id]
+        if self._recorder is not None:
+            stats["unrecorded"] = self._unrecorded
+        return stats
+
+
+def _client_of(query: zenoh.Query) -> str:
+    """The querier's Zenoh session id when the query says (its source info), else ""."""
+    try:
+        info = query.source_info
+        return "" if info is None else str(info.source_id.zid)
+    except Exception:  # an older zenoh-python, or no source info
+        return ""
+
+
+def _digest(path: Path | None) -> str | None:
+    if path is None:
+        return None
+    return hashlib.sha256(Path(path).read_bytes()).hexdigest()
+
+
+def _identity_of(info: dict[str, Any]) -> dict[str, Any]:
+    """What replicas must share: model, image size, mask and detector settings."""
+    out = {
+        "model": info["model"],
+        "image_size_hw": list(info["image_size_hw"]),
+        "mask_sha256": info.get("mask_sha256"),
+    }
+    for k, v in info["detector"].items():
+        if k not in _REPLICA_FREE_KEYS:
+            out[f"detector.{k}"] = v
+    return out
+
+
+def _differences(theirs: dict[str, Any], mine: dict[str, Any]) -> list[str]:
+    """``"threshold: 20 there, 25 here"`` for each differing entry (a few at most)."""
+    out = []
+    for k in sorted(set(theirs) | set(mine)):
+        if theirs.get(k) != mine.get(k):
+            name = k.removeprefix("detector.")
+            there, here = theirs.get(k), mine.get(k)
+            if k == "model":
+                out.append("the calibration differs")
+            else:
+                out.append(f"{name}: {there!r} there, {here!r} here")
+    return out[:4]
 
 
 def _keep_previous(path: Path) -> None:

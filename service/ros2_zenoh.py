@@ -42,6 +42,7 @@ from __future__ import annotations
 
 import hashlib
 import itertools
+import queue
 import re
 import struct
 import threading
@@ -364,6 +365,26 @@ class Ros2Publisher:
         stamp = time.time_ns() if timestamp_ns is None else timestamp_ns
         self._publisher.put(payload, attachment=Attachment(seq, stamp, self.gid).encode())
         return seq
+
+    def wait_for_subscribers(self, timeout: float) -> bool:
+        """Block until a subscriber on this topic is known (True) or ``timeout`` s pass."""
+        if self._publisher.matching_status.matching:
+            return True
+        changes: queue.Queue[bool] = queue.Queue()
+        listener = self._publisher.declare_matching_listener(lambda st: changes.put(st.matching))
+        try:
+            deadline = time.monotonic() + timeout
+            while not self._publisher.matching_status.matching:
+                left = deadline - time.monotonic()
+                if left <= 0:
+                    return False
+                try:
+                    changes.get(timeout=left)
+                except queue.Empty:
+                    return False
+            return True
+        finally:
+            listener.undeclare()
 
     def close(self) -> None:
         self._token.undeclare()

@@ -11,6 +11,7 @@ from .errors import (
     ParameterError,
     SphereFastError,
 )
+from .feature2d import SphereFastFeature2D
 from .keypoints import Keypoints
 from .ring import RingLUT, build_lut
 
@@ -20,6 +21,7 @@ __all__ = [
     "Keypoints",
     "RingLUT",
     "SphereFast",
+    "SphereFastFeature2D",
     "build_lut",
     "CalibrationError",
     "CalibrationWarning",

@@ -15,10 +15,10 @@ from .camera import EquidistantModel, load
 from .config import DetectorConfig
 from .detector import SphereFast
 from .errors import SphereFastError
-from .images import to_gray_u8
-from .masks import image_circle_mask, load_mask
+from .masks import load_mask
 from .overlay import draw_keypoints, side_by_side
 from .subcommands import Subcommand, add_subcommands, run
+from .valid_region import ValidRegion, ring_reach_px, valid_region
 
 
 def add_device_argument(p: argparse.ArgumentParser) -> None:
@@ -42,9 +42,13 @@ def add_detect_arguments(p: argparse.ArgumentParser) -> None:
     add_device_argument(p)
     p.add_argument("-o", "--output", help="write an overlay PNG of the detections")
     p.add_argument("--json", help="write the keypoints as JSON")
-    p.add_argument("--mask", metavar="PNG", help="detection mask image (non-zero = detect)")
-    p.add_argument("--auto-mask", action="store_true",
-                   help="estimate the image circle from the image, detect inside")  # fmt: skip
+    masks = p.add_mutually_exclusive_group()
+    masks.add_argument("--mask", metavar="PNG", help="detection mask image (non-zero = detect)")
+    masks.add_argument("--auto-mask", action="store_true",
+                       help="detect inside the valid region found from the calibration and "
+                            "this image (image circle, catadioptric blind spot)")  # fmt: skip
+    p.add_argument("--write-mask", metavar="PNG",
+                   help="write the mask the detection used (255 = tested) as a PNG")  # fmt: skip
     p.add_argument("--compare", action="store_true",
                    help="overlay OpenCV FAST and ours side by side with counts")  # fmt: skip
     DetectorConfig.add_arguments(p)
@@ -55,21 +59,34 @@ def run_detect(a: argparse.Namespace) -> int:
     image = cv2.imread(a.image, cv2.IMREAD_UNCHANGED)
     if image is None:
         raise SphereFastError(f"cannot read image {a.image}")
-    mask = None
-    if a.mask:
-        mask = load_mask(a.mask, model.size_hw)
-    elif a.auto_mask:
-        mask = image_circle_mask(to_gray_u8(image, model.size_hw))
-    det = SphereFast(model, DetectorConfig.from_args(a), mask=mask, device=a.device)
+    user = load_mask(a.mask, model.size_hw) if a.mask else None
+    det = SphereFast(model, DetectorConfig.from_args(a), mask=user, device=a.device)
+    region: ValidRegion | None = None
+    if a.auto_mask:
+        region = valid_region(model, image)
+        region = region.for_ring(ring_reach_px(det.lut, near=_border_band(region)))
+    elif user is not None:
+        region = valid_region(model, user_mask=user)
+    frame_mask = region.mask if region is not None and region.source != "user" else None
     t0 = time.perf_counter()
-    kps = det.detect(image)  # validated inside detect
+    kps = det.detect(image, mask=frame_mask)  # validated inside detect
     dt = time.perf_counter() - t0
     s = det.settings
     print(f"{len(kps)} keypoints ({s['ring']}, t={s['threshold']}, n={s['n']}, {s['device']}) "
           f"in {dt * 1e3:.1f} ms{' [truncated]' if kps.truncated else ''}")  # fmt: skip
+    if region is not None:
+        print(f"mask: {describe_region(region)}")
+    if a.write_mask:
+        tested = det.lut.mask.astype(bool)
+        if frame_mask is not None:
+            tested &= frame_mask
+        if not cv2.imwrite(a.write_mask, np.where(tested, 255, 0).astype(np.uint8)):
+            raise SphereFastError(f"cannot write mask image {a.write_mask}")
+        print(f"wrote {a.write_mask}")
     if a.json:
         Path(a.json).write_text(json.dumps({
             "image": a.image, "settings": det.settings,
+            "mask": None if region is None else region.describe(),
             "xy": kps.xy.tolist(), "bearings": kps.bearings.tolist(), "scores": kps.scores.tolist(),
         }))  # fmt: skip
     if a.output:
@@ -83,6 +100,28 @@ def run_detect(a: argparse.Namespace) -> int:
         cv2.imwrite(a.output, ours)
         print(f"wrote {a.output}")
     return 0
+
+
+def _border_band(region: ValidRegion, width_px: float = 16.0) -> np.ndarray:
+    """Pixels of the region's area within ``width_px`` of its border (where the ring's
+    reach matters)."""
+    return region.border_distance() <= width_px
+
+
+def describe_region(region: ValidRegion) -> str:
+    """One line: the mask's source, circles, shrink and the fraction of the frame kept."""
+    d = region.describe()
+    parts = [d["source"]]
+    if d["radius_px"] is not None:
+        cx, cy = d["centre_xy"]
+        parts.append(f"image circle ({cx:.1f}, {cy:.1f}) r {d['radius_px']:.1f} px")
+    if d["inner_radius_px"] is not None:
+        parts.append(f"blind spot r {d['inner_radius_px']:.1f} px")
+    if region.source != "user":
+        parts.append(f"{d['shrink_px']:.1f} px inside the border")
+    parts.append(f"{100 * d['mask_fraction']:.1f}% of the frame")
+    line = ", ".join(parts)
+    return f"{line} ({region.note})" if region.note else line
 
 
 # demo --------------------------------------------------------------------------------

@@ -340,6 +340,12 @@ class DetectorConfig:
         Raises:
             ParameterError: an unknown or build option, or a bad value.
         """
+        build = sorted(set(params) & set(BUILD_KEYS))
+        if build:
+            raise ParameterError(
+                f"{where}{', '.join(build)} cannot change per call (they decide the ring "
+                f"table); per-call options: {', '.join(FRAME_KEYS)}"
+            )
         _check_names(params, {k: OPTIONS[k] for k in FRAME_KEYS}, f"{where}per-call option")
         return {k: OPTIONS[k].parse(v, where) for k, v in params.items()}
 
@@ -354,8 +360,8 @@ class DetectorConfig:
             parser.add_argument_group(title) if hasattr(parser, "add_argument_group") else parser
         )
         for opt in OPTIONS.values():
-            default = "the ring's own" if opt.default is None else opt.default
-            text = f"{opt.help} [default: {default}]"
+            # a nullable option's help says what None resolves to; the others show theirs
+            text = opt.help if opt.default is None else f"{opt.help} [default: {opt.default}]"
             if opt.kind is bool:
                 group.add_argument(
                     opt.flag, action=argparse.BooleanOptionalAction, default=None, help=text

@@ -23,7 +23,6 @@ import os
 import threading
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
-from types import SimpleNamespace
 from typing import Any
 
 import numpy as np
@@ -53,7 +52,7 @@ from .kernels.corner_list import clear_scores, corner_nms_kernel
 from .kernels.fast import candidate_score_kernel
 from .keypoints import Keypoints
 from .masks import check_mask
-from .prefilter import CompassPrefilter, ring_floor_bounds
+from .prefilter import RingPrefilter, Scratch, ring_floor_bounds
 from .ring import RingLUT, build_lut
 
 #: The default ring (see :data:`spherefast_warp.config.AUTO_RINGS`).
@@ -148,30 +147,32 @@ class _CpuCandidates:
     :meth:`SphereFast._launch_candidates`).
 
     The score image is all zero between frames: a frame writes corners only and clears
-    them again from the corner lists. Candidate bytes have rows padded to whole 8-byte
-    words (the score kernel reads them as ``uint64``).
+    them again from the corner lists. Each band has its own candidate bytes (its rows and
+    halo), rows padded to whole 8-byte words (the score kernel reads them as ``uint64``).
     """
 
     def __init__(self, det: SphereFast) -> None:
         h, w = det.model.size_hw
         self.scores = wp.zeros((h, w), dtype=wp.int32, device="cpu")
         self.flat_scores = self.scores.flatten()
-        self.cand = np.zeros((h, -(-w // 8) * 8), dtype=np.uint8)
-        self.words = wp.array(self.cand.view(np.uint64), dtype=wp.uint64, device="cpu", copy=False)
+        rows = [(max(r0 - 1, 0), min(r1 + 1, h)) for r0, r1 in det._bands]
+        # per band (its halo rows too): a neighbour band rewrites those rows meanwhile
+        self.cand = [np.zeros((s1 - s0, -(-w // 8) * 8), dtype=np.uint8) for s0, s1 in rows]
+        self.words = [
+            wp.array(c.view(np.uint64), dtype=wp.uint64, device="cpu", copy=False)
+            for c in self.cand
+        ]
         self.corners = [
             wp.empty((r1 - r0) * w, dtype=wp.vec2i, device="cpu") for r0, r1 in det._bands
         ]
         self.found = wp.zeros(len(det._bands), dtype=wp.int32, device="cpu")
-        self._scratch: dict[tuple[int, int], Any] = {}
+        self._scratch: dict[tuple[int, int], Scratch] = {}
 
-    def scratch(self, stage: int, band: int, pre: CompassPrefilter, row0: int, row1: int) -> Any:
-        """The pre-filter's buffers of one ring stage and band, and their Warp views."""
+    def scratch(self, stage: int, band: int, pre: RingPrefilter, row0: int, row1: int) -> Scratch:
+        """The pre-filter's buffers of one ring stage and band."""
         hit = self._scratch.get((stage, band))
         if hit is None:
-            host = pre.scratch(row0, row1)
-            hi2 = wp.array(host.hi2, dtype=wp.uint8, device="cpu", copy=False)
-            lo2 = wp.array(host.lo2, dtype=wp.uint8, device="cpu", copy=False)
-            hit = self._scratch[(stage, band)] = SimpleNamespace(host=host, hi2=hi2, lo2=lo2)
+            hit = self._scratch[(stage, band)] = pre.scratch(row0, row1)
         return hit
 
 
@@ -426,7 +427,7 @@ class SphereFast:
     #: its candidates only; False: the per-pixel kernel, as on CUDA (the same corners).
     cpu_prefilter = True
 
-    def _cpu_stage(self, stage: int) -> tuple[CompassPrefilter, wp.Kernel, wp.Kernel]:
+    def _cpu_stage(self, stage: int) -> tuple[RingPrefilter, wp.Kernel, wp.Kernel]:
         """The pre-filter and sparse kernels of ring ``stage``, built on first use (once per
         ring: its integer sample bounds need the ring table on the device)."""
         cache = self.__dict__.setdefault("_cpu_stages", {})
@@ -437,7 +438,7 @@ class SphereFast:
             kernels = (candidate_score_kernel(st.lut.layout), corner_nms_kernel(st.lut.layout))
             for kernel in (*kernels, clear_scores):
                 ensure_loaded(kernel, "cpu")
-            hit = cache[stage] = (CompassPrefilter(st.lut, bounds), *kernels)
+            hit = cache[stage] = (RingPrefilter(st.lut, bounds), *kernels)
         return hit
 
     def _launch_candidates(
@@ -460,10 +461,10 @@ class SphereFast:
         scratch = sp.scratch(stage, b, pre, s0, s1)
         pre.candidates(
             gray,
-            sp.cand[:, :w],
+            sp.cand[b][:, :w],
             s0,
             s1,
-            scratch.host,
+            scratch,
             threshold=cfg.threshold,
             n=cfg.n,
             frame_mask=fmask,
@@ -476,9 +477,7 @@ class SphereFast:
             device="cpu",
             inputs=[
                 img,
-                scratch.hi2,
-                scratch.lo2,
-                sp.words,
+                sp.words[b],
                 st.ring,
                 ws.params,
                 s0,

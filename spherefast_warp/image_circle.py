@@ -260,8 +260,13 @@ class _Rays:
         my = (centre[1] + np.sin(angle)[:, None] * r[None, :]).astype(np.float32)
         out = np.empty(mx.shape, np.float32)
         for s in range(0, mx.shape[0], 256):  # remap's maps are limited to 32767 per side
-            out[s : s + 256] = cv2.remap(self.image, mx[s : s + 256], my[s : s + 256],
-                                         cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)  # fmt: skip
+            out[s : s + 256] = cv2.remap(
+                self.image,
+                mx[s : s + 256],
+                my[s : s + 256],
+                cv2.INTER_LINEAR,
+                borderMode=cv2.BORDER_REPLICATE,
+            )
         out[(mx < 0) | (mx > w - 1) | (my < 0) | (my > h - 1)] = np.nan
         return out
 
@@ -326,8 +331,11 @@ class _Rays:
 def _circles_through(p: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Centres ``[K, 2]`` and radii ``[K]`` of circles through point triples ``[K, 3, 2]``."""
     a, b, c = p[:, 0], p[:, 1], p[:, 2]
-    d = 2 * (a[:, 0] * (b[:, 1] - c[:, 1]) + b[:, 0] * (c[:, 1] - a[:, 1])
-             + c[:, 0] * (a[:, 1] - b[:, 1]))  # fmt: skip
+    d = 2 * (
+        a[:, 0] * (b[:, 1] - c[:, 1])
+        + b[:, 0] * (c[:, 1] - a[:, 1])
+        + c[:, 0] * (a[:, 1] - b[:, 1])
+    )
     sa, sb, sc = (np.sum(v * v, axis=1) for v in (a, b, c))
     with np.errstate(invalid="ignore", divide="ignore"):
         ux = (sa * (b[:, 1] - c[:, 1]) + sb * (c[:, 1] - a[:, 1]) + sc * (a[:, 1] - b[:, 1])) / d
@@ -345,8 +353,9 @@ def _scores(pts: _Points, centres: np.ndarray, radii: np.ndarray) -> np.ndarray:
     out = np.zeros(len(radii))
     for s in range(0, len(radii), 256):
         c, r = centres[s : s + 256], radii[s : s + 256]
-        dist = np.abs(np.hypot(pts.xy[None, :, 0] - c[:, :1], pts.xy[None, :, 1] - c[:, 1:])
-                      - r[:, None])  # fmt: skip
+        dist = np.abs(
+            np.hypot(pts.xy[None, :, 0] - c[:, :1], pts.xy[None, :, 1] - c[:, 1:]) - r[:, None]
+        )
         weight = np.where(dist <= INLIER_PX, pts.strength[None, :], 0.0)
         out[s : s + 256] = np.maximum.reduceat(weight, starts, axis=1).sum(axis=1)
     return out
@@ -442,14 +451,24 @@ def _accept(
     prof = rays.sample((cx, cy), ang[inside], radius + offs)
     bright = float(np.nanmedian(prof[:, offs < -4])) if inside.any() else math.nan
     dark = float(np.nanmedian(prof[:, offs > 4])) if inside.any() else math.nan
-    circle = Circle((cx, cy), float(radius), coverage, visible, rms,
-                    _edge_width(prof, offs), bright - dark, dark)  # fmt: skip
+    circle = Circle(
+        (cx, cy),
+        float(radius),
+        coverage,
+        visible,
+        rms,
+        _edge_width(prof, offs),
+        bright - dark,
+        dark,
+    )
     where = f"the fitted circle (centre ({cx:.1f}, {cy:.1f}), r {radius:.1f} px)"
     if visible < MIN_VISIBLE:
         return None, f"only {visible:.0%} of {where} is in the frame"
     if coverage < min_coverage:
-        return None, (f"edge points cover {coverage:.0%} of the in-frame arc of {where}; "
-                      f"{min_coverage:.0%} needed")  # fmt: skip
+        return None, (
+            f"edge points cover {coverage:.0%} of the in-frame arc of {where}; "
+            f"{min_coverage:.0%} needed"
+        )
     if not dark <= DARK_RATIO * bright:
         return None, f"outside {where} is not dark: grey {dark:.0f} against {bright:.0f} inside"
     return circle, ""
@@ -495,8 +514,12 @@ def _blind_spot(image: np.ndarray, hint: tuple[float, float], outer: Circle) -> 
     band_grey = float(np.median(image[band])) if band.any() else math.nan
     border_grey = outer.dark_grey
     as_dark = inside_grey <= max(2.0 * border_grey, border_grey + 8.0)
-    if (area < 50 or area < MIN_SOLIDITY * hull_area or not inside_grey <= DARK_RATIO * band_grey
-            or not as_dark):  # fmt: skip
+    if (
+        area < 50
+        or area < MIN_SOLIDITY * hull_area
+        or not inside_grey <= DARK_RATIO * band_grey
+        or not as_dark
+    ):
         return None
     ys, xs = np.nonzero(blob)
     c = (float(xs.mean()), float(ys.mean()))
@@ -518,7 +541,10 @@ def _edge_width(prof: np.ndarray, offs: np.ndarray) -> float:
         above90 = np.flatnonzero(frac >= 0.9)
         below10 = np.flatnonzero(frac <= 0.1)
         if above90.size and below10.size:
-            widths.append(offs[below10[0]] - offs[above90[above90 < below10[0]][-1]]
-                          if (above90 < below10[0]).any() else np.nan)  # fmt: skip
+            widths.append(
+                offs[below10[0]] - offs[above90[above90 < below10[0]][-1]]
+                if (above90 < below10[0]).any()
+                else np.nan
+            )
     widths = [v for v in widths if np.isfinite(v)]
     return float(np.median(widths)) if widths else math.nan

@@ -3,8 +3,16 @@
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Any
 
+import cv2
 import numpy as np
+
+from .errors import ParameterError
+
+#: ``cv2.KeyPoint.size`` of OpenCV's FAST: the 2 * 3 + 1 pixel footprint of its radius-3
+#: circle, the ``planar`` ring.
+FAST_KEYPOINT_SIZE = 7.0
 
 
 def _frozen(a: np.ndarray) -> np.ndarray:
@@ -61,3 +69,64 @@ class Keypoints:
             self.xy[:k], self.bearings[:k], self.scores[:k], self.pixels[:k],
             self.truncated or k < len(self), self.total, self.image_size_hw,
         )  # fmt: skip
+
+    def select(self, index: Any) -> Keypoints:
+        """The keypoints at ``index`` (``[M]`` ints or an ``[N]`` bool mask), in that order.
+
+        ``truncated`` and ``total`` still describe the detection they came from.
+        """
+        idx = np.asarray(index)
+        if idx.dtype != bool:
+            idx = idx.astype(np.intp).reshape(-1)
+        return Keypoints(
+            self.xy[idx], self.bearings[idx], self.scores[idx], self.pixels[idx],
+            self.truncated, self.total, self.image_size_hw,
+        )  # fmt: skip
+
+    def to_cv2(self, size: Any = FAST_KEYPOINT_SIZE) -> list[cv2.KeyPoint]:
+        """These keypoints as OpenCV's ``cv2.KeyPoint``, best score first.
+
+        Each gets ``pt`` = :attr:`xy` (pixels), ``response`` = its score, ``angle`` = -1
+        (FAST measures no orientation: OpenCV's value for "unknown"), ``octave`` = 0 (one
+        full-resolution image) and ``class_id`` = its index here, so that the keypoints a
+        descriptor keeps (ORB drops those near the border) map back to :attr:`bearings`
+        (:meth:`select`).
+
+        Args:
+            size: ``cv2.KeyPoint.size``, the diameter of the neighbourhood in pixels: one
+                number for all, or ``[N]`` numbers. The default, 7, is what OpenCV's
+                ``FastFeatureDetector`` reports for its radius-3 circle;
+                :class:`~spherefast_warp.feature2d.SphereFastFeature2D` passes each
+                keypoint's own ring diameter.
+
+        Raises:
+            ParameterError: ``size`` is neither one number nor ``[N]`` numbers, or one of
+                them is not positive and finite.
+
+        Example:
+            >>> import numpy as np
+            >>> kps = Keypoints(
+            ...     xy=np.array([[10.5, 20.0]], np.float32),
+            ...     bearings=np.array([[0.0, 0.0, 1.0]], np.float32),
+            ...     scores=np.array([42.0], np.float32), pixels=np.array([[10, 20]], np.int32),
+            ...     truncated=False, total=1, image_size_hw=(480, 640))
+            >>> k = kps.to_cv2()[0]
+            >>> k.pt, k.size, k.response, k.angle, k.octave, k.class_id
+            ((10.5, 20.0), 7.0, 42.0, -1.0, 0, 0)
+        """
+        sizes = np.asarray(size, dtype=np.float64)
+        if sizes.ndim == 0:
+            sizes = np.full(len(self), float(sizes))
+        if sizes.shape != (len(self),):
+            raise ParameterError(
+                f"size must be one number or [N] = [{len(self)}] numbers (one per keypoint), "
+                f"got shape {sizes.shape}"
+            )
+        bad = ~(np.isfinite(sizes) & (sizes > 0))
+        if bad.any():
+            raise ParameterError(f"size must be positive pixels, got {sizes[bad][0]:g}")
+        xy, scores = self.xy.tolist(), self.scores.tolist()
+        return [
+            cv2.KeyPoint(x, y, s, -1.0, r, 0, i)
+            for i, ((x, y), s, r) in enumerate(zip(xy, sizes.tolist(), scores))
+        ]

@@ -15,7 +15,6 @@ import cv2
 import numpy as np
 
 from .errors import ParameterError
-from .images import to_gray_u8
 
 
 def load_mask(path: str | os.PathLike[str], size_hw: tuple[int, int] | None = None) -> np.ndarray:
@@ -76,32 +75,3 @@ def check_mask(mask: Any, size_hw: tuple[int, int], *, name: str = "mask") -> np
     if arr.dtype.kind == "f" and not np.all(np.isfinite(arr)):
         raise ParameterError(f"{name} has non-finite values")
     return arr != 0
-
-
-def image_circle_mask(image: np.ndarray, *, dark_level: int = 10, margin_px: int = 4) -> np.ndarray:
-    """Estimate a fisheye's image circle from one frame, as ``[H, W]`` bool.
-
-    The largest connected region brighter than ``dark_level`` is taken as the lens's
-    image, its convex hull filled (dark scene parts inside it stay in) and shrunk by
-    ``margin_px`` so that the border itself is not tested.
-
-    Raises:
-        ImageShapeError: not an image.
-        ParameterError: ``dark_level`` or ``margin_px`` out of range.
-    """
-    if not 0 <= dark_level < 255 or not 0 <= margin_px <= 64:
-        raise ParameterError(f"dark_level must be in 0..254 and margin_px in 0..64, got "
-                             f"{dark_level}, {margin_px}")  # fmt: skip
-    gray = to_gray_u8(image)
-    bright = (gray > dark_level).astype(np.uint8)
-    count, labels, stats, _ = cv2.connectedComponentsWithStats(bright, connectivity=8)
-    if count <= 1:
-        return np.ones(gray.shape, dtype=bool)
-    largest = 1 + int(np.argmax(stats[1:, cv2.CC_STAT_AREA]))
-    hull = cv2.convexHull(cv2.findNonZero((labels == largest).astype(np.uint8)))
-    mask = np.zeros(gray.shape, dtype=np.uint8)
-    cv2.fillConvexPoly(mask, hull, 1)
-    if margin_px:
-        disk = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * margin_px + 1,) * 2)
-        mask = np.asarray(cv2.erode(mask, disk, borderValue=0), dtype=np.uint8)
-    return mask.astype(bool)

@@ -47,8 +47,8 @@ from .ring import RingLUT
 COMPASS = (0, 4, 8, 12)
 EVEN = (0, 2, 4, 6, 8, 10, 12, 14)
 _BIG = 1 << 20
-#: Scratch planes one band's test needs at most (8 window values and their temporaries).
-_PLANES = 16
+#: Pixels per strip of a band that the host test works on (its images stay in cache).
+STRIP_PIXELS = 1 << 18
 
 MinMax = Callable[..., np.ndarray]
 
@@ -92,66 +92,92 @@ def ring_floor_bounds(lut: RingLUT, ring: RingTable | None, layout: str) -> np.n
 
 class Scratch:
     """One row band's buffers for :meth:`RingPrefilter.candidates` (nothing is allocated
-    per frame): the band's rows of the max / min image of each box size, and planes for
-    the network's intermediate images."""
+    per frame once a frame has run): per box size the max / min images of the band's
+    rows, and the planes of the min / max network's intermediate images."""
 
     def __init__(self, pre: RingPrefilter, row0: int, row1: int) -> None:
         h, w = pre.size_hw
+        rows = min(row1 - row0, pre.strip) + pre.up + pre.down
         self.images = {
-            key: (np.zeros((h, w), np.uint8), np.zeros((h, w), np.uint8)) for key in pre.kernels
+            key: (np.zeros((rows, w), np.uint8), np.zeros((rows, w), np.uint8))
+            for key in pre.kernels
         }
-        self.planes = np.zeros((_PLANES, max(row1 - row0, 1), w), np.uint8)
+        self.plane_shape = (min(row1 - row0, pre.strip), w)
+        self.planes: list[np.ndarray] = []
 
 
 class _Pool:
-    """Hands out the scratch planes of one test, cropped to its shape."""
+    """Hands out scratch planes cropped to one test's shape; ``give`` returns them."""
 
-    def __init__(self, planes: np.ndarray, shape: tuple[int, int]) -> None:
-        self.free = [p[: shape[0], : shape[1]] for p in planes]
+    def __init__(self, scratch: Scratch, shape: tuple[int, int]) -> None:
+        self.scratch = scratch
+        self.shape = shape
+        self.free = list(range(len(scratch.planes)))
+        self.index: dict[int, int] = {}
 
     def take(self) -> np.ndarray:
-        return self.free.pop()
+        if not self.free:
+            self.scratch.planes.append(np.zeros(self.scratch.plane_shape, np.uint8))
+            self.free.append(len(self.scratch.planes) - 1)
+        i = self.free.pop()
+        plane = self.scratch.planes[i][: self.shape[0], : self.shape[1]]
+        self.index[id(plane)] = i
+        return plane
+
+    def give(self, *planes: np.ndarray) -> None:
+        for plane in planes:
+            self.free.append(self.index.pop(id(plane)))
 
 
 def best_window(x: list[np.ndarray], m: int, low: MinMax, high: MinMax, pool: _Pool) -> np.ndarray:
     """The best window of ``m`` consecutive images of the cycle ``x`` (4 or 8 images):
     ``high`` over the cycle's windows of ``low`` over each window (``low=cv2.min``,
-    ``high=cv2.max``: the largest window minimum), as a min / max network."""
+    ``high=cv2.max``: the largest window minimum), as a min / max network. The result is
+    a plane of ``pool``; ``x`` is left alone."""
     k = len(x)
     if m == k:  # one window: all of them
-        out = low(x[0], x[1], dst=pool.take())
-        for v in x[2:]:
-            low(out, v, dst=out)
-        return out
+        return _lowest(x, low, pool)
     if m == k - 1:  # every window but one element: the second lowest
         return _second(x, low, high, pool)
     if k == 4:  # m == 2: adjacent pairs
-        a = high(x[0], x[2], dst=pool.take())
-        return low(a, high(x[1], x[3], dst=pool.take()), dst=a)
+        a, b = high(x[0], x[2], dst=pool.take()), high(x[1], x[3], dst=pool.take())
+        low(a, b, dst=a)
+        pool.give(b)
+        return a
     pairs = [low(x[j], x[(j + 1) % 8], dst=pool.take()) for j in range(8)]
     if m % 2 == 0:  # windows of m / 2 pairs two apart: two 4-cycles of pairs
         a = best_window(pairs[0::2], m // 2, low, high, pool)
-        return high(a, best_window(pairs[1::2], m // 2, low, high, pool), dst=a)
-    # m == 5: a window of 4 (two pairs) and the point after it
-    out = None
+        b = best_window(pairs[1::2], m // 2, low, high, pool)
+        high(a, b, dst=a)
+        pool.give(b, *pairs)
+        return a
+    # m == 5: each window of 4 (two pairs) with the point after it
+    out = pool.take()
     for s in range(8):
-        w = low(pairs[s], pairs[(s + 2) % 8], dst=pool.take())
-        low(w, x[(s + 4) % 8], dst=w)
-        out = w if out is None else high(out, w, dst=out)
-    assert out is not None
+        win = low(pairs[s], pairs[(s + 2) % 8], dst=pool.take())
+        low(win, x[(s + 4) % 8], dst=win)
+        if s == 0:
+            out[...] = win
+        else:
+            high(out, win, dst=out)
+        pool.give(win)
+    pool.give(*pairs)
     return out
 
 
 def _second(x: list[np.ndarray], low: MinMax, high: MinMax, pool: _Pool) -> np.ndarray:
-    """The second lowest of 4 or 8 images (``low=cv2.min``: the second smallest), from
+    """The second lowest of 2, 4 or 8 images (``low=cv2.min``: the second smallest), from
     the lowest and second lowest of each half: ``low(high(l1, l2), low(s1, s2))``."""
     if len(x) == 2:
         return high(x[0], x[1], dst=pool.take())
     half = len(x) // 2
-    lows = [_lowest(x[:half], low, pool), _lowest(x[half:], low, pool)]
-    seconds = [_second(x[:half], low, high, pool), _second(x[half:], low, high, pool)]
-    out = high(lows[0], lows[1], dst=lows[0])
-    return low(out, low(seconds[0], seconds[1], dst=seconds[0]), dst=out)
+    l1, l2 = _lowest(x[:half], low, pool), _lowest(x[half:], low, pool)
+    s1, s2 = _second(x[:half], low, high, pool), _second(x[half:], low, high, pool)
+    high(l1, l2, dst=l1)
+    low(s1, s2, dst=s1)
+    low(l1, s1, dst=l1)
+    pool.give(l2, s1, s2)
+    return l1
 
 
 def _lowest(x: list[np.ndarray], low: MinMax, pool: _Pool) -> np.ndarray:
@@ -203,6 +229,7 @@ class RingPrefilter:
         self.up = self.top
         self.down = max(b.dy + b.kh for b in self.boxes)
         self.mask255 = np.where(lut.mask != 0, 255, 0).astype(np.uint8)
+        self.strip = max(8, STRIP_PIXELS // lut.size_hw[1])
 
     def scratch(self, row0: int, row1: int) -> Scratch:
         """Buffers for :meth:`candidates` on rows ``row0 .. row1 - 1``."""
@@ -220,44 +247,60 @@ class RingPrefilter:
         n: int,
         frame_mask: np.ndarray | None = None,
     ) -> None:
-        """Write rows ``row0 .. row1 - 1`` of ``out`` (``[H, W]`` uint8, may be a view):
-        non-zero where a pixel is tested and may be a corner, 0 where it cannot be one.
+        """Write ``out``: non-zero where a pixel of rows ``row0 .. row1 - 1`` is tested and
+        may be a corner, 0 where it cannot be one.
 
         Args:
             img: ``[H, W]`` uint8 frame.
-            out: ``[H, W]`` uint8 candidates (only rows ``row0 .. row1 - 1`` are written).
+            out: ``[row1 - row0, W]`` uint8 (may be a view), row i for image row row0 + i.
             row0, row1: the rows to test.
             scratch: :meth:`scratch` of these rows.
             threshold: FAST threshold t (intensity units).
             n: arc length (9..16).
             frame_mask: optional ``[H, W]`` uint8, non-zero where detection is allowed.
         """
-        h, w = self.size_hw
-        band = out[row0:row1]
-        ya, yb = max(row0, self.top), min(row1, h - self.bottom)
-        xa, xb = self.left, w - self.right
-        if ya < yb and xa < xb:
-            band[: ya - row0].fill(255)  # a box reaches out of the image: let them through
-            band[yb - row0 :].fill(255)
-            band[:, :xa].fill(255)
-            band[:, xb:].fill(255)
-            a, b = ya - self.up, min(h, yb + self.down)
-            for key, (hi, lo) in scratch.images.items():
-                cv2.dilate(img[a:b], self.kernels[key], dst=hi[a:b], anchor=(0, 0))
-                cv2.erode(img[a:b], self.kernels[key], dst=lo[a:b], anchor=(0, 0))
-            inner = band[ya - row0 : yb - row0, xa:xb]
-            self._test(img, inner, scratch, ya, yb, xa, xb, threshold, n)
-        else:
-            band.fill(255)
+        for r0 in range(row0, row1, self.strip):
+            r1 = min(r0 + self.strip, row1)
+            self._strip(img, out[r0 - row0 : r1 - row0], r0, r1, scratch, threshold, n)
+        band = out
         cv2.bitwise_and(band, self.mask255[row0:row1], dst=band)
         if frame_mask is not None:
             cv2.min(band, frame_mask[row0:row1], dst=band)
+
+    def _strip(
+        self,
+        img: np.ndarray,
+        out: np.ndarray,
+        row0: int,
+        row1: int,
+        scratch: Scratch,
+        threshold: int,
+        n: int,
+    ) -> None:
+        h, w = self.size_hw
+        band = out  # row i is image row row0 + i
+        ya, yb = max(row0, self.top), min(row1, h - self.bottom)
+        xa, xb = self.left, w - self.right
+        if not (ya < yb and xa < xb):
+            band.fill(255)
+            return
+        band[: ya - row0].fill(255)  # a box reaches out of the image: let them through
+        band[yb - row0 :].fill(255)
+        band[:, :xa].fill(255)
+        band[:, xb:].fill(255)
+        a, b = ya - self.up, min(h, yb + self.down)
+        for key, (hi, lo) in scratch.images.items():
+            cv2.dilate(img[a:b], self.kernels[key], dst=hi[: b - a], anchor=(0, 0))
+            cv2.erode(img[a:b], self.kernels[key], dst=lo[: b - a], anchor=(0, 0))
+        inner = band[ya - row0 : yb - row0, xa:xb]
+        self._test(img, inner, scratch, a, ya, yb, xa, xb, threshold, n)
 
     def _test(
         self,
         img: np.ndarray,
         out: np.ndarray,
         scratch: Scratch,
+        a: int,
         ya: int,
         yb: int,
         xa: int,
@@ -266,10 +309,10 @@ class RingPrefilter:
         n: int,
     ) -> None:
         def view(b: _Box, side: int) -> np.ndarray:
-            image = scratch.images[(b.kh, b.kw)][side]
-            return image[ya + b.dy : yb + b.dy, xa + b.dx : xb + b.dx]
+            image = scratch.images[(b.kh, b.kw)][side]  # its row 0 is image row a
+            return image[ya + b.dy - a : yb + b.dy - a, xa + b.dx : xb + b.dx]
 
-        pool = _Pool(scratch.planes, (yb - ya, xb - xa))
+        pool = _Pool(scratch, (yb - ya, xb - xa))
         m = n * len(self.points) // 16  # the points every arc of n covers contiguously
         bright = best_window([view(b, 0) for b in self.boxes], m, cv2.min, cv2.max, pool)
         dark = best_window([view(b, 1) for b in self.boxes], m, cv2.max, cv2.min, pool)

@@ -214,3 +214,22 @@ def test_a_camera_too_large_to_table_is_refused():
 
     with pytest.raises(CalibrationError, match="more than the 67108864"):
         EquidistantModel.from_fov(190.0, size_hw=(10000, 10000))
+
+
+@pytest.mark.parametrize("ring", ["planar", "shape", "circle"])
+def test_scores_follow_their_documented_definition(ring, lens):
+    """README "Scores": score = min |s - c| over the best arc - 1; planar: >= threshold
+    (OpenCV's score); interpolated: > threshold - 1, and a corner at every lower threshold."""
+    img = smooth_noise(lens.size_hw, 3)
+    det = SphereFast(lens, ring=ring, device="cpu", merge=0.0, apex_shift=0.0, nonmax=False)
+    kps = det.detect(img, threshold=20)
+    assert len(kps) > 50
+    assert (kps.scores > 20 - 1).all()
+    if ring == "planar":
+        assert (kps.scores >= 20).all()
+        assert np.array_equal(kps.scores, np.round(kps.scores))
+    # every keypoint is still a corner at the largest integer threshold below score + 1
+    for t in (21, 25, 30):
+        at_t = det.detect(img, threshold=t)
+        expected = {tuple(p) for p, s in zip(kps.pixels.tolist(), kps.scores) if s + 1 > t}
+        assert {tuple(p) for p in at_t.pixels.tolist()} == expected

@@ -7,6 +7,7 @@ a good request afterwards.
 from __future__ import annotations
 
 import queue
+import re
 import threading
 
 import numpy as np
@@ -20,6 +21,7 @@ from service_testing import (
     free_port,
     noise_image,
     service_config,
+    wait_for,
     write_calibrations,
 )
 
@@ -30,6 +32,7 @@ from spherefast_service.client import (
     DetectTimeoutError,
     InternalError,
     ServiceError,
+    ServiceUnreachableError,
     SizeMismatchError,
     TooLargeError,
     UnknownCameraError,
@@ -264,39 +267,71 @@ def test_bad_request_parameters(running, references, selector, match):
     answers_good_request(c, references)
 
 
-def test_busy_when_the_request_queue_is_full(running, references):
+def test_busy_is_retried_with_backoff_and_answered_once_a_slot_frees(running, references):
+    """Issue 17 item 8: ``busy`` is retried after jittered, growing pauses until the
+    timeout, so a request refused while the queue is full is answered once it frees
+    (before, the client raised BusyError at once and callers retried into the overload)."""
     svc, c, factory = running
-    det = factory.detectors["front"]
+    det, pipe = factory.detectors["front"], svc.pipelines["front"]
     img = noise_image(SIZE_HW, 5)
+    want = references["front"].detect(img)
     det.gate.clear()
     outcomes: queue.Queue = queue.Queue()
 
-    def ask(i: int) -> None:
+    def ask(i: int, timeout: float) -> None:
         try:
-            outcomes.put(c.detect("front", img, sequence=i, timeout=20))
+            outcomes.put((i, c.detect("front", img, sequence=i, timeout=timeout)))
         except ServiceError as exc:
-            outcomes.put(exc)
+            outcomes.put((i, exc))
 
+    threads = [threading.Thread(target=ask, args=(0, 30))]
     try:
-        first = threading.Thread(target=ask, args=(0,))
-        first.start()
+        threads[0].start()
         det.entered.get(timeout=10)  # request 0 is held: 3 more fit in request_queue=4
-        threads = [threading.Thread(target=ask, args=(i,)) for i in range(1, 7)]
-        for t in threads:
+        threads += [threading.Thread(target=ask, args=(i, 30)) for i in (1, 2, 3)]
+        for t in threads[1:]:
             t.start()
-        busy = outcomes.get(timeout=10)  # refusals come back while the detector is held
-        assert isinstance(busy, BusyError), busy
+        wait_for(lambda: pipe.stats()["requests_in_flight"] == 4, what="a full queue")
+        busy_before = pipe.stats().get("busy", 0)
+        # One request times out while the queue stays full: BusyError, after retries.
+        short = threading.Thread(target=ask, args=(4, 1.0))
+        short.start()
+        short.join(30)
+        i, exc = outcomes.get(timeout=10)
+        assert i == 4 and isinstance(exc, BusyError), exc
+        assert "still busy after" in str(exc)
+        tries = pipe.stats()["busy"] - busy_before
+        assert 2 <= tries <= 40  # backed off: ~8 tries in 1 s, not hundreds
+        # One is refused, keeps retrying, and is answered once the slots free.
+        late = threading.Thread(target=ask, args=(5, 30))
+        late.start()
+        threads.append(late)
+        wait_for(lambda: pipe.stats()["busy"] >= busy_before + tries + 2, what="retries")
     finally:
         det.gate.set()
-    for t in [first, *threads]:
-        t.join(30)
-    rest = [busy] + [outcomes.get_nowait() for _ in range(outcomes.qsize())]
-    ok = [r for r in rest if not isinstance(r, Exception)]
-    refused = [r for r in rest if isinstance(r, Exception)]
-    assert len(rest) == 7 and all(isinstance(r, BusyError) for r in refused), refused
-    assert len(ok) == 4 and len(refused) == 3 and 0 in [r.sequence for r in ok]
-    assert svc.pipelines["front"].stats()["busy"] == 3
+    for t in threads:
+        t.join(60)
+    got = dict(outcomes.get(timeout=10) for _ in range(5))
+    assert sorted(got) == [0, 1, 2, 3, 5]
+    for i, kps in got.items():
+        assert not isinstance(kps, Exception), (i, kps)
+        assert kps.sequence == i
+        assert_same_keypoints(kps, want)
     answers_good_request(c, references)
+
+
+def test_backoff_is_full_jitter_exponential_and_capped():
+    import random
+
+    from spherefast_service.client import Backoff
+
+    b = Backoff(base=0.01, cap=0.3, rng=random.Random(7))
+    delays = [b.next() for _ in range(2000)]
+    ceilings = [min(0.3, 0.01 * 2 ** min(k, 60)) for k in range(2000)]
+    assert all(0.0 <= d <= top for d, top in zip(delays, ceilings, strict=True))
+    tail = delays[10:]  # at the cap: uniform over [0, 0.3]
+    assert 0.12 < sum(tail) / len(tail) < 0.18 and max(tail) > 0.27 and min(tail) < 0.03
+    assert b.attempts == 2000
 
 
 def test_detector_fault_is_an_internal_error(running, references):
@@ -307,10 +342,51 @@ def test_detector_fault_is_an_internal_error(running, references):
     answers_good_request(c, references)
 
 
-def test_timeout_when_no_service_answers():
-    with client(free_port()) as c:
-        with pytest.raises(DetectTimeoutError, match="no service answered spherefast/front/detect"):
-            c.detect("front", noise_image(SIZE_HW, 0), timeout=0.3)
-        with pytest.raises(DetectTimeoutError):
-            c.info("front", timeout=0.3)
-        assert c.cameras(timeout=0.3) == {}
+def test_no_reachable_service_is_said_quickly_not_after_the_timeout():
+    """Issue 17: nothing listening on the endpoint: the client says so within its
+    discovery window (1 s), not after a 30 s DetectTimeoutError; cameras() does not
+    silently return {}."""
+    port = free_port()
+    with client(port) as c:
+        with pytest.raises(ServiceUnreachableError,
+                           match=rf"no spherefast service is reachable on "
+                                 rf"tcp/127.0.0.1:{port}: none announced itself"):  # fmt: skip
+            c.detect("front", noise_image(SIZE_HW, 0), timeout=30)
+        with pytest.raises(ServiceUnreachableError):
+            c.info("front", timeout=30)
+        with pytest.raises(ServiceUnreachableError):
+            c.cameras(timeout=30)
+    assert issubclass(ServiceUnreachableError, DetectTimeoutError)
+
+
+@pytest.mark.parametrize("name", ["rig/left", "", "fr*nt", "a$b", "../front"])
+def test_camera_names_that_are_not_ids_are_refused_by_the_client(running, name):
+    _, c, _ = running
+    with pytest.raises(BadRequestError, match="camera name"):
+        c.detect(name, noise_image(SIZE_HW, 0), timeout=30)
+    with pytest.raises(BadRequestError, match="camera name"):
+        c.info(name, timeout=30)
+    with pytest.raises(BadRequestError, match="camera name"):
+        c.publish(name, noise_image(SIZE_HW, 0))
+
+
+@pytest.mark.parametrize(
+    ("selector", "code", "match"),
+    [
+        ("spherefast/rig/left/detect", "bad_request", "camera name 'rig/left' contains '/'"),
+        ("spherefast/a/b/c/info", "bad_request", "camera name 'a/b/c' contains '/'"),
+        ("spherefast/detect", "bad_request", "camera name '' is empty"),
+        ("spherefast/side/detect", "unknown_camera", "no camera 'side'"),
+        ("spherefast/si$*/detect", "unknown_camera", "no camera matches"),
+    ],
+)
+def test_every_malformed_camera_query_gets_an_error_reply(running, selector, code, match):
+    """Issue 17 item 11: a raw Zenoh query for 'rig/left' used to get no reply at all."""
+    from spherefast_service.codec import decode_error, encode_raw_frame
+
+    _, c, _ = running
+    replies = list(c._session.get(selector, payload=encode_raw_frame(noise_image(SIZE_HW, 0)),
+                                  timeout=10))  # fmt: skip
+    errors = [decode_error(r.err.payload.to_bytes()) for r in replies if r.err is not None]
+    assert len(replies) == 1 and errors[0][0] == code, replies
+    assert re.search(match, errors[0][1]), errors

@@ -22,7 +22,7 @@ import functools
 import warp as wp
 
 from .frame import FrameParams
-from .sampling import LAYOUTS, RingTable, ring_point, ring_words, sample_point, vec16i
+from .sampling import LAYOUTS, RingTable, ring_words, sample_point, vec16i
 
 _BIG = 1 << 30
 
@@ -191,74 +191,24 @@ def score_kernel(layout: str) -> wp.Kernel:
     return fast_score
 
 
-@wp.func
-def has_run8(m: int, n: int) -> bool:
-    """True when the 8-bit mask ``m`` has ``n`` (4..8) circularly contiguous set bits."""
-    r = m | (m << 8)
-    r = r & (r >> 1)
-    r = r & (r >> 2)
-    r = r & (r >> (n - 4))
-    return (r & 0xFF) != 0
-
-
 @functools.cache
-def even_points_test(layout: str) -> wp.Function:
-    """A conservative test of one pixel on its 8 even ring points: False only where the
-    pixel cannot be a corner (the second stage of the CPU pre-filter).
-
-    ``possible(hi_img, lo_img, ring, x, y, c, t, n)`` reads the 2x2 maxima and minima
-    of each even point's bilinear source pixels (``hi_img[y, x]`` = max of
-    ``img[y..y+1, x..x+1]``; see :mod:`spherefast_warp.prefilter`); ``c`` and ``t`` are
-    the centre and the threshold in intensity units. An arc of ``n`` contiguous points
-    covers ``n // 2`` contiguous even points, each of which must then be possible.
-    """
-    mode = LAYOUTS[layout]
-
-    @wp.func
-    def possible(
-        hi_img: wp.array2d(dtype=wp.uint8),
-        lo_img: wp.array2d(dtype=wp.uint8),
-        ring: RingTable,
-        x: int,
-        y: int,
-        c: int,
-        t: int,
-        n: int,
-    ) -> bool:
-        words = ring_words(wp.static(mode), ring, x, y, hi_img.shape[1])
-        bright = wp.int32(0)
-        dark = wp.int32(0)
-        for k in range(8):
-            q = ring_point(wp.static(mode), ring, words, 2 * k)
-            yy = y + (q[1] >> 8)
-            xx = x + (q[0] >> 8)
-            bright = bright | (int(int(hi_img[yy, xx]) > c + t) << k)
-            dark = dark | (int(int(lo_img[yy, xx]) < c - t) << k)
-        return has_run8(bright, n // 2) or has_run8(dark, n // 2)
-
-    return possible
-
-
-@functools.cache
-def candidate_score_kernel(layout: str, even_stage: bool = True) -> wp.Kernel:
+def candidate_score_kernel(layout: str) -> wp.Kernel:
     """The segment test on the candidates of a pre-filter only (the CPU path).
 
-    ``cand`` holds one byte per pixel (non-zero: test it; the pixel's masks are already
-    applied), read 8 at a time as ``uint64`` words so that runs of rejected pixels cost one
-    load per 8. Thread ``i`` scans image row ``row0 + i``. Scores are written for corners
+    ``cand`` holds one byte per pixel of rows ``row0 ..`` (row i: image row ``row0 + i``;
+    non-zero: test it, the pixel's masks are already applied), read 8 at a time as
+    ``uint64`` words so that runs of rejected pixels cost one load per 8. Thread ``i``
+    scans image row ``row0 + i``. Scores are written for corners
     only (``scores`` is all zero elsewhere: the caller clears what a frame wrote, see
     :func:`~spherefast_warp.kernels.corner_list.clear_scores`); each corner of rows
     ``keep0 .. keep1 - 1`` is appended as (pixel index, arc mask) to ``corners`` at
     ``count[0]``.
     """
     corner = corner_test(layout)
-    possible = even_points_test(layout)
 
     @wp.kernel(enable_backward=False, module="unique")
     def fast_score_candidates(
         img: wp.array2d(dtype=wp.uint8),
-        hi_img: wp.array2d(dtype=wp.uint8),
-        lo_img: wp.array2d(dtype=wp.uint8),
         cand: wp.array2d(dtype=wp.uint64),
         ring: RingTable,
         params: wp.array(dtype=FrameParams),
@@ -273,20 +223,16 @@ def candidate_score_kernel(layout: str, even_stage: bool = True) -> wp.Kernel:
         y = row0 + i
         w = img.shape[1]
         fp = params[0]
-        t = fp.threshold
-        tt = t * 256
+        tt = fp.threshold * 256
         keep = y >= keep0 and y < keep1
         bytes_per_word = 8 + 0 * i  # a run-time bound: the byte loop stays rolled
         for j in range(cand.shape[1]):
-            word = cand[y, j]
+            word = cand[i, j]
             if word == wp.uint64(0):
                 continue
             for b in range(bytes_per_word):
                 if ((word >> wp.uint64(8 * b)) & wp.uint64(255)) != wp.uint64(0):
                     x = 8 * j + b
-                    if wp.static(even_stage):
-                        if not possible(hi_img, lo_img, ring, x, y, int(img[y, x]), t, fp.n):
-                            continue
                     r = corner(img, ring, x, y, fp.n, tt)
                     if r[0] != 0:
                         scores[y, x] = r[0]
