@@ -1,6 +1,10 @@
-"""Service latency and throughput against in-process detect (same as ``spherefast-service bench``).
+"""The service against in-process detect on one machine (same as ``spherefast-service bench``).
 
-Usage: ``python benchmarks/bench_service.py [--sizes 640x480,1440x1440] [--clients 1,4,8]``
+Router + ``serve`` + client processes over loopback, the stream path, and issue 13's
+targets with their measured figures (docs/performance.md, "Service latency and throughput").
+
+Usage: ``python benchmarks/bench_service.py [--device cuda:0] [--sizes 640x480,2048x2048]
+[--clients 1,4,8] [--quick] [--json FILE]``
 """
 
 from __future__ import annotations

@@ -8,10 +8,11 @@ real fisheye frames from ``../shared/datasets`` when present), detector (the def
 fast9 and fast12) and thread count, it checks that the pre-filtered CPU path finds
 exactly the corners of the per-pixel kernel, then times, interleaved round by round so a
 loaded machine slows all three alike: ``SphereFast.detect`` with the pre-filter (the
-default), the same detector with ``cpu_prefilter = False`` (the per-pixel kernel), and
+default), the same detector with ``_cpu_prefilter = False`` (the per-pixel kernel), and
 OpenCV's FAST-9 with NMS at the same threshold on the same image. The table gives the
-medians, the ratio ours / OpenCV (target of issue 18: <= 3) and the share of tested
-pixels the pre-filter passes to the exact test. Speed is never asserted in tests.
+medians, the ratio ours / OpenCV (target of issue 18: <= 3; wall clock, and process CPU
+time, which other loads on the machine disturb less) and the share of tested pixels the
+pre-filter passes to the exact test. Speed is never asserted in tests.
 """
 
 from __future__ import annotations
@@ -42,18 +43,26 @@ TARGET_RATIO = 3.0
 DETECTORS = (("fast9", {}), ("fast12", {"n": 12}))
 
 
-def race(fns: dict[str, Callable[[], Any]], rounds: int, inner: int) -> dict[str, float]:
-    """Median seconds per call of each callable, run in turn within every round."""
-    times: dict[str, list[float]] = {k: [] for k in fns}
+def race(
+    fns: dict[str, Callable[[], Any]], rounds: int, inner: int
+) -> dict[str, tuple[float, float]]:
+    """Median (wall, process CPU) seconds per call of each callable, run in turn within
+    every round. CPU time is the figure a loaded machine disturbs least."""
+    times: dict[str, list[tuple[float, float]]] = {k: [] for k in fns}
     for fn in fns.values():
         fn()
     for _ in range(rounds):
         for name, fn in fns.items():
-            t0 = time.perf_counter()
+            t0, c0 = time.perf_counter(), time.process_time()
             for _ in range(inner):
                 fn()
-            times[name].append((time.perf_counter() - t0) / inner)
-    return {k: float(np.median(v)) for k, v in times.items()}
+            times[name].append(
+                ((time.perf_counter() - t0) / inner, (time.process_time() - c0) / inner)
+            )
+    return {
+        k: (float(np.median([a for a, _ in v])), float(np.median([c for _, c in v])))
+        for k, v in times.items()
+    }
 
 
 def scenes(quick: bool, folder: Path | None) -> list[tuple[str, CameraModel, np.ndarray]]:
@@ -79,9 +88,9 @@ def measure(
     for label, opts in DETECTORS:
         for t in threads:
             det = SphereFast(model, device="cpu", threads=t, **opts)
-            det.cpu_prefilter = False
+            det._cpu_prefilter = False
             old = det.detect(img)
-            det.cpu_prefilter = True
+            det._cpu_prefilter = True
             new = det.detect(img)
             same = bool(
                 np.array_equal(old.pixels, new.pixels)
@@ -98,7 +107,7 @@ def measure(
             tested = int(det.lut.mask.sum())
 
             def run(flag: bool, d: SphereFast = det) -> None:
-                d.cpu_prefilter = flag
+                d._cpu_prefilter = flag
                 d.detect(img)
 
             r = race(
@@ -110,7 +119,7 @@ def measure(
                 rounds,
                 inner,
             )
-            det.cpu_prefilter = True
+            det._cpu_prefilter = True
             det.close()
             rows.append(
                 {
@@ -122,11 +131,14 @@ def measure(
                     "keypoints": len(new),
                     "identical": same,
                     "passed_share": passed / max(tested, 1),
-                    "opencv_s": r["opencv"],
-                    "ours_s": r["ours"],
-                    "per_pixel_s": r["per_pixel"],
-                    "ratio": r["ours"] / r["opencv"],
-                    "per_pixel_ratio": r["per_pixel"] / r["opencv"],
+                    "opencv_s": r["opencv"][0],
+                    "ours_s": r["ours"][0],
+                    "per_pixel_s": r["per_pixel"][0],
+                    "ratio": r["ours"][0] / r["opencv"][0],
+                    "per_pixel_ratio": r["per_pixel"][0] / r["opencv"][0],
+                    "opencv_cpu_s": r["opencv"][1],
+                    "ours_cpu_s": r["ours"][1],
+                    "cpu_ratio": r["ours"][1] / r["opencv"][1],
                 }
             )
             print(_line(rows[-1]), flush=True)
@@ -135,8 +147,9 @@ def measure(
 
 HEADER = (
     "| scene | detector | ring | threads | kps | same corners | pre-filter passes "
-    "| OpenCV ms | ours ms | per-pixel ms | ours/OpenCV | per-pixel/OpenCV | <= 3x |\n"
-    "|---|---|---|---|---|---|---|---|---|---|---|---|---|"
+    "| OpenCV ms | ours ms | per-pixel ms | ours/OpenCV | per-pixel/OpenCV "
+    "| CPU time ours/OpenCV | <= 3x |\n"
+    "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"
 )
 
 
@@ -145,7 +158,7 @@ def _line(r: dict[str, Any]) -> str:
         f"| {r['scene']} | {r['detector']} | {r['ring']} | {r['threads']} | {r['keypoints']} "
         f"| {'yes' if r['identical'] else 'NO'} | {100 * r['passed_share']:.0f}% "
         f"| {r['opencv_s'] * 1e3:.2f} | {r['ours_s'] * 1e3:.2f} | {r['per_pixel_s'] * 1e3:.2f} "
-        f"| {r['ratio']:.1f}x | {r['per_pixel_ratio']:.1f}x "
+        f"| {r['ratio']:.1f}x | {r['per_pixel_ratio']:.1f}x | {r['cpu_ratio']:.1f}x "
         f"| {'met' if r['ratio'] <= TARGET_RATIO else 'missed'} |"
     )
 

@@ -6,6 +6,9 @@ cameras, while one publisher streams frames at ``--fps`` to camera ``front`` and
 subscriber counts the keypoints that come back. A known share of requests is hostile
 (every ``--bad-every``-th a truncated frame, another a frame of the wrong size) so the
 error path runs under load too; those must come back as exactly that many error replies.
+With ``--greedy N`` one more client (one session) keeps N requests in flight on ``front``
+all along (issue 17, item 13: it must not starve the others, whose only error replies
+must still be the hostile frames').
 
 Reported: requests answered / sent, error replies by code, p50 / p99 / max latency of the
 good requests, the service's resident memory over the run (growth after warm-up and the
@@ -14,6 +17,7 @@ the stream's frames published / reaching the service / dropped by it / delivered
 
     python benchmarks/load_test.py                    # 8 clients x 500 requests + 60 fps
     python benchmarks/load_test.py --clients 2 --requests 50 --json load.json
+    python benchmarks/load_test.py --clients 4 --requests 100 --greedy 16   # fair share
 
 Bounded in count and time: every request has a timeout, the run a deadline (``--deadline``).
 """
@@ -165,9 +169,20 @@ class LoadReport:
     rss_slope_bytes_per_request: float = 0.0
     rss_series: list[tuple[int, float]] = field(default_factory=list)
     stream: dict[str, int] = field(default_factory=dict)
+    greedy: dict[str, object] = field(default_factory=dict)
 
     def lines(self) -> list[str]:
         lat = self.latency_ms
+        hog = self.greedy
+        greedy = (
+            [
+                f"greedy client: {hog['in_flight']} in flight on front, answered {hog['ok']}, "
+                f"errors {hog['errors'] or '{}'}; the service's busy replies {hog['busy']} "
+                f"(to queued requests that gave their slot up: {hog['busy_evicted']})"
+            ]
+            if hog
+            else []
+        )
         return [
             f"clients x requests: {self.clients} x {self.requests_per_client}, "
             f"stream {self.fps:g} fps on front, {self.wall_s:.1f} s, "
@@ -188,6 +203,7 @@ class LoadReport:
             "stream frames: published {published}, reached the service {received}, dropped "
             "by the service {dropped_by_service}, lost before it {lost_in_transport}, "
             "keypoints delivered {delivered}".format(**self.stream),
+            *greedy,
         ]
 
 
@@ -205,6 +221,7 @@ def run_load(
     deadline_s: float = 600.0,
     device: str = "cpu",
     workdir: Path | None = None,
+    greedy: int = 0,
 ) -> LoadReport:
     """Run the load against a fresh service subprocess and measure it.
 
@@ -219,6 +236,8 @@ def run_load(
         deadline_s: the whole run's bound; clients stop sending past it.
         device: the service's ``--device``.
         workdir: where calibrations go (default: a temporary folder).
+        greedy: requests one more client (one session, that many threads) keeps in flight
+            on ``front`` while the others run (0: none).
     """
     tmp = tempfile.TemporaryDirectory() if workdir is None else None
     folder = Path(tmp.name) if tmp else Path(workdir)
@@ -227,7 +246,8 @@ def run_load(
         port = free_port()
         with ServeProcess(serve_args(calibs, port, device)) as svc:
             svc.wait_ready()
-            return _drive(svc, port, clients, requests, fps, bad_every, timeout, deadline_s)
+            return _drive(svc, port, clients, requests, fps, bad_every, timeout, deadline_s,
+                          greedy)  # fmt: skip
     finally:
         if tmp:
             tmp.cleanup()
@@ -242,6 +262,7 @@ def _drive(
     bad_every: int,
     timeout: float,
     deadline_s: float,
+    greedy: int = 0,
 ) -> LoadReport:
     report = LoadReport(clients=clients, requests_per_client=requests, fps=fps)
     cams = sorted(DEMO_CAMERAS_HW)
@@ -321,12 +342,29 @@ def _drive(
             tick += period
             stop.wait(max(0.0, tick - time.perf_counter()))  # pacing, not synchronisation
 
-    with DetectorClient(endpoint(port), timeout=timeout) as pub:
+    hogged: collections.Counter[str] = collections.Counter()
+    hog_lock = threading.Lock()
+
+    def hog_loop(hog: DetectorClient) -> None:  # one of the greedy client's threads
+        while not stop.is_set():
+            try:
+                hog.detect("front", payloads["front"][0])
+                code = "ok"
+            except ServiceError as exc:
+                code = exc.code
+            with hog_lock:
+                hogged[code] += 1
+
+    with (
+        DetectorClient(endpoint(port), timeout=timeout) as pub,
+        DetectorClient(endpoint(port), timeout=timeout) as hog,
+    ):
         sub = pub.subscribe("front", lambda kps: delivered.update(["front"]))
         before = pub.info("front")["stats"]
         threads = [threading.Thread(target=sample_memory, daemon=True)]
         if fps > 0:
             threads.append(threading.Thread(target=publish_loop, args=(pub,), daemon=True))
+        threads += [threading.Thread(target=hog_loop, args=(hog,)) for _ in range(greedy)]
         workers = [threading.Thread(target=client_loop, args=(w,)) for w in range(clients)]
         t_start = time.perf_counter()
         for t in threads + workers:
@@ -336,7 +374,7 @@ def _drive(
         report.wall_s = time.perf_counter() - t_start
         stop.set()
         for t in threads:
-            t.join(5)
+            t.join(timeout + 5)
 
         # Results of the last published frames are still on their way: wait (bounded)
         # until every frame the service kept has come back.
@@ -355,6 +393,14 @@ def _drive(
                 break
             time.sleep(0.05)
         sub.close()
+        if greedy:
+            report.greedy = {
+                "in_flight": greedy,
+                "ok": hogged["ok"],
+                "errors": {k: v for k, v in hogged.items() if k != "ok"},
+                "busy": after.get("busy", 0) - before.get("busy", 0),
+                "busy_evicted": after.get("busy.evicted", 0) - before.get("busy.evicted", 0),
+            }
     report.rss_mb["end"] = rss_bytes(svc.pid) / 2**20
 
     outcomes = [results.get_nowait() for _ in range(results.qsize())]
@@ -404,6 +450,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--timeout", type=float, default=10.0, help="per request, seconds")
     p.add_argument("--deadline", type=float, default=600.0, help="whole run, seconds")
     p.add_argument("--device", default="cpu")
+    p.add_argument("--greedy", type=int, default=0, metavar="N",
+                   help="one more client keeping N requests in flight on front")  # fmt: skip
     p.add_argument("--json", metavar="FILE", help="also write the report as JSON")
     args = p.parse_args(argv)
     report = run_load(
@@ -414,6 +462,7 @@ def main(argv: list[str] | None = None) -> int:
         timeout=args.timeout,
         deadline_s=args.deadline,
         device=args.device,
+        greedy=args.greedy,
     )
     print("\n".join(report.lines()))
     if args.json:

@@ -15,7 +15,7 @@ import threading
 from collections.abc import Sequence
 from typing import Any
 
-from spherefast_warp import DetectorConfig
+from spherefast_warp import DetectorConfig, __version__
 from spherefast_warp.subcommands import Subcommand, parse_args, run
 
 from .zenoh_config import MODES
@@ -181,6 +181,7 @@ COMMANDS: dict[str, Subcommand] = {
 def main(argv: Sequence[str] | None = None) -> int:
     """Entry point of ``spherefast-service``."""
     parser = argparse.ArgumentParser(prog="spherefast-service", description=__doc__.splitlines()[0])
+    parser.add_argument("--version", action="version", version=f"%(prog)s {__version__}")
     parser.add_argument("--log-level", default="INFO", help="DEBUG, INFO, WARNING, ERROR")
     args = parse_args(parser, COMMANDS, argv)
     logging.basicConfig(

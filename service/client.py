@@ -34,6 +34,8 @@ from .zenoh_config import MIN_RX_MESSAGE_BYTES, ZenohSettings
 
 log = logging.getLogger("spherefast.client")
 
+_RETRY = {"period_init_ms": 100, "period_max_ms": 500, "period_increase_factor": 2}
+
 
 class ServiceError(Exception):
     """An error reply from the service (or no reply at all).
@@ -61,8 +63,8 @@ class ServiceUnreachableError(DetectTimeoutError):
     """No spherefast service is reachable on the client's endpoints: none has announced
     itself since the client opened (a wrong endpoint, or the service is not running).
 
-    Raised within about :attr:`DetectorClient.discovery_s` of opening, instead of waiting
-    for the whole timeout. A subclass of :class:`DetectTimeoutError`.
+    Raised after :attr:`DetectorClient.discovery_s` (1 s) instead of the whole timeout. A
+    subclass of :class:`DetectTimeoutError`.
     """
 
     code = "unreachable"
@@ -159,7 +161,7 @@ class DetectorClient:
         zenoh_config: a Zenoh JSON5 file (TLS, credentials), passed through unchanged.
         multicast_scouting: None leaves Zenoh's default.
         timeout: default request timeout, seconds.
-        discovery_s: how long after opening to wait for a service to announce itself
+        discovery_s: how long a request waits for a first service to announce itself
             before saying that none is reachable (:class:`ServiceUnreachableError`).
 
     A request refused with ``busy`` (or ``shutting_down``) is retried after a jittered,
@@ -190,10 +192,11 @@ class DetectorClient:
             config_file=zenoh_config,
             multicast_scouting=multicast_scouting,
         )
-        self._session = zenoh.open(settings.to_zenoh())
+        # Retry a lost or refused connection every half second (Zenoh's default backs off
+        # to 4 s): a client started before its service finds it as soon as it is up.
+        self._session = zenoh.open(settings.to_zenoh(defaults={"connect/retry": _RETRY}))
         self.timeout = float(timeout)
         self.discovery_s = float(discovery_s)
-        self._opened = time.monotonic()
         self._seq = itertools.count()
         self._seq_lock = threading.Lock()
         self._publishers: dict[str, zenoh.Publisher] = {}
@@ -230,18 +233,22 @@ class DetectorClient:
         return ", ".join(self.endpoints) or "the Zenoh network (no endpoint given)"
 
     def _require_service(self, deadline: float) -> None:
-        """Return if a service has announced itself since the client opened; wait for
-        one up to :attr:`discovery_s` after opening (and not past ``deadline``).
+        """Return if a service has announced itself since the client opened (it may be
+        restarting now); else wait for one up to :attr:`discovery_s` (not past
+        ``deadline``).
 
         Raises:
             ServiceUnreachableError: none did.
         """
-        wait = min(self._opened + self.discovery_s, deadline) - time.monotonic()
-        if self._seen_service.is_set() or self._seen_service.wait(max(0.0, wait)):
+        wait = max(0.0, min(self.discovery_s, deadline - time.monotonic()))
+        if self._seen_service.is_set() or self._seen_service.wait(wait):
             return
+        nodes = len(self._session.info.peers_zid()) + len(self._session.info.routers_zid())
+        where = (f"connected to {nodes} Zenoh node(s), none of them a spherefast service"
+                 if nodes else "nothing answers there")  # fmt: skip
         raise ServiceUnreachableError(
-            f"no spherefast service is reachable on {self._where()}: none announced itself "
-            f"(liveliness {liveliness_key('*')}) within {self.discovery_s:g} s of connecting"
+            f"no spherefast service is reachable on {self._where()}: {where} (no liveliness "
+            f"token {liveliness_key('*')} within {wait:g} s)"
         )
 
     def _query(self, selector: Any, what: str, timeout: float, **get: Any) -> Any:
@@ -431,8 +438,7 @@ class DetectorClient:
     def services(self, *, timeout: float = 1.0) -> list[str]:
         """Instance names of the services whose liveliness token is up (waiting up to the
         discovery window after opening for the first to show)."""
-        wait = min(self._opened + self.discovery_s - time.monotonic(), timeout)
-        self._seen_service.wait(max(0.0, wait))
+        self._seen_service.wait(min(self.discovery_s, timeout))
         replies = self._session.liveliness().get(liveliness_key("*"), timeout=timeout)
         found = {str(r.ok.key_expr).rsplit("/", 1)[1] for r in replies if r.ok is not None}
         # A liveliness get just after the subscriber's declaration may come back empty

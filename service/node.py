@@ -155,6 +155,8 @@ class DetectionService:
         self._was_announced: dict[str, str] = {}
         self._announce_lock = threading.Lock()
         self._oversize: collections.Counter[str] = collections.Counter()
+        #: Catch-all error replies, by the camera name asked for (tests and debugging).
+        self.unserved: collections.Counter[str] = collections.Counter()
         self._record_error: OSError | None = None
         self._unrecorded = 0
         self._last_record_log = -float("inf")
@@ -443,6 +445,7 @@ class DetectionService:
                 code = ErrorCode.UNKNOWN_CAMERA
                 text = (f"no camera {name!r} on this network (announced: "
                         f"{sorted(known) or 'none'})")  # fmt: skip
+            self.unserved[name] += 1
             self._to_control(query, code, text)
 
         return callback

@@ -151,22 +151,36 @@ class _StickyErrors:
 
 
 def _salvage(path: str, offset: int, profile: str) -> None:
-    """Cut ``path`` back to ``offset`` (the end of its last successful flush) and end it
-    there with a footer and no summary: a valid MCAP that every reader reads to the end.
-    Cutting frees the torn bytes, so the few bytes of the footer fit on a full disk."""
+    """End ``path`` after its last complete record and add a footer (no summary): a valid
+    MCAP that every reader reads to the end. The scan starts at ``offset`` (the end of the
+    last successful flush, a record boundary), so it reads at most a flush interval's
+    worth. Cutting frees the torn bytes, so the footer fits on a full disk."""
     from mcap.data_stream import RecordBuilder
     from mcap.records import DataEnd, Footer, Header
+    from mcap.stream_reader import StreamReader
 
     magic = b"\x89MCAP0\r\n"
-    b = RecordBuilder()
-    if offset == 0:  # nothing reached the disk: an empty recording
-        Header(profile=profile, library="spherefast").write(b)
-    DataEnd(data_section_crc=0).write(b)
-    Footer(summary_start=0, summary_offset_start=0, summary_crc=0).write(b)
     with open(path, "r+b") as fh:
-        fh.truncate(offset)
+        size = os.fstat(fh.fileno()).st_size
         fh.seek(offset)
-        fh.write((magic if offset == 0 else b"") + b.end() + magic)
+        end = offset
+        try:
+            records = StreamReader(fh, skip_magic=offset > 0, emit_chunks=True,
+                                   record_size_limit=max(1, size)).records  # fmt: skip
+            for rec in records:
+                if isinstance(rec, (DataEnd, Footer)):
+                    break
+                end = fh.tell()
+        except Exception:  # the torn record: everything before it is kept
+            pass
+        b = RecordBuilder()
+        if end == 0:  # not even the header reached the disk: an empty recording
+            Header(profile=profile, library="spherefast").write(b)
+        DataEnd(data_section_crc=0).write(b)
+        Footer(summary_start=0, summary_offset_start=0, summary_crc=0).write(b)
+        fh.truncate(end)
+        fh.seek(end)
+        fh.write((magic if end == 0 else b"") + b.end() + magic)
 
 
 def annotations_message(
@@ -465,11 +479,13 @@ class KeypointRecorder:
             try:
                 self._finalizer()
             except OSError as exc:
-                _salvage(self._target, self._good_offset, "ros2" if self._ros2 else "")
-                raise RecorderError(
-                    f"writing {self._target} failed: {exc.strerror or exc}; it was cut back to "
-                    f"its last flush ({self._good_offset} bytes) and finalised there"
-                ) from exc
+                try:
+                    _salvage(self._target, self._good_offset, "ros2" if self._ros2 else "")
+                    done = "it ends after its last complete record, finalised there"
+                except OSError as again:  # still no room: readable front to back as it is
+                    done = f"it could not be finalised ({again.strerror})"
+                raise RecorderError(f"writing {self._target} failed: {exc.strerror or exc}; "
+                                    f"{done}") from exc  # fmt: skip
             if self._atomic:
                 os.replace(self._target, self.path)
 

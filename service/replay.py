@@ -5,6 +5,12 @@ Each image message becomes a frame payload (:mod:`spherefast_service.codec`) on
 possible with ``--max-rate``). A service started with ``--record`` then logs its
 results to MCAP: the "frames from MCAP recordings" path of the service.
 
+The stream path keeps only the newest frames when the service falls behind, so replay
+listens on ``spherefast/<camera>/keypoints`` and says how many of the frames it sent came
+back as results and how many the service dropped. With ``--wait`` it sends each frame
+only once the result of the previous one is back: nothing is dropped, at the service's
+pace (and no faster than ``--rate``).
+
 Frames travel as compactly as they were recorded: Foxglove protobuf images byte for
 byte; ROS 2 JPEG/PNG ``CompressedImage`` as a ``foxglove.CompressedImage`` around the
 same bytes; everything else as a ``foxglove.RawImage`` of the decoded pixels (mono8/bgr8).
@@ -17,7 +23,7 @@ import re
 import sys
 import threading
 import time
-from collections import Counter
+from collections import Counter, defaultdict
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any, TextIO
@@ -25,8 +31,15 @@ from typing import Any, TextIO
 import zenoh
 from foxglove_schemas_protobuf.CompressedImage_pb2 import CompressedImage
 
-from .codec import COMPRESSED_SCHEMA, RAW_SCHEMA, encode_raw_frame, wrap_frame_message
-from .keys import key
+from .codec import (
+    COMPRESSED_SCHEMA,
+    RAW_SCHEMA,
+    CodecError,
+    decode_keypoints,
+    encode_raw_frame,
+    wrap_frame_message,
+)
+from .keys import camera_id_problem, key
 from .mcap_input import ImageMessage, McapImageReader, McapInputError
 from .zenoh_config import ConfigError, ZenohSettings
 
@@ -76,13 +89,95 @@ def frame_payload(msg: ImageMessage, sequence: int) -> bytes:
 
 @dataclass
 class ReplaySummary:
-    """What a replay sent."""
+    """What a replay sent, and what came back.
+
+    Attributes:
+        published: frames sent, by camera.
+        answered: of them, frames whose keypoints came back (matched by sequence).
+        skipped: image messages not sent, by reason.
+        tracked: whether results were listened for (``answered`` means something).
+    """
 
     published: Counter = field(default_factory=Counter)
+    answered: Counter = field(default_factory=Counter)
     skipped: Counter = field(default_factory=Counter)
     elapsed_s: float = 0.0
     complete: bool = True
     detail: str = ""
+    tracked: bool = True
+
+    @property
+    def unanswered(self) -> Counter:
+        """Frames sent with no result back (the service dropped them), by camera."""
+        return Counter({c: n - self.answered[c] for c, n in self.published.items()
+                        if n > self.answered[c]})  # fmt: skip
+
+    def lines(self) -> list[str]:
+        """What to tell the user."""
+        sent = ", ".join(f"{c}: {n}" for c, n in sorted(self.published.items())) or "nothing"
+        out = [f"sent {sum(self.published.values())} frames in {self.elapsed_s:.2f} s "
+               f"({sent}); {self.detail}"]  # fmt: skip
+        if self.skipped:
+            out.append(f"skipped {dict(self.skipped)}")
+        if not self.tracked or not self.published:
+            return out
+        lost = self.unanswered
+        if not lost:
+            out.append(f"the service answered all {sum(self.answered.values())} frames")
+        elif not self.answered:
+            out.append("no result came back: is the service running, and may this session "
+                       "subscribe to spherefast/<camera>/keypoints?")  # fmt: skip
+        else:
+            by_cam = ", ".join(f"{c}: {n}" for c, n in sorted(lost.items()))
+            out.append(f"the service answered {sum(self.answered.values())}; "
+                       f"{sum(lost.values())} frames got no result ({by_cam}): it keeps only "
+                       "its newest frames when it falls behind (stream_queue); replay --wait "
+                       "sends each frame once the previous one is answered")  # fmt: skip
+        return out
+
+
+class _Results:
+    """Sequences of the keypoints that came back, by camera (Zenoh callbacks fill it)."""
+
+    def __init__(self) -> None:
+        self._cond = threading.Condition()
+        self._seen: dict[str, set[int]] = defaultdict(set)
+        self._last = time.monotonic()
+
+    def callback(self, camera: str) -> Callable[[Any], None]:
+        def on_sample(sample: Any) -> None:
+            try:
+                seq = decode_keypoints(sample.payload.to_bytes()).sequence
+            except CodecError:
+                return
+            with self._cond:
+                self._seen[camera].add(seq)
+                self._last = time.monotonic()
+                self._cond.notify_all()
+
+        return on_sample
+
+    def wait_for(self, camera: str, seq: int, timeout: float) -> bool:
+        """Wait until the result of frame ``seq`` is back; False after ``timeout``."""
+        with self._cond:
+            return self._cond.wait_for(lambda: seq in self._seen[camera], timeout)
+
+    def drain(self, sent: Counter, quiet_s: float) -> None:
+        """Wait until every sent frame's result is back, or none came for ``quiet_s``."""
+        with self._cond:
+            self._last = max(self._last, time.monotonic())
+            while not self._all_back(sent):
+                left = self._last + quiet_s - time.monotonic()
+                if left <= 0:
+                    return
+                self._cond.wait(left)
+
+    def _all_back(self, sent: Counter) -> bool:
+        return all(self.count(c, n) == n for c, n in sent.items())
+
+    def count(self, camera: str, sent: int) -> int:
+        """Results back for frames ``0 .. sent - 1`` of ``camera``."""
+        return sum(1 for s in self._seen[camera] if 0 <= s < sent)
 
 
 def run_replay(
@@ -93,6 +188,10 @@ def run_replay(
     topics: list[str] | None = None,
     cameras: dict[str, str] | None = None,
     wait_s: float = 5.0,
+    wait_results: bool = False,
+    result_timeout_s: float = 10.0,
+    drain_s: float = 2.0,
+    track_results: bool = True,
     clock: Callable[[], float] = time.monotonic,
     sleep: Callable[[float], None] = time.sleep,
     log: TextIO | None = sys.stderr,
@@ -107,52 +206,80 @@ def run_replay(
         cameras: topic -> camera id overrides (default: :func:`camera_name`).
         wait_s: wait up to this long for a subscriber (the service) on each camera's key
             before its first frame; 0 does not wait.
+        wait_results: send each frame only once the previous frame's result is back
+            (nothing dropped); no faster than ``rate``.
+        result_timeout_s: with ``wait_results``, how long to wait for one result before
+            counting the frame as unanswered and going on.
+        drain_s: at the end, wait for outstanding results until none came for this long.
+        track_results: listen for results at all (``summary.answered``).
         clock, sleep: time sources (injectable for tests).
         log: where to say what is sent (None: silent).
 
     Raises:
-        ReplayError: not an MCAP file, a non-positive rate, or two topics on one camera.
+        ReplayError: not an MCAP file, a non-positive rate, a camera name that is not a
+            camera id, or two topics on one camera.
     """
     if rate is not None and not rate > 0:
         raise ReplayError(f"--rate must be positive, got {rate}")
+    for topic, name in (cameras or {}).items():
+        if (problem := camera_id_problem(name)) is not None:
+            raise ReplayError(f"--camera {topic}={name}: the camera name {problem}")
     try:
         reader = McapImageReader(path, topics=topics)
     except McapInputError as exc:
         raise ReplayError(str(exc)) from exc
     cameras = dict(cameras or {})
     pubs: dict[str, Any] = {}
+    subs: list[Any] = []
+    results = _Results()
     owner: dict[str, str] = {}
-    summary = ReplaySummary()
+    summary = ReplaySummary(tracked=track_results)
     seq: Counter = Counter()
     t0_log: int | None = None
     t0_wall = clock()
-    for msg in reader:
-        assert isinstance(msg, ImageMessage)
-        if msg.skip_reason is not None:
-            summary.skipped[msg.skip_reason] += 1
-            continue
-        cam = cameras.get(msg.topic) or camera_name(msg.topic)
-        if owner.setdefault(cam, msg.topic) != msg.topic:
-            raise ReplayError(f"topics {owner[cam]} and {msg.topic} both map to camera {cam!r};"
-                              " pass --camera TOPIC=NAME")  # fmt: skip
-        if cam not in pubs:
-            pubs[cam] = _publisher(session, cam, wait_s, log)
-            if log is not None:
-                print(f"{msg.topic} -> {key(cam, 'image')}", file=log)
-        if rate is not None:
-            if t0_log is None:
-                t0_log, t0_wall = msg.log_time_ns, clock()
-            delay = t0_wall + (msg.log_time_ns - t0_log) / 1e9 / rate - clock()
-            if delay > 0:
-                sleep(delay)
-        pubs[cam].put(frame_payload(msg, seq[cam]))
-        seq[cam] += 1
-        summary.published[cam] += 1
-    summary.elapsed_s = clock() - t0_wall
-    summary.complete = reader.report.complete and not reader.report.skipped_chunks
-    summary.detail = reader.report.describe()
-    for pub in pubs.values():
-        pub.undeclare()
+    warned = False
+    try:
+        for msg in reader:
+            assert isinstance(msg, ImageMessage)
+            if msg.skip_reason is not None:
+                summary.skipped[msg.skip_reason] += 1
+                continue
+            cam = cameras.get(msg.topic) or camera_name(msg.topic)
+            if owner.setdefault(cam, msg.topic) != msg.topic:
+                raise ReplayError(f"topics {owner[cam]} and {msg.topic} both map to camera "
+                                  f"{cam!r}; pass --camera TOPIC=NAME")  # fmt: skip
+            if cam not in pubs:
+                if track_results:  # before the first frame, so no result is missed
+                    subs.append(session.declare_subscriber(key(cam, "keypoints"),
+                                                           results.callback(cam)))  # fmt: skip
+                pubs[cam] = _publisher(session, cam, wait_s, log)
+                if log is not None:
+                    print(f"{msg.topic} -> {key(cam, 'image')}", file=log)
+            if rate is not None:
+                if t0_log is None:
+                    t0_log, t0_wall = msg.log_time_ns, clock()
+                delay = t0_wall + (msg.log_time_ns - t0_log) / 1e9 / rate - clock()
+                if delay > 0:
+                    sleep(delay)
+            pubs[cam].put(frame_payload(msg, seq[cam]))
+            if wait_results and track_results:
+                if not results.wait_for(cam, seq[cam], result_timeout_s) and not warned:
+                    warned = True
+                    if log is not None:
+                        print(f"no result for frame {seq[cam]} of {cam} within "
+                              f"{result_timeout_s:g} s; going on", file=log)  # fmt: skip
+            seq[cam] += 1
+            summary.published[cam] += 1
+        if track_results:
+            results.drain(summary.published, 0.0 if wait_results else drain_s)
+    finally:
+        summary.elapsed_s = clock() - t0_wall
+        summary.complete = reader.report.complete and not reader.report.skipped_chunks
+        summary.detail = reader.report.describe()
+        for c, n in summary.published.items():
+            summary.answered[c] = results.count(c, n)
+        for obj in [*pubs.values(), *subs]:
+            obj.undeclare()
     return summary
 
 
@@ -203,15 +330,30 @@ def add_replay_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--zenoh-config", default=None, help="Zenoh JSON5 file (TLS, auth)")
     p.add_argument(
         "--wait",
+        action="store_true",
+        help="send each frame only once the service's result for the previous one is back "
+        "(nothing dropped; no faster than --rate)",
+    )
+    p.add_argument(
+        "--result-timeout",
+        type=float,
+        default=10.0,
+        metavar="SECONDS",
+        help="with --wait: how long to wait for one result before going on (default 10)",
+    )
+    p.add_argument(
+        "--subscriber-timeout",
         type=float,
         default=5.0,
+        metavar="SECONDS",
         help="seconds to wait for the service to subscribe (default 5)",
     )
     p.add_argument("--quiet", action="store_true", help="print nothing but errors")
 
 
 def replay_main(args: argparse.Namespace) -> int:
-    """Run ``replay`` from parsed arguments; 0 ok, 1 damaged input, 2 bad arguments."""
+    """Run ``replay`` from parsed arguments; 0 ok, 1 damaged input, 2 bad arguments,
+    3 with ``--wait``: some frame got no result within ``--result-timeout``."""
     log = None if args.quiet else sys.stderr
     try:
         cams = dict(c.split("=", 1) for c in args.camera if "=" in c)
@@ -222,17 +364,19 @@ def replay_main(args: argparse.Namespace) -> int:
                                  multicast_scouting=False)  # fmt: skip
         with zenoh.open(settings.to_zenoh()) as session:
             summary = run_replay(args.input, session, rate=None if args.max_rate else args.rate,
-                                 topics=args.topics, cameras=cams, wait_s=args.wait,
-                                 log=log)  # fmt: skip
+                                 topics=args.topics, cameras=cams,
+                                 wait_s=args.subscriber_timeout, wait_results=args.wait,
+                                 result_timeout_s=args.result_timeout, log=log)  # fmt: skip
     except (ReplayError, ConfigError, zenoh.ZError) as exc:
         print(f"spherefast-service replay: error: {exc}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
         return 130
+    lines = summary.lines()
     if log is not None:
-        sent = ", ".join(f"{c}: {n}" for c, n in sorted(summary.published.items())) or "nothing"
-        print(f"sent {sum(summary.published.values())} frames in {summary.elapsed_s:.2f} s "
-              f"({sent}); {summary.detail}", file=log)  # fmt: skip
-        if summary.skipped:
-            print(f"skipped {dict(summary.skipped)}", file=log)
-    return 0 if summary.complete else 1
+        print("\n".join(lines), file=log)
+    elif summary.tracked and summary.unanswered:  # --quiet still says what was lost
+        print(f"spherefast-service replay: {lines[-1]}", file=sys.stderr)
+    if not summary.complete:
+        return 1
+    return 3 if args.wait and summary.unanswered else 0

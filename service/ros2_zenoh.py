@@ -368,13 +368,13 @@ class Ros2Publisher:
 
     def wait_for_subscribers(self, timeout: float) -> bool:
         """Block until a subscriber on this topic is known (True) or ``timeout`` s pass."""
-        if self._publisher.matching_status.matching:
+        if self._matching():
             return True
         changes: queue.Queue[bool] = queue.Queue()
         listener = self._publisher.declare_matching_listener(lambda st: changes.put(st.matching))
         try:
             deadline = time.monotonic() + timeout
-            while not self._publisher.matching_status.matching:
+            while not self._matching():
                 left = deadline - time.monotonic()
                 if left <= 0:
                     return False
@@ -385,6 +385,10 @@ class Ros2Publisher:
             return True
         finally:
             listener.undeclare()
+
+    def _matching(self) -> bool:
+        status: Any = self._publisher.matching_status  # a MatchingStatus (stubs say bool)
+        return bool(status.matching)
 
     def close(self) -> None:
         self._token.undeclare()

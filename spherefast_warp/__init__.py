@@ -1,5 +1,7 @@
 """spherefast: FAST corners on the sphere for fisheye and omnidirectional cameras."""
 
+import importlib.metadata as _metadata
+
 from .camera import CameraModel, EquidistantModel, OCamModel
 from .config import DetectorConfig
 from .detector import DEFAULT_RING, SphereFast
@@ -33,4 +35,7 @@ __all__ = [
     "ParameterError",
     "SphereFastError",
 ]
-__version__ = "0.1.0"
+try:  # one source of truth: the installed distribution's metadata (pyproject.toml)
+    __version__ = _metadata.version("spherefast")
+except _metadata.PackageNotFoundError:  # a source tree used without installing it
+    __version__ = "0+unknown"

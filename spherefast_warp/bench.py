@@ -7,6 +7,10 @@ warm-up (kernels only, and end to end: host image in, keypoints out), the keypoi
 found, and OpenCV's planar FAST-9 (the detector users would otherwise pick) on the same
 image, with the ratio ours / OpenCV. On CUDA it adds the host-to-device copy time of the
 frame and the throughput of :meth:`SphereFast.detect_batch`.
+
+``--quick`` measures only the default detector of each arc length (``ring="auto"`` at
+n = 9 and 12: the lens-shaped ring and the wider circle) on one VGA scene. Each row
+announces itself on stderr as ``[i of N] ...``; the table goes to stdout.
 """
 
 from __future__ import annotations
@@ -16,6 +20,7 @@ import functools
 import json
 import os
 import platform
+import sys
 import time
 from collections.abc import Callable
 from pathlib import Path
@@ -31,6 +36,7 @@ from .config import DetectorConfig
 from .detector import SphereFast
 from .evaluation.datasets import shared_datasets_dir
 from .ring import build_lut
+from .ring.cache_cli import format_size
 
 #: Real images (name, calibration, image) under the shared data sets, when present.
 REAL = [
@@ -39,6 +45,27 @@ REAL = [
     ("real 1440x1440 Kodak 235deg (OCam)", "kodak-pixpro-sp360/calib_results_kodak.txt",
      "kodak-pixpro-sp360/images/image2.jpg"),
 ]  # fmt: skip
+
+#: The sweep of a full run and of ``--quick``; a flag given on the command line beats both.
+#: ``--help`` quotes their times on the 2-core sandbox (Intel Xeon, load 3-6 from other jobs,
+#: 2026-12-15, --device cpu): full 4 min 16 s (its scenes rendered anew, Warp's kernels
+#: already compiled); quick 1.4-5.5 s, 14 s with Warp's kernel cache empty.
+FULL: dict[str, Any] = {
+    "sizes": ["640x480", "1440x1440", "2048x2048"],
+    "rings": ["auto", "circle", "constant"],
+    "arcs": [9, 12],
+    "repeat": 50,
+    "batch": 32,
+    "real": True,
+}
+QUICK: dict[str, Any] = {
+    "sizes": ["640x480"],
+    "rings": ["auto"],
+    "arcs": [9, 12],
+    "repeat": 10,
+    "batch": 4,
+    "real": False,
+}
 
 
 def _median_time(fn: Callable[[], Any], repeat: int, warmup: int = 3) -> float:
@@ -71,19 +98,31 @@ def synthetic_scene(size_hw: tuple[int, int], folder: Path | None) -> np.ndarray
     return view.image
 
 
-def scenes(sizes: list[tuple[int, int]], real: bool, folder: Path | None):
-    out: list[tuple[str, CameraModel, np.ndarray]] = []
+#: A scene: its name and a function that loads (or renders) its camera model and image.
+Scene = tuple[str, Callable[[], tuple[CameraModel, np.ndarray]]]
+
+
+def scenes(sizes: list[tuple[int, int]], real: bool, folder: Path | None) -> list[Scene]:
+    """The real images found (read now) and the synthetic rooms (rendered when loaded)."""
+    out: list[Scene] = []
     shared = shared_datasets_dir() if real else None
     for name, calib, image in REAL if shared is not None else ():
         assert shared is not None
         img = cv2.imread(str(shared / image), cv2.IMREAD_GRAYSCALE)
         if img is not None:
-            out.append((name, load(shared / calib), img))
+            out.append((name, functools.partial(_real, shared / calib, img)))
     for h, w in sizes:
-        model = EquidistantModel.from_fov(190.0, size_hw=(h, w))
-        out.append((f"synthetic {w}x{h} room (equidistant 190deg)", model,
-                    synthetic_scene((h, w), folder)))  # fmt: skip
+        out.append((f"synthetic {w}x{h} room (equidistant 190deg)",
+                    functools.partial(_synthetic, (h, w), folder)))  # fmt: skip
     return out
+
+
+def _real(calib: Path, img: np.ndarray) -> tuple[CameraModel, np.ndarray]:
+    return load(calib), img
+
+
+def _synthetic(size_hw: tuple[int, int], folder: Path | None) -> tuple[CameraModel, np.ndarray]:
+    return EquidistantModel.from_fov(190.0, size_hw=size_hw), synthetic_scene(size_hw, folder)
 
 
 def _opencv_time(img: np.ndarray, t: int, repeat: int) -> tuple[float, int]:
@@ -132,7 +171,9 @@ def _h2d_time(device: str, img: np.ndarray, repeat: int) -> float:
 
 
 def bench_one(name: str, model: CameraModel, img: np.ndarray, a: argparse.Namespace,
-              device: str) -> list[dict[str, Any]]:  # fmt: skip
+              device: str, progress: Callable[[str], None] = lambda _: None,
+              ) -> list[dict[str, Any]]:  # fmt: skip
+    """One row per ring and n on one image; ``progress`` is told of each row before it."""
     rows = []
     h, w = img.shape
     base = DetectorConfig.from_args(a)
@@ -142,6 +183,7 @@ def bench_one(name: str, model: CameraModel, img: np.ndarray, a: argparse.Namesp
     for ring_layout in a.rings:
         ring_name, _, layout = ring_layout.partition(":")
         for n in a.arcs:
+            progress(f"{name}: ring {ring_layout}, n={n}")
             cfg = base.replace(ring=ring_name, n=n, layout=layout or base.layout)
             spec = cfg.ring_spec()  # "auto": the ring and radius the detector picks for n
             if spec not in luts:
@@ -174,8 +216,28 @@ def bench_one(name: str, model: CameraModel, img: np.ndarray, a: argparse.Namesp
     return rows
 
 
+def _num(x: float | None, digits: int = 3) -> str:
+    """A number for people: ``digits`` significant digits (``3.62``, ``17.6``), whole
+    numbers from ``10**digits`` up (``2048``), ``1.8e-04`` below 0.001, ``n/a`` for None
+    or NaN.
+
+    Example:
+        >>> [_num(v) for v in (3.61865234375, 17.619, 0.000177, 12.0, 2048.4, 0.0)]
+        ['3.62', '17.6', '1.8e-04', '12.0', '2048', '0']
+    """
+    if x is None or not np.isfinite(x):
+        return "n/a"
+    if x == 0:
+        return "0"
+    mag = abs(x)
+    if mag < 1e-3:
+        return f"{x:.1e}"
+    decimals = max(0, digits - 1 - int(np.floor(np.log10(mag))))
+    return f"{x:.{decimals}f}"
+
+
 def _fmt(rows: list[dict[str, Any]], device: str) -> str:
-    cols = ["size", "ring", "layout", "n", "build s", "LUT B/px", "LUT KB", "kernel ms",
+    cols = ["size", "ring", "layout", "n", "build s", "LUT B/px", "LUT", "kernel ms",
             "detect ms", "kps", "OpenCV ms", "ours/OCV"]  # fmt: skip
     if device != "cpu":
         cols += ["H2D ms", "det/H2D", "batch fps"]
@@ -185,13 +247,13 @@ def _fmt(rows: list[dict[str, Any]], device: str) -> str:
         if r["image"] != last:
             lines.append(f"| **{r['image']}** |" + " |" * (len(cols) - 1))
             last = r["image"]
-        vals = [r["size"], r["ring"], r["layout"], str(r["n"]), f"{r['lut_build_s']:.2f}",
-                f"{r['lut_bytes_per_px']:.3g}", f"{r['lut_bytes'] / 1024:.1f}",
-                f"{r['kernel_s'] * 1e3:.3f}", f"{r['detect_s'] * 1e3:.3f}", str(r["keypoints"]),
-                f"{r['opencv_s'] * 1e3:.3f}", f"{r['ratio']:.2f}"]  # fmt: skip
+        vals = [r["size"], r["ring"], r["layout"], str(r["n"]), _num(r["lut_build_s"], 2),
+                _num(r["lut_bytes_per_px"], 2), format_size(r["lut_bytes"]),
+                _num(r["kernel_s"] * 1e3), _num(r["detect_s"] * 1e3), str(r["keypoints"]),
+                _num(r["opencv_s"] * 1e3), _num(r["ratio"])]  # fmt: skip
         if device != "cpu":
-            vals += [f"{r['h2d_s'] * 1e3:.3f}", f"{r['detect_s'] / r['h2d_s']:.2f}",
-                     f"{r.get('batch_fps', float('nan')):.0f}"]  # fmt: skip
+            vals += [_num(r["h2d_s"] * 1e3), _num(r["detect_s"] / r["h2d_s"]),
+                     _num(r.get("batch_fps"), 4)]  # fmt: skip
         lines.append("| " + " | ".join(vals) + " |")
     return "\n".join(lines)
 
@@ -221,35 +283,87 @@ def _size(text: str) -> tuple[int, int]:
 def add_arguments(p: argparse.ArgumentParser) -> None:
     """Flags of ``spherefast bench``: the detector's, then the sweep over rings and n."""
     p.conflict_handler = "resolve"  # the sweep's --ring/--rings and --n replace the detector's
+    p.description = (
+        "Speed and LUT memory against OpenCV FAST: one table row per image, ring and n. "
+        "On a 2-core CPU shared with other jobs (this project's sandbox) the full CPU "
+        "sweep takes about 4 to 5 minutes and --quick about 5 s (15 s on a first run, "
+        "which also compiles Warp's kernels). Progress goes to stderr, the table to stdout."
+    )
     p.add_argument("--device", default=None, help="cpu or cuda:0 (default: CUDA if present)")
+    p.add_argument("--quick", action="store_true",
+                   help=f"a smoke run: the default detector (ring {QUICK['rings'][0]}) at n "
+                        f"{' and '.join(map(str, QUICK['arcs']))} on one {QUICK['sizes'][0]} "
+                        f"scene, {QUICK['repeat']} repeats, no real images; flags given beat "
+                        "it")  # fmt: skip
     DetectorConfig.add_arguments(p, title="detector (every measured configuration)")
-    sweep = p.add_argument_group("sweep (one row per ring and n)")
-    sweep.add_argument("--rings", "--ring", nargs="+", dest="rings", metavar="RING[:LAYOUT]",
-                       default=["auto", "circle", "constant"],
+    group = p.add_argument_group("sweep (one row per ring and n)")
+    group.add_argument("--rings", "--ring", nargs="+", dest="rings", metavar="RING[:LAYOUT]",
                        help="rings, e.g. auto shape constant:radial "
-                            "[default: auto circle constant]")  # fmt: skip
-    sweep.add_argument("--n", nargs="+", type=int, dest="arcs", metavar="N", default=[9, 12],
-                       help="arc lengths [default: 9 12]")  # fmt: skip
-    p.add_argument("--sizes", nargs="*", default=["640x480", "1440x1440", "2048x2048"],
-                   help="synthetic scene sizes WxH")  # fmt: skip
-    p.add_argument("--repeat", type=int, default=50, help="timed runs per figure (median)")
-    p.add_argument("--batch", type=int, default=32, help="frames for detect_batch (CUDA)")
-    p.add_argument("--no-real", action="store_true", help="skip the shared real images")
-    p.add_argument("--scene-dir", default=None, help="cache of rendered scenes (PNG)")
+                            f"{_default('rings')}")  # fmt: skip
+    group.add_argument("--n", nargs="+", type=int, dest="arcs", metavar="N",
+                       help=f"arc lengths {_default('arcs')}")  # fmt: skip
+    p.add_argument("--sizes", nargs="*", metavar="WxH",
+                   help=f"synthetic scene sizes {_default('sizes')}")  # fmt: skip
+    p.add_argument("--repeat", type=int, metavar="R",
+                   help=f"timed runs per figure (median) {_default('repeat')}")  # fmt: skip
+    p.add_argument("--batch", type=int, metavar="B",
+                   help=f"frames for detect_batch (CUDA) {_default('batch')}")  # fmt: skip
+    p.add_argument("--real", action=argparse.BooleanOptionalAction, default=None,
+                   help="also the real images of the shared data sets, when present "
+                        f"{_default('real')}")  # fmt: skip
+    p.add_argument(
+        "--scene-dir",
+        default=None,
+        help="cache of rendered scenes (PNG) [default: ~/.cache/spherefast/scenes]",
+    )
     p.add_argument("--json", help="write every figure and the machine here")
+
+
+def _default(name: str) -> str:
+    def text(v: Any) -> str:
+        if isinstance(v, bool):
+            return "yes" if v else "no"
+        return " ".join(map(str, v)) if isinstance(v, list) else str(v)
+
+    return f"[default: {text(FULL[name])}; --quick: {text(QUICK[name])}]"
+
+
+def sweep(a: argparse.Namespace) -> argparse.Namespace:
+    """``a`` with every sweep flag not given filled from :data:`QUICK` or :data:`FULL`."""
+    table = QUICK if a.quick else FULL
+    return argparse.Namespace(
+        **{**vars(a), **{k: v for k, v in table.items() if getattr(a, k, None) is None}}
+    )
+
+
+def _clock(t0: float) -> str:
+    """Minutes:seconds since ``time.monotonic()`` was ``t0``."""
+    s = int(time.monotonic() - t0)
+    return f"{s // 60}:{s % 60:02d}"
 
 
 def run(a: argparse.Namespace) -> int:
     from .device import resolve_device
 
+    a = sweep(a)
     device = resolve_device(a.device)
     folder = Path(a.scene_dir) if a.scene_dir else Path.home() / ".cache" / "spherefast" / "scenes"
+    todo = scenes([_size(s) for s in a.sizes], a.real, folder)
+    total, done, t0 = len(todo) * len(a.rings) * len(a.arcs), 0, time.monotonic()
+
+    def progress(what: str) -> None:
+        nonlocal done
+        done += 1
+        print(f"[{done} of {total}] {what} ({_clock(t0)} elapsed)", file=sys.stderr, flush=True)
+
     rows: list[dict[str, Any]] = []
-    for name, model, img in scenes([_size(s) for s in a.sizes], not a.no_real, folder):
-        rows.extend(bench_one(name, model, img, a, device))
+    for name, scene in todo:
+        model, img = scene()
+        rows.extend(bench_one(name, model, img, a, device, progress))
+    print(f"bench: {len(rows)} rows in {_clock(t0)}", file=sys.stderr)
     info = machine(device)
     print(f"spherefast bench on {device} ({info.get('gpu', info['cpu'])}, {info['cores']} cores, "
-          f"load {info['load_avg']}), {info['date']}, warp {info['warp']}, "
+          f"load {_num(info['load_avg'], 2)}), {info['date']}, warp {info['warp']}, "
           f"OpenCV {info['opencv']} ({info['opencv_threads']} threads)")  # fmt: skip
     print(_fmt(rows, device))
     if a.json:

@@ -224,10 +224,13 @@ COMMANDS: dict[str, Subcommand] = {
 
 
 def main(argv: list[str] | None = None) -> int:
+    from . import __version__
+
     argv = list(sys.argv[1:] if argv is None else argv)
     parser = argparse.ArgumentParser(
         prog="spherefast", description="FAST corners on the sphere for fisheye cameras"
     )
+    parser.add_argument("--version", action="version", version=f"%(prog)s {__version__}")
     add_subcommands(parser, COMMANDS, argv)
     args = parser.parse_args(argv)
     try:

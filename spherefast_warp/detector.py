@@ -147,8 +147,9 @@ class _CpuCandidates:
     :meth:`SphereFast._launch_candidates`).
 
     The score image is all zero between frames: a frame writes corners only and clears
-    them again from the corner lists. Each band has its own candidate bytes (its rows and
-    halo), rows padded to whole 8-byte words (the score kernel reads them as ``uint64``).
+    them again from the corner lists. Each band has its own candidates (16 bits a pixel,
+    its rows and halo), rows padded to whole 8-byte words (the score kernel reads them as
+    ``uint64``).
     """
 
     def __init__(self, det: SphereFast) -> None:
@@ -157,8 +158,8 @@ class _CpuCandidates:
         self.flat_scores = self.scores.flatten()
         rows = [(max(r0 - 1, 0), min(r1 + 1, h)) for r0, r1 in det._bands]
         # per band (its halo rows too): a neighbour band rewrites those rows meanwhile
-        self.cand = [np.zeros((s1 - s0, -(-w // 8) * 8), dtype=np.uint8) for s0, s1 in rows]
-        self.words = [
+        self.cand = [np.zeros((s1 - s0, -(-w // 4) * 4), dtype=np.uint16) for s0, s1 in rows]
+        self.words: list[wp.array] = [
             wp.array(c.view(np.uint64), dtype=wp.uint64, device="cpu", copy=False)
             for c in self.cand
         ]
@@ -424,8 +425,9 @@ class SphereFast:
         return ws
 
     #: CPU detections run the host pre-filter (:mod:`~spherefast_warp.prefilter`) and score
-    #: its candidates only; False: the per-pixel kernel, as on CUDA (the same corners).
-    cpu_prefilter = True
+    #: its candidates only; False: the per-pixel kernel, as on CUDA (the same corners; tests
+    #: and benchmarks compare the two).
+    _cpu_prefilter = True
 
     def _cpu_stage(self, stage: int) -> tuple[RingPrefilter, wp.Kernel, wp.Kernel]:
         """The pre-filter and sparse kernels of ring ``stage``, built on first use (once per
@@ -459,24 +461,19 @@ class SphereFast:
         pre, score, nms = self._cpu_stage(stage)
         st = self._stages[stage]
         scratch = sp.scratch(stage, b, pre, s0, s1)
-        pre.candidates(
-            gray,
-            sp.cand[b][:, :w],
-            s0,
-            s1,
-            scratch,
-            threshold=cfg.threshold,
-            n=cfg.n,
-            frame_mask=fmask,
-        )
+        pre.candidates(gray, sp.cand[b], s0, s1, scratch, threshold=cfg.threshold, n=cfg.n)
         found = sp.found[b : b + 1]
-        img = wp.array(gray, dtype=wp.uint8, device="cpu", copy=False)
+        img: wp.array = wp.array(gray, dtype=wp.uint8, device="cpu", copy=False)
+        fm = ws.no_mask
+        if fmask is not None:
+            fm = wp.array(fmask, dtype=wp.uint8, device="cpu", copy=False)
         wp.launch(
             score,
             dim=s1 - s0,
             device="cpu",
             inputs=[
                 img,
+                fm,
                 sp.words[b],
                 st.ring,
                 ws.params,
@@ -684,14 +681,14 @@ class SphereFast:
         stage: int,
     ) -> Keypoints:
         """One CPU detection: row bands in parallel on the thread pool (pre-filter and the
-        sparse kernels, or the per-pixel kernels without :attr:`cpu_prefilter`), then the
+        sparse kernels, or the per-pixel kernels without ``_cpu_prefilter``), then the
         post-processing kernels over exactly the candidates found."""
         ws.ensure_rows(self, cfg.max_keypoints)
         self._write_params(ws.params, cfg, stage, fmask is not None)
         ws.counters.zero_()
         bands = range(len(self._bands))
         sp: _CpuCandidates | None = None
-        if self.cpu_prefilter:
+        if self._cpu_prefilter:
             sp = ws.__dict__.get("cpu_candidates") or _CpuCandidates(self)
             ws.cpu_candidates = sp  # type: ignore[attr-defined]
             self._cpu_stage(stage)

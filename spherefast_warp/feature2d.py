@@ -39,15 +39,16 @@ class SphereFastFeature2D:
     ``class_id`` = its index in the detection, and ``size`` = the diameter of the
     detector's ring at that pixel: OpenCV FAST's 7 px scaled by the ring's mean image
     radius there over the radius-3 circle's (3.04 px), so the ``"planar"`` ring gives
-    OpenCV's 7 and a sphere ring gives the smaller sizes it has near the rim. (With the
-    ``"radial"`` layout, which stores no per-pixel ring, every keypoint gets the size at
-    the optical axis.)
+    OpenCV's 7 everywhere, a sphere ring the size its lens-shaped ring has at that pixel.
+    (The ``"radial"`` layout stores no per-pixel ring: there every keypoint gets the size
+    at the optical axis.) The first call measures the ring at every pixel once per table
+    (:attr:`RingLUT.radius_px`: about a second for 2 megapixels on one CPU core).
 
     Args:
         detector: the :class:`~spherefast_warp.detector.SphereFast` that finds the corners.
         descriptor: any OpenCV descriptor extractor, i.e. an object with
             ``compute(image, keypoints) -> (keypoints, descriptors)``; None:
-            ``cv2.ORB_create()``. It is given the detector's uint8 gray image. ORB drops
+            ``cv2.ORB.create()``. It is given the detector's uint8 gray image. ORB drops
             keypoints closer than its ``edgeThreshold`` (31 px) to the border: ``compute``
             returns only the kept ones, in the same order as their descriptor rows.
 
@@ -80,20 +81,19 @@ class SphereFastFeature2D:
         if not isinstance(detector, SphereFast):
             raise ParameterError(f"detector must be a SphereFast, got {type(detector).__name__}")
         if descriptor is None:
-            descriptor = cv2.ORB_create()
+            descriptor = cv2.ORB.create()
         if not callable(getattr(descriptor, "compute", None)):
             raise ParameterError(
                 f"descriptor must be an OpenCV descriptor extractor with compute(image, "
-                f"keypoints), e.g. cv2.ORB_create(); got {type(descriptor).__name__}"
+                f"keypoints), e.g. cv2.ORB.create(); got {type(descriptor).__name__}"
             )
         self.detector = detector
         self.descriptor = descriptor
-        self._radius_px: np.ndarray | None = None
 
     def __repr__(self) -> str:
         return f"SphereFastFeature2D({self.detector!r}, {self.getDefaultName()})"
 
-    # -- cv2.Feature2D ---------------------------------------------------------------------
+    # -- cv2.Feature2D (OpenCV's camelCase names) ------------------------------------------
 
     def detect(self, image: Any, mask: Any = None) -> list[cv2.KeyPoint]:
         """Corners of ``image`` as ``cv2.KeyPoint``, best score first.
@@ -109,9 +109,7 @@ class SphereFastFeature2D:
         """
         return self._to_cv2(self.detector.detect(image, mask))
 
-    def compute(
-        self, image: Any, keypoints: Any
-    ) -> tuple[list[cv2.KeyPoint], np.ndarray | None]:
+    def compute(self, image: Any, keypoints: Any) -> tuple[list[cv2.KeyPoint], np.ndarray | None]:
         """Descriptors of ``keypoints`` (any ``cv2.KeyPoint``, ours or not) in ``image``.
 
         Returns:
@@ -125,7 +123,7 @@ class SphereFastFeature2D:
         kept, descriptors = self.descriptor.compute(gray, list(keypoints))
         return list(kept), descriptors
 
-    def detectAndCompute(  # OpenCV's names, camelCase
+    def detectAndCompute(
         self, image: Any, mask: Any = None
     ) -> tuple[list[cv2.KeyPoint], np.ndarray | None]:
         """:meth:`detect`, then :meth:`compute` on the same image (converted once)."""
@@ -143,8 +141,10 @@ class SphereFastFeature2D:
         return int(self.descriptor.descriptorType())
 
     def getDefaultName(self) -> str:
+        """OpenCV's style of name: ``"Feature2D.SphereFast+ORB"``."""
         get = getattr(self.descriptor, "getDefaultName", None)
-        return f"SphereFast.{get() if callable(get) else type(self.descriptor).__name__}"
+        name = str(get()) if callable(get) else type(self.descriptor).__name__
+        return f"Feature2D.SphereFast+{name.removeprefix('Feature2D.')}"
 
     # -- spherefast's own results ----------------------------------------------------------
 
@@ -170,8 +170,9 @@ class SphereFastFeature2D:
                 f"descriptor {self.getDefaultName()} changed the keypoints' class_id, which "
                 "describe() needs to map them back: use compute() instead"
             )
-        if descriptors is None:
-            descriptors = np.zeros((0, self.descriptorSize()), dtype=_dtype(self.descriptorType()))
+        if descriptors is None:  # OpenCV's "no keypoint left"
+            dtype = np.uint8 if self.descriptorType() == cv2.CV_8U else np.float32
+            descriptors = np.zeros((0, self.descriptorSize()), dtype)
         order = np.argsort(index, kind="stable")  # best score first, as detected
         return kps.select(index[order]), np.asarray(descriptors)[order]
 
@@ -180,15 +181,7 @@ class SphereFastFeature2D:
 
     def _sizes(self, kps: Keypoints) -> np.ndarray:
         """Each keypoint's ring diameter, pixels (class docstring)."""
-        if self._radius_px is None:
-            self._radius_px = self.detector.lut.radius_px  # computed once per table
         x, y = kps.pixels[:, 0], kps.pixels[:, 1]
-        r = self._radius_px[y, x].astype(np.float64)
+        r = self.detector.lut.radius_px[y, x].astype(np.float64)  # computed once per table
         r[r <= 0] = float(self.detector.lut.rc)  # "radial": no stored ring
         return FAST_KEYPOINT_SIZE * r / _PLANAR_RADIUS_PX
-
-
-def _dtype(cv_type: int) -> np.dtype:
-    """NumPy dtype of an OpenCV depth (``descriptorType()``: CV_8U for ORB, CV_32F SIFT)."""
-    depth = cv_type & 7
-    return np.dtype({cv2.CV_8U: np.uint8, cv2.CV_32F: np.float32}.get(depth, np.float32))

@@ -59,6 +59,10 @@ RANSAC_ITERATIONS = 1500
 INNER_MAX_FRACTION = 0.75
 #: A blind spot fills at least this fraction of its convex hull.
 MIN_SOLIDITY = 0.8
+#: A blind spot's mean radius is at least this fraction of the outer radius: the camera
+#: and its mount seen in the mirror fill a good part of it (KaidanOmni: 0.28); a smaller
+#: black centre is a scene object.
+MIN_INNER_FRACTION = 0.15
 
 
 @dataclass(frozen=True)
@@ -166,6 +170,7 @@ def fit_image_circle(
     max_centre_offset_px: float | None = None,
     radius_range_px: tuple[float, float] | None = None,
     min_coverage: float = MIN_COVERAGE,
+    size_hw: tuple[int, int] | None = None,
     seed: int = 0,
 ) -> CircleFit:
     """Fit the image circle (and a catadioptric blind spot) to one or more frames.
@@ -180,6 +185,7 @@ def fit_image_circle(
         radius_range_px: (smallest, largest) radius considered for the image circle,
             pixels (None: 4 px to the image diagonal).
         min_coverage: fraction of the circle's in-frame arc that must carry edge points.
+        size_hw: the frames' (height, width), checked when given.
         seed: seeds the RANSAC sampling (the fit is deterministic for a given seed).
 
     Returns:
@@ -196,7 +202,7 @@ def fit_image_circle(
         >>> round(fit.outer.radius_px), fit.inner is None
         (50, True)
     """
-    img = brightest([frames] if isinstance(frames, np.ndarray) else frames)
+    img = brightest([frames] if isinstance(frames, np.ndarray) else frames, size_hw)
     h, w = img.shape
     cx, cy = ((w - 1) / 2.0, (h - 1) / 2.0) if centre_xy is None else centre_xy
     if not (math.isfinite(cx) and math.isfinite(cy)):
@@ -314,15 +320,23 @@ class _Rays:
         keep = np.isfinite(score[rows, cols])
         pairs = np.unique(np.stack([rows[keep], cols[keep]], axis=1), axis=0)
         rows, cols = pairs[:, 0], pairs[:, 1]
-        # sub-sample position: the vertex of the parabola through the step's peak
-        c0, c1, c2 = step[rows, cols - 1], step[rows, cols], step[rows, cols + 1]
+        strength = score[rows, cols]
+        # position: the steepest point within d of the step's peak (the halfway point of
+        # a blurred step; the wide step's peak is pulled by whatever lies beyond the rim),
+        # then the vertex of the parabola through it
+        fine = np.full(p.shape, np.nan, np.float32)
+        fine[:, 2 : n_r - 2] = p[:, : n_r - 4] - p[:, 4:]
+        win = np.clip(cols[:, None] + np.arange(-d, d + 1)[None, :], 1, n_r - 2)
+        vals = np.nan_to_num(fine[rows[:, None], win], nan=-np.inf)
+        cols = win[np.arange(len(rows)), np.argmax(vals, axis=1)]
+        c0, c1, c2 = fine[rows, cols - 1], fine[rows, cols], fine[rows, cols + 1]
         den = c0 - 2 * c1 + c2
         with np.errstate(invalid="ignore", divide="ignore"):
             off = np.where(np.abs(den) > 1e-6, 0.5 * (c0 - c2) / den, 0.0)
         r = (cols + np.clip(np.nan_to_num(off), -0.5, 0.5)) * PROFILE_STEP_PX
         ang = self.angle[rows]
         xy = np.stack([self.centre[0] + r * np.cos(ang), self.centre[1] + r * np.sin(ang)], 1)
-        return _Points(rows, r, xy, score[rows, cols].astype(np.float64))
+        return _Points(rows, r, xy, strength.astype(np.float64))
 
 
 # -- fitting --------------------------------------------------------------------------------
@@ -481,9 +495,11 @@ def _blind_spot(image: np.ndarray, hint: tuple[float, float], outer: Circle) -> 
     Otsu's threshold (the second time within the darker class: scene, shadows, then the
     blind spot). The darkest connected region at the centre is a blind spot when it does
     not reach that limit (a dark scene region usually does), fills at least
-    :data:`MIN_SOLIDITY` of its convex hull, is at most :data:`DARK_RATIO` as bright as the
-    band around it, and is as dark as the border outside the outer circle (a black
-    object in the scene is not).
+    :data:`MIN_SOLIDITY` of its convex hull, has a mean radius of at least
+    :data:`MIN_INNER_FRACTION` of the outer one, is at most :data:`DARK_RATIO` as bright
+    as the band around it, and is as dark as the border outside the outer circle (a
+    black object in the scene rarely is). Its outline is then taken at the grey level
+    halfway between inside and band.
     """
     h, w = image.shape
     r_lim = INNER_MAX_FRACTION * outer.radius_px
@@ -496,36 +512,54 @@ def _blind_spot(image: np.ndarray, hint: tuple[float, float], outer: Circle) -> 
         if vals.size < 100:
             return None
         t, _ = cv2.threshold(vals.reshape(-1, 1), 0, 255, cv2.THRESH_BINARY + cv2.THRESH_OTSU)
-    dark = ((grey <= t) & disc).astype(np.uint8)
-    _, labels = cv2.connectedComponents(dark, connectivity=8)
-    col, row = int(round(hint[0])), int(round(hint[1]))
-    if not (0 <= col < w and 0 <= row < h) or labels[row, col] == 0:
-        return None
-    blob = labels == labels[row, col]
     rim = disc & ~cv2.erode(disc.astype(np.uint8), np.ones((3, 3), np.uint8)).astype(bool)
-    if (blob & rim).any():
-        return None  # it reaches the limit: a dark scene region, not a closed blind spot
-    hull = cv2.convexHull(cv2.findNonZero(blob.astype(np.uint8)))
-    filled = np.zeros((h, w), np.uint8)
-    cv2.fillConvexPoly(filled, hull, 1)
-    area, hull_area = int(blob.sum()), int(filled.sum())
+    col, row = int(round(hint[0])), int(round(hint[1]))
+    if not (0 <= col < w and 0 <= row < h):
+        return None
+
+    def region_at(level: float) -> np.ndarray | None:
+        """The dark region at the centre below ``level``; None if it reaches the limit
+        (a dark scene region, not a closed blind spot)."""
+        _, labels = cv2.connectedComponents(((grey <= level) & disc).astype(np.uint8), None, 8)
+        blob = labels == labels[row, col]
+        return None if labels[row, col] == 0 or (blob & rim).any() else blob
+
+    blob = region_at(t)
+    if blob is None:
+        return None
+    hull, filled = _hull(blob)
     band = cv2.dilate(filled, np.ones((21, 21), np.uint8)).astype(bool) & ~filled.astype(bool)
     inside_grey = float(np.median(image[blob]))
     band_grey = float(np.median(image[band])) if band.any() else math.nan
     border_grey = outer.dark_grey
     as_dark = inside_grey <= max(2.0 * border_grey, border_grey + 8.0)
+    area = int(blob.sum())
     if (
-        area < 50
-        or area < MIN_SOLIDITY * hull_area
+        math.sqrt(area / math.pi) < MIN_INNER_FRACTION * outer.radius_px
+        or area < MIN_SOLIDITY * int(filled.sum())
         or not inside_grey <= DARK_RATIO * band_grey
         or not as_dark
     ):
         return None
+    # Otsu's level lies low on the step: take the region at the halfway level instead
+    half = region_at(0.5 * (inside_grey + band_grey))
+    if half is not None and half.sum() <= 2 * area:
+        blob = half
+        hull, _ = _hull(blob)
     ys, xs = np.nonzero(blob)
     c = (float(xs.mean()), float(ys.mean()))
     outline = hull.reshape(-1, 2).astype(np.float64)
     radius = float(np.hypot(*(outline - c).T).max())
-    return BlindSpot(c, radius, math.sqrt(area / math.pi), outline, band_grey - inside_grey)
+    mean_r = math.sqrt(blob.sum() / math.pi)
+    return BlindSpot(c, radius, mean_r, outline, band_grey - inside_grey)
+
+
+def _hull(blob: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The convex hull of a region (OpenCV points) and its filled ``[H, W]`` uint8 mask."""
+    hull = cv2.convexHull(cv2.findNonZero(blob.astype(np.uint8)))
+    filled = np.zeros(blob.shape, np.uint8)
+    cv2.fillConvexPoly(filled, hull, 1)
+    return hull, filled
 
 
 def _edge_width(prof: np.ndarray, offs: np.ndarray) -> float:

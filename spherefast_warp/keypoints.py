@@ -28,12 +28,16 @@ class Keypoints:
     Attributes:
         xy: ``[N, 2]`` float32 pixel positions, x = column, y = row.
         bearings: ``[N, 3]`` float32 unit vectors in the OpenCV camera frame.
-        scores: ``[N]`` float32 FAST scores (OpenCV's definition: the largest threshold
-            at which the point is still a corner; fractional for interpolated rings).
+        scores: ``[N]`` float32 FAST scores, ``min |sample - centre| - 1`` over the best
+            arc, grey levels: for the planar ring OpenCV's score (the largest threshold at
+            which the point is still a corner); fractional, and above ``threshold - 1``,
+            for interpolated rings (README, "Scores").
         pixels: ``[N, 2]`` int32 pixel where the segment test fired (before apex shift).
         truncated: True when more corners passed NMS than ``max_keypoints``.
         total: number of corners that passed NMS before truncation.
         image_size_hw: size of the image they were found in.
+
+    :meth:`to_cv2` gives them as ``cv2.KeyPoint``; :meth:`top` and :meth:`select` subsets.
     """
 
     xy: np.ndarray

@@ -39,6 +39,7 @@ import cv2
 import numpy as np
 import warp as wp
 
+from .errors import ParameterError
 from .kernels.corner_list import floor_bounds_kernel
 from .kernels.sampling import RingTable
 from .ring import RingLUT
@@ -48,7 +49,7 @@ COMPASS = (0, 4, 8, 12)
 EVEN = (0, 2, 4, 6, 8, 10, 12, 14)
 _BIG = 1 << 20
 #: Pixels per strip of a band that the host test works on (its images stay in cache).
-STRIP_PIXELS = 1 << 18
+STRIP_PIXELS = 1 << 16
 
 MinMax = Callable[..., np.ndarray]
 
@@ -70,19 +71,19 @@ def ring_floor_bounds(lut: RingLUT, ring: RingTable | None, layout: str) -> np.n
     used for the uniform layout).
 
     Raises:
-        ValueError: the table tests no pixel.
+        ParameterError: the table tests no pixel.
     """
     h = lut.size_hw[0]
     if not lut.mask.any():
-        raise ValueError("the ring table tests no pixel")
+        raise ParameterError("the ring table tests no pixel: nothing to bound")
     if layout == "uniform":
         q = lut.offsets_q()[0] >> 8
         return np.stack([q[:, 0], q[:, 0], q[:, 1], q[:, 1]], axis=1)
     rows = np.empty((h, 16, 4), dtype=np.int32)
     rows[..., 0::2] = _BIG
     rows[..., 1::2] = -_BIG
-    bounds = wp.array(rows, dtype=wp.int32, device="cpu")
-    mask = wp.array(lut.mask, dtype=wp.uint8, device="cpu")
+    bounds: wp.array = wp.array(rows, dtype=wp.int32, device="cpu")
+    mask: wp.array = wp.array(lut.mask, dtype=wp.uint8, device="cpu")
     wp.launch(floor_bounds_kernel(layout), dim=h, inputs=[mask, ring, bounds], device="cpu")
     b = bounds.numpy()
     return np.stack(
@@ -92,17 +93,17 @@ def ring_floor_bounds(lut: RingLUT, ring: RingTable | None, layout: str) -> np.n
 
 class Scratch:
     """One row band's buffers for :meth:`RingPrefilter.candidates` (nothing is allocated
-    per frame once a frame has run): per box size the max / min images of the band's
-    rows, and the planes of the min / max network's intermediate images."""
+    per frame once a frame has run): the strip as a two-channel image ``(c, 255 - c)``,
+    its max image per box size (so channel 1 is ``255 -`` the min image), and the planes
+    of the min / max network's intermediate images."""
 
     def __init__(self, pre: RingPrefilter, row0: int, row1: int) -> None:
-        h, w = pre.size_hw
+        w = pre.size_hw[1]
         rows = min(row1 - row0, pre.strip) + pre.up + pre.down
-        self.images = {
-            key: (np.zeros((rows, w), np.uint8), np.zeros((rows, w), np.uint8))
-            for key in pre.kernels
-        }
-        self.plane_shape = (min(row1 - row0, pre.strip), w)
+        self.pair = np.zeros((rows, w, 2), np.uint8)
+        self.inverse = np.zeros((rows, w), np.uint8)
+        self.images = {key: np.zeros((rows, w, 2), np.uint8) for key in pre.kernels}
+        self.plane_shape = (min(row1 - row0, pre.strip), w, 2)
         self.planes: list[np.ndarray] = []
 
 
@@ -201,7 +202,7 @@ class RingPrefilter:
         >>> lut = build_lut(cam, ring="planar", rc=3.0, cache=False)
         >>> pre = RingPrefilter(lut, ring_floor_bounds(lut, None, "uniform"))
         >>> img = np.zeros((60, 80), np.uint8); img[20:40, 30:50] = 200
-        >>> out = np.zeros((60, 80), np.uint8)
+        >>> out = np.zeros((60, 80), np.uint16)
         >>> pre.candidates(img, out, 0, 60, pre.scratch(0, 60), threshold=40, n=9)
         >>> bool(out[20, 30]), bool(out[5, 5])
         (True, False)
@@ -228,7 +229,8 @@ class RingPrefilter:
         # source rows a band's max / min images read beyond its own rows
         self.up = self.top
         self.down = max(b.dy + b.kh for b in self.boxes)
-        self.mask255 = np.where(lut.mask != 0, 255, 0).astype(np.uint8)
+        mask255 = np.where(lut.mask != 0, 255, 0).astype(np.uint8)
+        self.mask255 = np.repeat(mask255[:, :, None], 2, axis=2)
         self.strip = max(8, STRIP_PIXELS // lut.size_hw[1])
 
     def scratch(self, row0: int, row1: int) -> Scratch:
@@ -245,27 +247,24 @@ class RingPrefilter:
         *,
         threshold: int,
         n: int,
-        frame_mask: np.ndarray | None = None,
     ) -> None:
         """Write ``out``: non-zero where a pixel of rows ``row0 .. row1 - 1`` is tested and
-        may be a corner, 0 where it cannot be one.
+        may be a corner, 0 where it cannot be one (a per-frame mask is the caller's).
 
         Args:
             img: ``[H, W]`` uint8 frame.
-            out: ``[row1 - row0, W]`` uint8 (may be a view), row i for image row row0 + i.
+            out: ``[row1 - row0, W]`` uint16 (may be a view), row i for image row row0 + i:
+                per pixel the (bright, dark) bytes of the test.
             row0, row1: the rows to test.
             scratch: :meth:`scratch` of these rows.
             threshold: FAST threshold t (intensity units).
             n: arc length (9..16).
-            frame_mask: optional ``[H, W]`` uint8, non-zero where detection is allowed.
         """
         for r0 in range(row0, row1, self.strip):
             r1 = min(r0 + self.strip, row1)
             self._strip(img, out[r0 - row0 : r1 - row0], r0, r1, scratch, threshold, n)
-        band = out
-        cv2.bitwise_and(band, self.mask255[row0:row1], dst=band)
-        if frame_mask is not None:
-            cv2.min(band, frame_mask[row0:row1], dst=band)
+        pairs = out.view(np.uint8).reshape(row1 - row0, -1, 2)[:, : self.size_hw[1]]
+        cv2.bitwise_and(pairs, self.mask255[row0:row1], dst=pairs)
 
     def _strip(
         self,
@@ -278,26 +277,26 @@ class RingPrefilter:
         n: int,
     ) -> None:
         h, w = self.size_hw
-        band = out  # row i is image row row0 + i
+        band = out[:, :w]  # row i is image row row0 + i (past w: row padding, left alone)
         ya, yb = max(row0, self.top), min(row1, h - self.bottom)
         xa, xb = self.left, w - self.right
         if not (ya < yb and xa < xb):
-            band.fill(255)
+            band.fill(0xFFFF)
             return
-        band[: ya - row0].fill(255)  # a box reaches out of the image: let them through
-        band[yb - row0 :].fill(255)
-        band[:, :xa].fill(255)
-        band[:, xb:].fill(255)
+        band[: ya - row0].fill(0xFFFF)  # a box reaches out of the image: let them through
+        band[yb - row0 :].fill(0xFFFF)
+        band[:, :xa].fill(0xFFFF)
+        band[:, xb:].fill(0xFFFF)
         a, b = ya - self.up, min(h, yb + self.down)
-        for key, (hi, lo) in scratch.images.items():
-            cv2.dilate(img[a:b], self.kernels[key], dst=hi[: b - a], anchor=(0, 0))
-            cv2.erode(img[a:b], self.kernels[key], dst=lo[: b - a], anchor=(0, 0))
-        inner = band[ya - row0 : yb - row0, xa:xb]
-        self._test(img, inner, scratch, a, ya, yb, xa, xb, threshold, n)
+        pair, inverse = scratch.pair[: b - a], scratch.inverse[: b - a]
+        cv2.merge([img[a:b], cv2.bitwise_not(img[a:b], dst=inverse)], dst=pair)
+        for key, image in scratch.images.items():
+            cv2.dilate(pair, self.kernels[key], dst=image[: b - a], anchor=(0, 0))
+        inner = band[ya - row0 : yb - row0, xa:xb].view(np.uint8).reshape(yb - ya, -1, 2)
+        self._test(inner, scratch, a, ya, yb, xa, xb, threshold, n)
 
     def _test(
         self,
-        img: np.ndarray,
         out: np.ndarray,
         scratch: Scratch,
         a: int,
@@ -308,15 +307,14 @@ class RingPrefilter:
         threshold: int,
         n: int,
     ) -> None:
-        def view(b: _Box, side: int) -> np.ndarray:
-            image = scratch.images[(b.kh, b.kw)][side]  # its row 0 is image row a
+        def view(b: _Box) -> np.ndarray:
+            image = scratch.images[(b.kh, b.kw)]  # its row 0 is image row a
             return image[ya + b.dy - a : yb + b.dy - a, xa + b.dx : xb + b.dx]
 
         pool = _Pool(scratch, (yb - ya, xb - xa))
         m = n * len(self.points) // 16  # the points every arc of n covers contiguously
-        bright = best_window([view(b, 0) for b in self.boxes], m, cv2.min, cv2.max, pool)
-        dark = best_window([view(b, 1) for b in self.boxes], m, cv2.max, cv2.min, pool)
-        c = img[ya:yb, xa:xb]
-        cv2.compare(bright, cv2.add(c, threshold, dst=pool.take()), cv2.CMP_GT, dst=bright)
-        cv2.compare(dark, cv2.subtract(c, threshold, dst=pool.take()), cv2.CMP_LT, dst=dark)
-        cv2.bitwise_or(bright, dark, dst=out)
+        # channel 0: the best window's least max > c + t; channel 1 the same for 255 - min
+        best = best_window([view(b) for b in self.boxes], m, cv2.min, cv2.max, pool)
+        centre = scratch.pair[ya - a : yb - a, xa:xb]
+        bound = cv2.add(centre, (threshold, threshold, 0, 0), dst=pool.take())
+        cv2.compare(best, bound, cv2.CMP_GT, dst=out)

@@ -199,6 +199,7 @@ def valid_region(
     ring_radius_px: float | np.ndarray = DEFAULT_RING_RADIUS_PX,
     margin_px: float | None = None,
     round_trip_px: float = ROUND_TRIP_PX,
+    calibration: np.ndarray | None = None,
     seed: int = 0,
 ) -> ValidRegion:
     """The valid region of ``model``'s camera, from the calibration, its frames or a mask.
@@ -212,6 +213,8 @@ def valid_region(
         margin_px: kept beyond the ring's reach (None: 1 px plus half the width of the
             rim's fall-off, measured on the frames; :data:`DEFAULT_EDGE_PX` without).
         round_trip_px: see :func:`calibration_region`.
+        calibration: ``calibration_region(model, round_trip_px=...)`` when already known
+            (it costs a round trip of every pixel: seconds for a 1440x1440 lens).
         seed: seeds the circle fit.
 
     Returns:
@@ -234,7 +237,11 @@ def valid_region(
     if user_mask is not None:
         mask = check_mask(user_mask, (h, w), name="user mask")
         return ValidRegion("user", mask, mask, 0.0)
-    calib = calibration_region(model, round_trip_px=round_trip_px)
+    calib = (
+        calibration_region(model, round_trip_px=round_trip_px)
+        if calibration is None
+        else check_mask(calibration, (h, w), name="calibration region")
+    )
     outer = inner = None
     note = ""
     if frames is not None:
@@ -337,6 +344,7 @@ def _checked_fit(
         [frames] if isinstance(frames, np.ndarray) else frames,
         centre_xy=(cx, cy),
         radius_range_px=(r_min, math.hypot(h, w)),
+        size_hw=(h, w),
         seed=seed,
     )
     c = fit.outer
@@ -430,6 +438,7 @@ class ValidRegionTracker:
         self.model = model
         self._opts: dict[str, Any] = dict(ring_radius_px=ring_radius_px, seed=seed)
         self.region = valid_region(model, None, user_mask=user_mask, **self._opts)
+        self._opts["calibration"] = self.region.area if user_mask is None else None
         self.warmup_frames, self.check_every = int(warmup_frames), int(check_every)
         self.frames = 0
         self.refits = 0

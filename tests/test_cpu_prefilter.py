@@ -3,7 +3,7 @@
 The pre-filter (spherefast_warp.prefilter) may reject a pixel only where no arc of n ring
 points can pass the segment test. Every corner the per-pixel kernel finds must therefore
 be a candidate, for every ring layout, arc length, threshold and mask, and the detector
-must return exactly the same keypoints with and without it (``cpu_prefilter``), with any
+must return exactly the same keypoints with and without it (``_cpu_prefilter``), with any
 number of row bands and from frame to frame (the score image is cleared, not rewritten).
 """
 
@@ -45,37 +45,37 @@ def _blob_mask(shape: tuple[int, int], seed: int) -> np.ndarray:
     return m * np.uint8(rng.integers(1, 255))  # any non-zero value allows detection
 
 
-def _candidates(det: SphereFast, img, n, t, mask, bands) -> np.ndarray:
+def _candidates(det: SphereFast, img, n, t, bands) -> np.ndarray:
     """The pre-filter's candidate image, computed band by band as the detector splits."""
     h, w = det.model.size_hw
     _, stage = det._frame((("n", n),))
     pre = det._cpu_stage(stage)[0]
-    out = np.zeros((h, w), np.uint8)
+    out = np.zeros((h, w + 3), np.uint16)  # rows padded as in the detector
     edges = np.linspace(0, h, bands + 1).round().astype(int)
     for r0, r1 in zip(edges[:-1], edges[1:]):
-        pre.candidates(img, out[r0:r1], r0, r1, pre.scratch(r0, r1), threshold=t, n=n,
-                       frame_mask=mask)  # fmt: skip
-    return out
+        pre.candidates(img, out[r0:r1], r0, r1, pre.scratch(r0, r1), threshold=t, n=n)
+    assert not out[:, w:].any(), "the row padding must stay clear"
+    return out[:, :w]
 
 
 @pytest.mark.parametrize(("ring", "layout"), RINGS)
 def test_every_corner_is_a_candidate(ring, layout, lens):
-    """Superset: each corner of the per-pixel kernel passes, for n 9..16, low and high t."""
+    """Superset: each corner of the per-pixel kernel passes, for n 9..16, low and high t
+    (with and without a per-call mask: the corners inside it must pass too)."""
     det = SphereFast(lens, ring=ring, layout=layout, device="cpu", threads=1, **ALL_CORNERS)
-    det.cpu_prefilter = False
+    det._cpu_prefilter = False
     tested = det.lut.mask != 0
     corners_seen, rejected = 0, 0
     for (n, t), seed in zip(itertools.product(range(9, 17), (4, 40)), itertools.count()):
         img = smooth_noise(lens.size_hw, seed, blur=1.0 + 0.5 * (seed % 3))
         mask = _blob_mask(lens.size_hw, seed) if seed % 2 else None
         kps = det.detect(img, mask=mask, threshold=t, n=n)
-        cand = _candidates(det, img, n, t, mask, bands=1 + seed % 3) != 0
+        cand = _candidates(det, img, n, t, bands=1 + seed % 3) != 0
         x, y = kps.pixels[:, 0], kps.pixels[:, 1]
         assert cand[y, x].all(), f"n={n} t={t}: {np.count_nonzero(~cand[y, x])} corners lost"
-        allowed = tested if mask is None else tested & (mask != 0)
-        assert not (cand & ~allowed).any(), "an untested (masked) pixel became a candidate"
+        assert not (cand & ~tested).any(), "a pixel outside the ring table became a candidate"
         corners_seen += len(kps)
-        rejected += int(np.count_nonzero(allowed & ~cand))
+        rejected += int(np.count_nonzero(tested & ~cand))
     assert corners_seen > 100, "the images should hold plenty of corners"
     assert rejected > 0, "the pre-filter should reject some pixels"
 
@@ -86,10 +86,10 @@ def test_real_frame_corners_are_candidates(n, shared_datasets):
     model = load(folder / "calib_results.txt")
     img = cv2.imread(str(folder / "images" / "m2.jpg"), cv2.IMREAD_GRAYSCALE)
     det = SphereFast(model, device="cpu", threads=2, n=n, **ALL_CORNERS)
-    det.cpu_prefilter = False
+    det._cpu_prefilter = False
     for t in (8, 20, 60):
         kps = det.detect(img, threshold=t)
-        cand = _candidates(det, img, n, t, None, bands=2) != 0
+        cand = _candidates(det, img, n, t, bands=2) != 0
         assert len(kps) > 0
         assert cand[kps.pixels[:, 1], kps.pixels[:, 0]].all()
         assert np.count_nonzero(cand) < det.lut.mask.sum()
@@ -118,9 +118,9 @@ def test_detections_identical_with_and_without_prefilter(ring, layout, threads, 
             "nonmax": bool(seed % 4),
             "merge": float(rng.choice([0.0, 1.3])),
         }
-        det.cpu_prefilter = False
+        det._cpu_prefilter = False
         ref = det.detect(img, mask=mask, **opts)
-        det.cpu_prefilter = True
+        det._cpu_prefilter = True
         _same(det.detect(img, mask=mask, **opts), ref)
         found += len(ref)
     assert found > 50
@@ -171,9 +171,9 @@ def test_best_window_network_is_the_max_of_window_minima(k, m):
     from spherefast_warp.prefilter import Scratch, _Pool
 
     rng = np.random.default_rng(k * 10 + m)
-    x = [rng.integers(0, 256, (7, 9), dtype=np.uint8) for _ in range(k)]
+    x = [rng.integers(0, 256, (7, 9, 2), dtype=np.uint8) for _ in range(k)]
     scratch = Scratch.__new__(Scratch)
-    scratch.plane_shape, scratch.planes = (7, 9), []
+    scratch.plane_shape, scratch.planes = (7, 9, 2), []
     pool = _Pool(scratch, (7, 9))
     stack = np.stack(x)
     windows = [np.min(stack[[(s + i) % k for i in range(m)]], axis=0) for s in range(k)]
@@ -184,3 +184,13 @@ def test_best_window_network_is_the_max_of_window_minima(k, m):
     np.testing.assert_array_equal(
         best_window(x, m, cv2.max, cv2.min, pool), np.min(windows, axis=0)
     )
+
+
+def test_bounds_of_a_table_that_tests_nothing_are_refused(lens):
+    from spherefast_warp import build_lut
+    from spherefast_warp.errors import ParameterError
+    from spherefast_warp.prefilter import ring_floor_bounds
+
+    lut = build_lut(lens, ring="planar", mask=np.zeros(lens.size_hw, np.uint8), cache=False)
+    with pytest.raises(ParameterError, match="tests no pixel"):
+        ring_floor_bounds(lut, None, lut.layout)

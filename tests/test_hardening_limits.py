@@ -152,12 +152,30 @@ def test_a_burst_past_the_control_queue_gets_a_reply_for_every_query(calibs,
     assert first_ok is not None
     info = [r[0] for r in replies[1:41]]
     assert {c for c in error_codes(info)} <= {"busy"}
-    assert 9 <= sum(r.ok is not None for r in info) < 40  # queued ones answered, rest busy
+    # The queued ones are answered, the rest refused: how many of each depends on how the
+    # info and detect refusals interleave in the 8-slot queue.
+    assert 1 <= sum(r.ok is not None for r in info) < 40
     assert set(error_codes([r[0] for r in replies[41:81]])) == {"busy"}
     assert set(error_codes([r[0] for r in replies[81:]])) <= {"busy", "unknown_camera"}
 
 
 # Item 13: a full disk while recording --------------------------------------------
+
+
+def recovered(path: Path) -> list[int]:
+    """Keypoint sequences in the complete records of ``path``, read front to back."""
+    from mcap.exceptions import McapError
+    from mcap.reader import NonSeekingReader
+
+    seqs: list[int] = []
+    with open(path, "rb") as fh:
+        try:
+            for _, ch, m in NonSeekingReader(fh).iter_messages(log_time_order=False):
+                if ch.topic.endswith("keypoints"):
+                    seqs.append(m.sequence)
+        except (McapError, EOFError, ValueError):
+            pass
+    return seqs
 
 
 def _ignore_sigxfsz() -> None:
@@ -182,7 +200,9 @@ def test_full_disk_while_recording_is_said_once_exits_1_and_finalises(calibs, tm
 
         for _ in range(3):
             ask()
-        wait_for(lambda: out.stat().st_size > 0 or ask(), timeout=30, what="a first flush")
+        # Frames on disk in complete records (a flush, or a full chunk), read front to back.
+        on_disk = wait_for(lambda: len(recovered(out)) >= 3 or ask(), timeout=60,
+                           what="frames on disk") and len(recovered(out))  # fmt: skip
         flushed = out.stat().st_size
         resource.prlimit(svc.pid, resource.RLIMIT_FSIZE, (flushed + 20_000, flushed + 20_000))
         for _ in range(40):  # keeps answering whether or not it can record
@@ -200,7 +220,7 @@ def test_full_disk_while_recording_is_said_once_exits_1_and_finalises(calibs, tm
     with open(out, "rb") as fh:  # the seeking reader: footer present, no exception
         reader = make_reader(fh)
         seqs = [m.sequence for _, ch, m in reader.iter_messages() if ch.topic.endswith("keypoints")]
-    assert 3 <= len(seqs) < len(answered)
+    assert on_disk <= len(seqs) < len(answered)  # nothing that was on disk is lost
     assert seqs == answered[: len(seqs)]
     assert out.stat().st_size <= flushed + 20_000
     print(f"recorded {len(seqs)} of {len(answered)} answered frames before the disk filled")
@@ -244,7 +264,7 @@ def test_recorder_salvage_cuts_back_to_the_last_flush(tmp_path: Path, monkeypatc
     budget["left"] = 1 << 30  # space again: the error sticks all the same
     with pytest.raises(OSError, match="No space left"):
         rec.add_metadata("o", {})
-    with pytest.raises(RecorderError, match=r"cut back to its last flush \(\d+ bytes\)"):
+    with pytest.raises(RecorderError, match="ends after its last complete record"):
         rec.close()
     rec.close()  # idempotent
     assert good < path.stat().st_size <= good + 64  # the torn record gone, a footer added

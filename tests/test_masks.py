@@ -1,4 +1,4 @@
-"""Detection masks: loading, estimating the image circle, and their use in the CLIs."""
+"""Detection masks: loading, checking, the automatic valid region in use, and the CLIs."""
 
 from __future__ import annotations
 
@@ -9,7 +9,8 @@ import pytest
 from spherefast_service.process import ProcessOptions, run_process
 from spherefast_warp import EquidistantModel, ParameterError, SphereFast
 from spherefast_warp.cli import main
-from spherefast_warp.masks import check_mask, image_circle_mask, load_mask
+from spherefast_warp.masks import check_mask, load_mask
+from spherefast_warp.valid_region import valid_region
 
 REC = __import__("pathlib").Path(__file__).resolve().parents[1] / "recordings"
 
@@ -22,21 +23,6 @@ def _disk_image(h=120, w=160, r=50, seed=0):
     img[inside] = rng.integers(30, 250, size=int(inside.sum()))
     img[55:65, 75:85] = 0  # a dark object inside the circle stays inside the mask
     return img, inside
-
-
-def test_image_circle_mask_recovers_the_disk_minus_the_margin():
-    img, inside = _disk_image()
-    mask = image_circle_mask(img, margin_px=3)
-    yy, xx = np.mgrid[0:120, 0:160]
-    assert mask[60, 80]  # the dark object is inside the hull
-    assert not mask[np.hypot(yy - 60, xx - 80) > 48].any()
-    assert mask[np.hypot(yy - 60, xx - 80) <= 45].all()
-
-
-def test_image_circle_mask_of_an_all_dark_frame_keeps_everything():
-    assert image_circle_mask(np.zeros((20, 30), np.uint8)).all()
-    with pytest.raises(ParameterError, match="dark_level"):
-        image_circle_mask(np.zeros((20, 30), np.uint8), dark_level=300)
 
 
 def test_load_mask_checks_the_file_and_its_size(tmp_path):
@@ -86,14 +72,22 @@ def test_a_colour_mask_file_is_read_as_grey(tmp_path):
     assert load_mask(path, (120, 160)).sum() == 120 * 80
 
 
-def test_a_mask_keeps_detections_off_the_circle_border():
+def test_the_automatic_mask_keeps_detections_off_the_circle_border():
     img, inside = _disk_image(seed=1)
-    lens = EquidistantModel.from_fov(200.0, (120, 160), margin_px=-40.0)
-    free = SphereFast(lens, threshold=20, device="cpu").detect(img)
-    masked = SphereFast(lens, threshold=20, device="cpu", mask=image_circle_mask(img)).detect(img)
+    lens = EquidistantModel.from_fov(200.0, (120, 160), margin_px=5.0)
+    det = SphereFast(lens, threshold=20, device="cpu")
+    region = valid_region(lens, img)
+    assert region.source == "frames" and region.inner is None
+    assert region.mask[60, 80]  # the dark object at the centre is scene, not a blind spot
+    free = det.detect(img)
+    masked = det.detect(img, mask=region.mask)
     r_free = np.hypot(free.pixels[:, 0] - 80, free.pixels[:, 1] - 60)
     r_masked = np.hypot(masked.pixels[:, 0] - 80, masked.pixels[:, 1] - 60)
-    assert (r_free > 47).sum() > 5 and r_masked.max() <= 47
+    assert (r_free > 47).sum() > 5
+    assert r_masked.max() <= 50 - region.shrink_px + 1
+    # inside the shrunk circle nothing is lost
+    keep = r_free <= 50 - region.shrink_px - 1
+    assert {tuple(p) for p in free.pixels[keep]} <= {tuple(p) for p in masked.pixels}
 
 
 def test_process_with_the_bundled_mask(tmp_path):
@@ -110,14 +104,38 @@ def test_process_with_the_bundled_mask(tmp_path):
 
 def test_detect_cli_auto_mask(tmp_path, capsys):
     img, _ = _disk_image(seed=2)
-    lens = EquidistantModel.from_fov(200.0, (120, 160), margin_px=-40.0)
+    lens = EquidistantModel.from_fov(200.0, (120, 160), margin_px=5.0)
     image, calib = tmp_path / "f.png", tmp_path / "cam.json"
     cv2.imwrite(str(image), img)
     calib.write_text(__import__("json").dumps(lens.params()))
-    assert main(["detect", str(image), "--calib", str(calib), "--device", "cpu"]) == 0
+    base = ["detect", str(image), "--calib", str(calib), "--device", "cpu"]
+    assert main(base) == 0
     n_free = int(capsys.readouterr().out.split()[0])
-    assert (
-        main(["detect", str(image), "--calib", str(calib), "--device", "cpu", "--auto-mask"]) == 0
-    )
-    n_masked = int(capsys.readouterr().out.split()[0])
+    png = tmp_path / "mask.png"
+    assert main([*base, "--auto-mask", "--write-mask", str(png), "--json", str(tmp_path / "k.json")]) == 0
+    out = capsys.readouterr().out
+    n_masked = int(out.split()[0])
     assert 0 < n_masked < n_free
+    assert "mask: frames, image circle (80." in out and ") r 50.0 px" in out
+    written = load_mask(png, (120, 160))
+    yy, xx = np.mgrid[0:120, 0:160]
+    assert written[60, 80] and not written[np.hypot(yy - 60, xx - 80) > 47].any()
+    saved = __import__("json").loads((tmp_path / "k.json").read_text())
+    assert saved["mask"]["source"] == "frames" and abs(saved["mask"]["radius_px"] - 50) < 1
+
+
+def test_detect_cli_writes_the_user_mask_it_used(tmp_path, capsys):
+    img, inside = _disk_image(seed=3)
+    lens = EquidistantModel.from_fov(200.0, (120, 160), margin_px=5.0)
+    image, calib, user = tmp_path / "f.png", tmp_path / "cam.json", tmp_path / "u.png"
+    cv2.imwrite(str(image), img)
+    cv2.imwrite(str(user), np.where(inside, 255, 0).astype(np.uint8))
+    calib.write_text(__import__("json").dumps(lens.params()))
+    png = tmp_path / "used.png"
+    args = ["detect", str(image), "--calib", str(calib), "--device", "cpu", "--mask", str(user)]
+    assert main([*args, "--write-mask", str(png)]) == 0
+    assert "mask: user" in capsys.readouterr().out
+    written = load_mask(png, (120, 160))
+    assert not written[~inside].any() and written.sum() > 0.8 * inside.sum()
+    with pytest.raises(SystemExit):
+        main([*args, "--auto-mask"])  # one or the other

@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import queue
+import threading
+from collections import Counter
 from pathlib import Path
 
 import numpy as np
@@ -68,6 +70,9 @@ class _Session:
         self.keys.append(key)
         return _Publisher(self.sent, self.clock)
 
+    def declare_subscriber(self, key: str, callback) -> _Publisher:
+        return _Publisher([], self.clock)  # nothing comes back: no service here
+
 
 @pytest.mark.parametrize("rate", [1.0, 2.5, None])
 def test_original_timing_scaled_by_rate(tmp_path: Path, rate: float | None) -> None:
@@ -79,7 +84,7 @@ def test_original_timing_scaled_by_rate(tmp_path: Path, rate: float | None) -> N
 
     session = _Session(clock)
     summary = run_replay(str(src), session, rate=rate, clock=lambda: clock[0], sleep=sleep,
-                         log=None)  # fmt: skip
+                         drain_s=0.0, log=None)  # fmt: skip
     assert session.keys == ["spherefast/cam/image"]
     assert summary.published == {"cam": 4} and summary.complete
     times = np.array([t for t, _ in session.sent]) - 100.0
@@ -106,9 +111,12 @@ def test_replay_errors(tmp_path: Path) -> None:
         w.finish()
     with pytest.raises(ReplayError, match="both map to camera 'cam'"):
         run_replay(str(two), _Session([0.0]), rate=None, log=None)
-    summary = run_replay(str(two), _Session([0.0]), rate=None, log=None,
+    summary = run_replay(str(two), _Session([0.0]), rate=None, log=None, drain_s=0.0,
                          cameras={"/cam/image": "other"})  # fmt: skip
     assert summary.published == {"cam": 1, "other": 1}
+    with pytest.raises(ReplayError, match="the camera name contains '/'"):
+        run_replay(str(two), _Session([0.0]), rate=None, log=None,
+                   cameras={"/cam/image": "rig/left"})  # fmt: skip
 
 
 def _config(listen: str | None = None, connect: str | None = None) -> zenoh.Config:
@@ -132,7 +140,8 @@ def test_replay_over_zenoh_loopback(tmp_path: Path) -> None:
                                               lambda s: got.put((str(s.key_expr),
                                                                  s.payload.to_bytes())))  # fmt: skip
         with zenoh.open(_config(connect=endpoint)) as replayer:
-            summary = run_replay(str(src), replayer, rate=None, wait_s=10.0, log=None)
+            summary = run_replay(str(src), replayer, rate=None, wait_s=10.0, drain_s=0.0,
+                                 log=None)  # fmt: skip
         received = [got.get(timeout=10.0) for _ in range(3)]
         sub.undeclare()
     assert summary.published == {"cam": 3}
@@ -141,3 +150,94 @@ def test_replay_over_zenoh_loopback(tmp_path: Path) -> None:
         frame = decode_frame(payload)
         np.testing.assert_array_equal(frame.image, imgs[i])
         assert frame.stamp_ns == T0 + i * PERIOD + 7
+
+
+# Item 11 of issue 17: say what the service dropped; --wait drops nothing ----------------
+
+
+@pytest.fixture(scope="module")
+def front_recording(tmp_path_factory) -> Path:
+    from service_testing import SIZE_HW, noise_image
+
+    folder = tmp_path_factory.mktemp("replay")
+    imgs = [noise_image(SIZE_HW, s % 5) for s in range(30)]
+    return write_ros2(folder / "front.mcap", imgs, topic="/front/image_raw")
+
+
+@pytest.fixture(scope="module")
+def front_calib(tmp_path_factory) -> dict[str, Path]:
+    from service_testing import write_calibrations
+
+    return {"front": write_calibrations(tmp_path_factory.mktemp("calib"))["front"]}
+
+
+def _open_gate_when(pipe, count: int, gate) -> threading.Thread:
+    """Open the detector's gate once the service has received ``count`` stream frames."""
+    from service_testing import wait_for
+
+    def run() -> None:
+        try:
+            wait_for(lambda: pipe.stats().get("stream_frames", 0) >= count, timeout=60,
+                     what="every frame at the service")  # fmt: skip
+        finally:
+            gate.set()
+
+    t = threading.Thread(target=run, daemon=True)
+    t.start()
+    return t
+
+
+def test_max_rate_replay_says_how_many_frames_the_service_dropped(front_recording, front_calib):
+    """Before: 'sent 30 frames' while the service processed 6, and no word of the rest."""
+    from service_testing import DetectionService, GatedFactory, free_port, service_config
+    from service_testing import endpoint as ep
+
+    port = free_port()
+    factory = GatedFactory()
+    with DetectionService(service_config(front_calib, port), detector_factory=factory) as svc:
+        det, pipe = factory.detectors["front"], svc.pipelines["front"]
+        det.gate.clear()  # the service falls behind: its stream ring keeps the newest 2
+        opener = _open_gate_when(pipe, 30, det.gate)
+        with zenoh.open(_config(connect=ep(port))) as replayer:
+            summary = run_replay(str(front_recording), replayer, rate=None, wait_s=10.0,
+                                 log=None)  # fmt: skip
+        opener.join(30)
+        stats = pipe.stats()
+    assert summary.published == {"front": 30} and stats["stream_frames"] == 30
+    assert summary.answered["front"] == stats["processed"] < 30
+    assert summary.unanswered == {"front": stats["stream_dropped"]} and stats["stream_dropped"] > 0
+    last = summary.lines()[-1]
+    assert f"{stats['stream_dropped']} frames got no result (front: " in last
+    assert "replay --wait" in last
+
+
+def test_wait_mode_waits_for_each_result_and_drops_nothing(front_recording, front_calib):
+    from service_testing import DetectionService, GatedFactory, free_port, service_config
+    from service_testing import endpoint as ep
+
+    port = free_port()
+    factory = GatedFactory()
+    with DetectionService(service_config(front_calib, port), detector_factory=factory) as svc:
+        pipe = svc.pipelines["front"]
+        with zenoh.open(_config(connect=ep(port))) as replayer:
+            summary = run_replay(str(front_recording), replayer, rate=None, wait_s=10.0,
+                                 wait_results=True, result_timeout_s=30.0, log=None)  # fmt: skip
+        stats = pipe.stats()
+    assert summary.published == summary.answered == {"front": 30}
+    assert summary.unanswered == {}
+    assert stats["processed"] == 30 and stats.get("stream_dropped", 0) == 0
+    assert summary.lines()[-1] == "the service answered all 30 frames"
+
+
+def test_replay_cli_flags(tmp_path: Path) -> None:
+    import argparse
+
+    from spherefast_service.replay import ReplaySummary, add_replay_arguments
+
+    p = argparse.ArgumentParser()
+    add_replay_arguments(p)
+    args = p.parse_args(["in.mcap", "--max-rate", "--wait", "--result-timeout", "3",
+                         "--subscriber-timeout", "0"])  # fmt: skip
+    assert (args.wait, args.result_timeout, args.subscriber_timeout) == (True, 3.0, 0.0)
+    none_back = ReplaySummary(published=Counter(front=5))
+    assert "no result came back" in none_back.lines()[-1]

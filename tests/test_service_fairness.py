@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import collections
 import json
+import queue
 import threading
 
 import pytest
@@ -21,11 +22,19 @@ from service_testing import (
     endpoint,
     free_port,
     noise_image,
+    router_session,
     service_config,
     write_calibrations,
 )
 
-from spherefast_service.codec import decode_error, decode_keypoints, encode_raw_frame
+from spherefast_service.client import BadRequestError, DetectorClient
+from spherefast_service.codec import (
+    ErrorCode,
+    decode_error,
+    decode_keypoints,
+    encode_error,
+    encode_raw_frame,
+)
 from spherefast_service.keys import key
 from spherefast_warp import SphereFast
 from spherefast_warp.camera import load as load_camera
@@ -124,3 +133,33 @@ def test_a_greedy_client_does_not_starve_the_polite_ones(calibs):
     stats = svc.pipelines["front"].stats()  # final once the service closed
     assert stats["processed"] == 1 + 18 + greedy_outcomes["ok"]
     assert stats["busy"] == greedy_outcomes["busy"] and stats["requests_in_flight"] == 0
+
+
+def test_the_client_names_its_session_in_every_request():
+    """DetectorClient sets the query's source info to its session: each client its share."""
+    port = free_port()
+    seen: queue.Queue = queue.Queue()
+
+    def answer(query: zenoh.Query) -> None:  # a stand-in service: records, refuses
+        info = query.source_info
+        seen.put(None if info is None else str(info.source_id.zid))
+        query.reply_err(encode_error(ErrorCode.BAD_REQUEST, "probe"))
+        query.drop()
+
+    with router_session(port) as server:
+        queryable = server.declare_queryable(key("probe", "detect"), answer, complete=True)
+        clients = [DetectorClient(endpoint(port), timeout=10) for _ in range(2)]
+        try:
+            for c in clients:
+                for _ in range(2):
+                    with pytest.raises(BadRequestError, match="probe"):
+                        c.detect("probe", noise_image(SIZE_HW, 0))
+            ids = [seen.get(timeout=5) for _ in range(4)]
+            sessions = [str(c._session.zid()) for c in clients]
+        finally:
+            for c in clients:
+                c.close()
+            queryable.undeclare()
+    assert (
+        ids == [sessions[0], sessions[0], sessions[1], sessions[1]] and sessions[0] != sessions[1]
+    )

@@ -350,7 +350,7 @@ def test_no_reachable_service_is_said_quickly_not_after_the_timeout():
     with client(port) as c:
         with pytest.raises(ServiceUnreachableError,
                            match=rf"no spherefast service is reachable on "
-                                 rf"tcp/127.0.0.1:{port}: none announced itself"):  # fmt: skip
+                                 rf"tcp/127.0.0.1:{port}: nothing answers there"):  # fmt: skip
             c.detect("front", noise_image(SIZE_HW, 0), timeout=30)
         with pytest.raises(ServiceUnreachableError):
             c.info("front", timeout=30)

@@ -5,7 +5,8 @@ docs/wire-format.md):
 
 * **frames**: a 16-byte envelope (magic ``SFFR``, version, kind, sequence number) followed
   by a Foxglove ``foxglove.RawImage`` or ``foxglove.CompressedImage`` protobuf message,
-  byte for byte the message an MCAP recording holds;
+  byte for byte the message an MCAP recording holds (decoded without copying the pixels:
+  :func:`decode_frame`, or :func:`decode_image_message` for a record without envelope);
 * **keypoints**: ``SFKP``, a little-endian binary header, the frame id, the detector
   settings as JSON, then ``N x 6`` float32 ``(x, y, bx, by, bz, score)``;
 * **error replies**: a small JSON object ``{"code": ..., "message": ...}``.
@@ -23,6 +24,7 @@ from .frames import (
     Frame,
     compressed_size_wh,
     decode_frame,
+    decode_image_message,
     encode_compressed_frame,
     encode_raw_frame,
     split_frame,
@@ -52,6 +54,7 @@ __all__ = [
     "compressed_size_wh",
     "decode_error",
     "decode_frame",
+    "decode_image_message",
     "decode_keypoints",
     "decode_raw_image",
     "encode_compressed_frame",

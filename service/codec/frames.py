@@ -4,10 +4,11 @@ Envelope (16 bytes, little-endian): magic ``SFFR``, version u16, kind u8 (1 = ra
 2 = compressed), reserved u8, sequence u64; then the protobuf message, byte for byte what an
 MCAP recording of the frame holds. Decoding validates sizes before it allocates.
 
-Host copies (docs/performance.md, "Frame path: host copies"): decoding copies no pixel.
-The envelope is split with a memoryview, the image's ``data`` field is viewed in the
-protobuf bytes (:mod:`.protobuf_view`; the runtime parses only the small fields) and a
-mono8 / bgr8 image of tightly packed rows is a read-only view of the payload. Views are
+Host copies (docs/performance.md, "Frame path: host copies"): decoding copies the pixels
+only where the encoding needs a conversion (colour order, 16 bits, padded rows). The
+envelope is split with a memoryview, the image's ``data`` field is viewed in the protobuf
+bytes (:mod:`.protobuf_view`; the runtime parses only the small fields), and a mono8 or
+bgr8 image of packed rows is a read-only view of the payload. Views are
 only ever taken of immutable ``bytes``: any other buffer (a ``bytearray``, a transport's
 memory) is copied once on entry, so a decoded frame never outlives the memory it shows.
 Encoding a raw frame copies the pixels once, into the payload.
@@ -164,7 +165,8 @@ def encode_raw_frame(
     head.timestamp.FromNanoseconds(int(stamp_ns))
     pixels = memoryview(data.reshape(-1).view(np.uint8))
     data_field = _varint_bytes(_DATA_FIELD[RAW_SCHEMA] << 3 | 2) + _varint_bytes(len(pixels))
-    envelope = _FRAME_HEADER.pack(FRAME_MAGIC, FRAME_VERSION, 1, 0, sequence)
+    kind = _SCHEMA_TO_KIND[RAW_SCHEMA]
+    envelope = _FRAME_HEADER.pack(FRAME_MAGIC, FRAME_VERSION, kind, 0, sequence)
     return b"".join(
         (
             envelope,

@@ -7,7 +7,14 @@ repeatability. Lens classes group cases for the tables: the report's ideal lense
 beyond 180 degrees (``fisheye>180``) and catadioptric cameras (``catadioptric``).
 
 Synthetic true corners count when visible and at least 4 px inside the valid image (a
-corner needs its neighbourhood in the picture); room-edge corners are don't-care. At a
+corner needs its neighbourhood in the picture); room-edge corners are don't-care.
+
+Rim cases (``borders=True``): a real camera's image ends in black, and the segment test
+fires where the scene meets it. Each real set's **reference area** is the valid region
+fitted to all of that set's frames (:func:`reference_area`: the image circle, and the
+mirror rim and blind spot of the catadioptric camera); synthetic renders through a real
+calibration are then black outside it, exactly as that camera's frames are. Every case
+carries the area as ``border_area``: the rim false positives are counted against it. At a
 threshold t, every data set counts only the true corners whose 9x9 neighbourhood spans more
 than t grey levels (:meth:`Case.detectable`): no FAST variant can fire on the others.
 The "outer" region, where the targets are set, is incidence > 60 degrees for fisheyes;
@@ -22,6 +29,7 @@ import math
 import warnings
 from collections.abc import Iterator
 from dataclasses import dataclass, replace
+from functools import cache
 from typing import Any
 
 import cv2
@@ -30,7 +38,15 @@ import numpy as np
 from ..camera.base import CameraModel
 from ..camera.equidistant import EquidistantModel
 from ..errors import CalibrationWarning
-from .datasets import board_region_mask, load_toolbox_set, shared_datasets_dir
+from ..valid_region import valid_region
+from .datasets import (
+    REAL_IMAGE_SETS,
+    board_region_mask,
+    load_toolbox_set,
+    read_gray,
+    real_image_set,
+    shared_datasets_dir,
+)
 from .metrics import mask_at
 from .render import Rendered, render, rotated_view, rotation_about, translated_view
 from .scenes import Scene, blocks_world, checkerboard_room, polygon_planes
@@ -69,6 +85,8 @@ class Case:
         image2, rotation_12: second view with ``b2 = R12 @ b1`` (synthetic only).
         view1, view3: the first view and one moved by a known translation (full runs),
             whose depth maps transfer bearings between them.
+        border_area: ``[H, W]`` bool, where the camera sees the scene (rim false
+            positives are counted at its border); None: the whole frame, no rim.
     """
 
     name: str
@@ -87,6 +105,7 @@ class Case:
     rotation_12: np.ndarray | None = None
     view1: Rendered | None = None
     view3: Rendered | None = None
+    border_area: np.ndarray | None = None
 
     def gt_contrast(self) -> np.ndarray:
         """``[N]`` grey-level range (max - min) of each true corner's 9x9 neighbourhood."""
@@ -123,6 +142,20 @@ def outer_region(model: CameraModel, lens_class: str, annulus: tuple[float, floa
     return inc > math.radians(60.0)
 
 
+def _set_of(spec: str) -> str:
+    """The :data:`REAL_IMAGE_SETS` name of a :data:`REAL_LENSES` entry."""
+    return spec.split(":", 1)[1] if spec.startswith("toolbox:") else spec.split("/")[0]
+
+
+@cache
+def reference_area(set_name: str) -> np.ndarray:
+    """``[H, W]`` bool: the valid region fitted to all frames of a real set (read-only)."""
+    model, files = real_image_set(set_name)
+    area = valid_region(model, [read_gray(f) for f in files]).area
+    area.setflags(write=False)
+    return area
+
+
 def _load_lens(spec: str) -> tuple[str, CameraModel, tuple[float, float] | None]:
     from ..camera import load
 
@@ -155,7 +188,8 @@ def lenses_for(
 ) -> list[tuple[str, str, CameraModel, tuple | None]]:
     """``(lens, lens_class, model, annulus)`` for the suite (real ones when present).
 
-    ``only`` keeps the lenses whose name or class is listed.
+    ``only`` keeps the lenses whose name or class is listed. A real lens's name is its
+    :data:`REAL_IMAGE_SETS` entry.
     """
     out = [
         lens for lens in _all_lenses(quick, size) if not only or lens[0] in only or lens[1] in only
@@ -179,8 +213,8 @@ def _all_lenses(quick: bool, size: int) -> list[tuple[str, str, CameraModel, tup
         return out
     for cls, specs in REAL_LENSES.items():
         for spec in specs[:1] if quick else specs:
-            name, model, annulus = _load_lens(spec)
-            out.append((name, cls, model, annulus))
+            _, model, annulus = _load_lens(spec)
+            out.append((_set_of(spec), cls, model, annulus))
     return out
 
 
@@ -191,13 +225,20 @@ def synthetic_cases(
     scenes: tuple[str, ...] | None = None,
     lenses: tuple[str, ...] | None = None,
     seed: int = 0,
+    borders: bool = False,
 ) -> Iterator[Case]:
-    """Rendered scenes through every suite lens, each with a rotated second view."""
+    """Rendered scenes through every suite lens, each with a rotated second view.
+
+    With ``borders``, renders through a real calibration are black outside that camera's
+    :func:`reference_area` (and the catadioptric camera needs no annulus mask: its blind
+    spot is black too).
+    """
     rng = np.random.default_rng(seed)
     names = scenes or (("checkerboard", "polygons") if quick else tuple(SCENES))
     for lens, cls, model, annulus in lenses_for(quick, size, lenses):
         mask = None
-        if cls == "catadioptric" and annulus is not None:
+        area = reference_area(lens) if borders and lens in REAL_IMAGE_SETS else None
+        if cls == "catadioptric" and annulus is not None and area is None:
             r = _radius_map(model)
             mask = (r >= 0.9 * annulus[0]) & (r <= 1.05 * annulus[1])
         outer = outer_region(model, cls, annulus)
@@ -221,6 +262,9 @@ def synthetic_cases(
                 step = rng.normal(size=3)
                 step *= 0.15 / np.linalg.norm(step)  # 15 cm, inside rooms of 3-6 m
                 v3 = translated_view(v1, model, scene, step, seed=seed + i + 200, **opts)
+            if area is not None:
+                v1, v2 = _black_outside(v1, area), _black_outside(v2, area)
+                v3 = None if v3 is None else _black_outside(v3, area)
             vis = v1.corners_visible & (v1.corners_kind != "edge")
             # a corner needs its neighbourhood in the picture to be one: keep true corners
             # at least DETECTABLE_MARGIN_PX inside the valid region (and the mask)
@@ -245,11 +289,21 @@ def synthetic_cases(
                 rotation_12=r12,
                 view1=v1 if v3 is not None else None,
                 view3=v3,
+                border_area=v1.valid_mask if borders else None,
             )
 
 
-def real_cases(*, quick: bool) -> Iterator[Case]:
-    """The toolbox checkerboard sets (Fisheye2, KaidanOmni) with their sub-pixel corners."""
+def _black_outside(view: Rendered, area: np.ndarray) -> Rendered:
+    """The view as the camera sees it: black outside ``area``, corners there invisible."""
+    visible = view.corners_visible & mask_at(area, view.corners_xy)
+    return replace(view, image=np.where(area, view.image, 0).astype(np.uint8),
+                   valid_mask=view.valid_mask & area, corners_visible=visible,
+                   depth=np.where(area, view.depth, np.nan))  # fmt: skip
+
+
+def real_cases(*, quick: bool, borders: bool = False) -> Iterator[Case]:
+    """The toolbox checkerboard sets (Fisheye2, KaidanOmni) with their sub-pixel corners;
+    with ``borders``, also every other real image set, for its rim only (no corners)."""
     if shared_datasets_dir() is None:
         return
     for set_name, cls in (("Fisheye2", "fisheye"), ("KaidanOmni", "catadioptric")):
@@ -271,6 +325,32 @@ def real_cases(*, quick: bool) -> Iterator[Case]:
                 region=board_region_mask(s),
                 outer=outer,
                 dont_care_xy=np.zeros((0, 2)),
+                border_area=reference_area(set_name) if borders else None,
+            )
+    if not borders:
+        return
+    for set_name, (_, calib, _, cls) in REAL_IMAGE_SETS.items():
+        if calib == "toolbox":
+            continue
+        try:
+            model, files = real_image_set(set_name)
+        except FileNotFoundError:
+            continue
+        nothing = np.zeros(model.size_hw, bool)
+        for path in files[:4] if quick else files:
+            yield Case(
+                name=f"real-{set_name}/{path.name}",
+                lens=set_name,
+                lens_class=cls,
+                source=f"real-{set_name}",
+                model=model,
+                image=read_gray(path),
+                gt_xy=np.zeros((0, 2)),
+                gt_incidence=np.zeros(0),
+                region=nothing,
+                outer=nothing,
+                dont_care_xy=np.zeros((0, 2)),
+                border_area=reference_area(set_name),
             )
 
 

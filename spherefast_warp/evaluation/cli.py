@@ -9,7 +9,15 @@ import time
 from pathlib import Path
 
 from .detectors import DetectorSpec
-from .report import markdown_tables, overlays, plots, target_check, write_csv
+from .report import (
+    ablation_table,
+    markdown_tables,
+    overlays,
+    plots,
+    rim_table,
+    target_check,
+    write_csv,
+)
 from .suite import SuiteConfig, aggregate, run_suite
 
 #: Quick run: the baseline, the report's seed ring and our default.
@@ -32,6 +40,19 @@ FULL_DETECTORS = (
     DetectorSpec("shape+shift+merge", "shape", apex_shift=0.7, merge=1.3, rc12=3.75),
     DetectorSpec("default", "default"),
 )
+#: Rim run (``--ablation``): planar FAST, each mask, and the default with one part off
+#: (every other part, the automatic mask included, on).
+ABLATION_DETECTORS = (
+    DetectorSpec("opencv", None),
+    DetectorSpec("opencv+auto", None, mask="auto"),
+    DetectorSpec("default", "default"),
+    DetectorSpec("default+calibration", "default", mask="calibration"),
+    DetectorSpec("default+auto", "default", mask="auto"),
+    DetectorSpec("planar-ring+auto", "default", mask="auto",
+                 overrides=(("ring", "planar"), ("apex_shift", 0.7), ("merge", 1.3))),
+    DetectorSpec("no-shift+auto", "default", mask="auto", overrides=(("apex_shift", 0.0),)),
+    DetectorSpec("no-merge+auto", "default", mask="auto", overrides=(("merge", 0.0),)),
+)  # fmt: skip
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -43,8 +64,21 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     """
     p.add_argument("--quick", action="store_true", help="the < 2 minute subset")
     p.add_argument("--out", default="eval_out", help="output folder (tables, CSV, plots)")
+    p.add_argument(
+        "--ablation",
+        action="store_true",
+        help="the rim run: real cameras' black borders, every real image set, rim "
+        "false positives, masks and the default with one part off (fast9)",
+    )
     p.add_argument("--thresholds", type=int, nargs="+", default=[25])
-    p.add_argument("--n", type=int, nargs="+", default=[9, 12], dest="arcs")
+    p.add_argument(
+        "--n",
+        type=int,
+        nargs="+",
+        default=None,
+        dest="arcs",
+        help="arc lengths (default: 9 12; 9 with --ablation)",
+    )
     p.add_argument("--size", type=int, default=None, help="ideal-lens image size, px")
     p.add_argument("--no-real", action="store_true", help="skip the real checkerboard sets")
     p.add_argument("--no-synthetic", action="store_true", help="skip the rendered scenes")
@@ -55,16 +89,18 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 def run(a: argparse.Namespace) -> int:
     out = Path(a.out)
     out.mkdir(parents=True, exist_ok=True)
-    specs = QUICK_DETECTORS if a.quick else FULL_DETECTORS
+    specs = ABLATION_DETECTORS if a.ablation else QUICK_DETECTORS if a.quick else FULL_DETECTORS
+    arcs = a.arcs or ([9] if a.ablation else [9, 12])
     config = SuiteConfig(
         quick=a.quick,
         thresholds=tuple(a.thresholds),
-        arcs=tuple(a.arcs),
+        arcs=tuple(arcs),
         size=a.size or (480 if a.quick else 640),
         real=not a.no_real,
         synthetic=not a.no_synthetic,
         scenes=tuple(a.scenes) if a.scenes else None,
         lenses=tuple(a.lenses) if a.lenses else None,
+        borders=a.ablation,
     )
     t0 = time.perf_counter()
     rows, examples = run_suite(specs, config, keep_examples=4 if a.quick else 12)
@@ -81,9 +117,18 @@ def run(a: argparse.Namespace) -> int:
     targets, ok = target_check(agg)
     tables = markdown_tables(agg, names)
     figs = plots(agg, names, out) + overlays(examples, out)
+    rim = ""
+    if a.ablation:
+        n, t = config.arcs[0], config.thresholds[0]
+        by_source, pooled = aggregate(rows, by="source"), aggregate(rows, by="data")
+        rim = (f"## Rim false positives per image (fast{n}, t={t})\n\n"
+               f"{rim_table(agg, by_source, n=n, t=t)}\n"
+               f"## Ablation\n{ablation_table(pooled, names, n=n, t=t)}\n")  # fmt: skip
+        print(rim)
+    kind = "ablation" if a.ablation else "quick" if a.quick else "full"
     (out / "results.md").write_text(
-        f"# spherefast evaluation ({'quick' if a.quick else 'full'})\n\n"
-        f"## Targets: default vs planar FAST\n\n{targets}\n## Tables\n{tables}"
+        f"# spherefast evaluation ({kind}{', quick' if a.quick and a.ablation else ''})\n\n"
+        f"{rim}## Targets: default vs planar FAST\n\n{targets}\n## Tables\n{tables}"
     )
     print(targets)
     print(

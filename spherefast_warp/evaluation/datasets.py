@@ -226,3 +226,77 @@ def board_region_mask(sample: CheckerboardImage, margin_squares: float = 0.5) ->
     mask = np.zeros(sample.image.shape[:2], dtype=np.uint8)
     cv2.fillPoly(mask, [np.round(xy * 16).astype(np.int32)], 1, lineType=cv2.LINE_8, shift=4)
     return mask.astype(bool)
+
+
+#: Real image sets of each lens: (folder, calibration file or "toolbox", image glob, lens
+#: class). The toolbox sets also carry corners (:func:`load_toolbox_set`); the others
+#: are scenes without ground truth, scored for their rim only.
+REAL_IMAGE_SETS: dict[str, tuple[str, str, str, str]] = {
+    "Fisheye2": ("ocamcalib-toolbox-samples/Fisheye2", "toolbox", "images/*.jpg", "fisheye"),
+    "KaidanOmni": (
+        "ocamcalib-toolbox-samples/KaidanOmni",
+        "toolbox",
+        "images/*.jpg",
+        "catadioptric",
+    ),  # fmt: skip
+    "kodak-pixpro-sp360": (
+        "kodak-pixpro-sp360",
+        "calib_results_kodak.txt",
+        "images/*.jpg",
+        "fisheye>180",
+    ),  # fmt: skip
+    "vivekmudgal-fisheye-webcam": (
+        "vivekmudgal-fisheye-webcam",
+        "calib_results.txt",
+        "calib_images/*.jpg",
+        "fisheye",
+    ),  # fmt: skip
+    "jingdongzhang-fisheye-752x480": (
+        "jingdongzhang-fisheye-752x480",
+        "calib_results.txt",
+        "images/*.jpg",
+        "fisheye",
+    ),  # fmt: skip
+    "matsuren-dscamera-doublesphere": (
+        "matsuren-dscamera-doublesphere",
+        "calibration.json",
+        "sample.jpg",
+        "fisheye",
+    ),  # fmt: skip
+}
+
+
+def real_image_set(name: str, root: Path | None = None) -> tuple[CameraModel, list[Path]]:
+    """The camera model and the image files of :data:`REAL_IMAGE_SETS` ``name``.
+
+    Raises:
+        ParameterError: an unknown set.
+        FileNotFoundError: the set is absent.
+    """
+    if name not in REAL_IMAGE_SETS:
+        raise ParameterError(f"unknown image set {name!r}; expected one of {list(REAL_IMAGE_SETS)}")
+    folder_name, calib, pattern, _ = REAL_IMAGE_SETS[name]
+    root = shared_datasets_dir() if root is None else Path(root)
+    folder = None if root is None else root / folder_name
+    if folder is None or not folder.is_dir():
+        raise FileNotFoundError(f"image set {name} not found (looked in {folder})")
+    import warnings
+
+    from ..errors import CalibrationWarning
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", CalibrationWarning)
+        model = load_toolbox_set(name, root).model if calib == "toolbox" else load(folder / calib)
+    return model, sorted(folder.glob(pattern))
+
+
+def read_gray(path: Path) -> np.ndarray:
+    """An image file as ``[H, W]`` uint8 grey.
+
+    Raises:
+        FileNotFoundError: the file cannot be read.
+    """
+    image = cv2.imread(str(path), cv2.IMREAD_GRAYSCALE)
+    if image is None:
+        raise FileNotFoundError(f"cannot read image {path}")
+    return image

@@ -1,13 +1,17 @@
 """The detectors the evaluation compares, behind one interface.
 
-A :class:`DetectorSpec` names a configuration (OpenCV's FAST, or one of ours); calling
-:meth:`DetectorSpec.build` for a camera gives a function ``image -> Detections``.
+A :class:`DetectorSpec` names a configuration (OpenCV's FAST, or one of ours) and the
+detection mask it uses (none, the calibration's valid region, or the automatic one);
+calling :meth:`DetectorSpec.build` for a camera gives a function
+``(image, mask=None) -> Detections`` whose ``reach_px`` attribute is the ring's reach
+(how far the suite shrinks the valid region for it).
 """
 
 from __future__ import annotations
 
 from collections.abc import Callable
 from dataclasses import dataclass
+from typing import Any
 
 import cv2
 import numpy as np
@@ -15,7 +19,11 @@ import numpy as np
 from ..camera.base import CameraModel
 from ..config import DetectorConfig, RingSpec
 from ..detector import SphereFast
-from ..ring import RingLUT, build_lut
+from ..ring import PLANAR_OFFSETS, RingLUT, build_lut
+from ..valid_region import ring_reach_px
+
+#: The detection masks a spec can use (see :mod:`spherefast_warp.valid_region`).
+MASKS = ("none", "calibration", "auto")
 
 # Ring tables are shared by every configuration of a comparison that uses the same
 # camera, ring table (DetectorConfig.ring_spec) and mask: building them dominates the
@@ -62,6 +70,11 @@ class DetectorSpec:
         merge: merge radius in multiples of the ring radius (0: 3x3 NMS only).
         rc9: ring radius at the axis for n = 9, pixels.
         rc12: ring radius for n >= 12 (a wider ring suits the longer arc).
+        mask: one of :data:`MASKS`: no detection mask, the calibration's valid region,
+            or the automatic one (calibration and frames), each kept the ring's reach
+            from the border.
+        overrides: ``(option, value)`` pairs replacing the default configuration's
+            (with ``ring="default"``: the default with one part switched off).
     """
 
     name: str
@@ -70,20 +83,30 @@ class DetectorSpec:
     merge: float = 0.0
     rc9: float = 3.0
     rc12: float = 3.0
+    mask: str = "none"
+    overrides: tuple[tuple[str, Any], ...] = ()
+
+    def __post_init__(self) -> None:
+        if self.mask not in MASKS:
+            raise ValueError(f"mask must be one of {MASKS}, got {self.mask!r}")
 
     def rc(self, n: int) -> float:
         return self.rc9 if n < 12 else self.rc12
 
     def build(
         self, model: CameraModel, *, n: int, threshold: int, mask: np.ndarray | None = None
-    ) -> Callable[[np.ndarray], Detections]:
+    ) -> Callable[..., Detections]:
+        """``(image, mask=None) -> Detections``; ``mask`` (per call) applies on top of the
+        build-time ``mask``."""
         if self.ring is None and n == 9:
             fd = cv2.FastFeatureDetector.create(
                 threshold, True, cv2.FAST_FEATURE_DETECTOR_TYPE_9_16
             )
 
-            def opencv(image: np.ndarray) -> Detections:
-                kps = fd.detect(image, mask=None if mask is None else mask.astype(np.uint8))
+            def opencv(image: np.ndarray, frame_mask: np.ndarray | None = None) -> Detections:
+                both = mask if frame_mask is None else (
+                    frame_mask if mask is None else mask & frame_mask)  # fmt: skip
+                kps = fd.detect(image, mask=None if both is None else both.astype(np.uint8))
                 xy = np.array([k.pt for k in kps], np.float64).reshape(-1, 2)
                 sc = np.array([k.response for k in kps], np.float64)
                 order = np.lexsort((xy[:, 0], xy[:, 1], -sc)) if len(sc) else np.zeros(0, int)
@@ -92,9 +115,11 @@ class DetectorSpec:
                 return Detections(xy, b, sc)
 
             opencv.radius_px = np.asarray(3.0)  # type: ignore[attr-defined]
+            opencv.reach_px = float(np.hypot(*np.asarray(PLANAR_OFFSETS, float).T).max())  # type: ignore[attr-defined]
             return opencv
         if self.ring == "default":  # the detector's own ring, rc, apex shift and merge
             config = DetectorConfig(threshold=threshold, n=n, max_keypoints=1_000_000)
+            config = config.replace(**dict(self.overrides))
         else:
             ring = self.ring or "planar"
             config = DetectorConfig(ring=ring, rc=self.rc(n) if ring != "planar" else None,
@@ -103,11 +128,15 @@ class DetectorSpec:
         lut = shared_lut(model, config.ring_spec(), mask)
         det = SphereFast(model, config, mask=mask, lut=lut)
 
-        def ours(image: np.ndarray) -> Detections:
-            k = det.detect(image)
+        def ours(image: np.ndarray, frame_mask: np.ndarray | None = None) -> Detections:
+            k = det.detect(image, mask=frame_mask)
             return Detections(k.xy.astype(np.float64), k.bearings.astype(np.float64), k.scores)
 
         ours.radius_px = det.lut.radius_px  # type: ignore[attr-defined]
+        # the reach varies slowly over the image: every 4th pixel of each 4th row will do
+        grid = np.zeros(model.size_hw, bool)
+        grid[::4, ::4] = True
+        ours.reach_px = ring_reach_px(det.lut, near=grid)  # type: ignore[attr-defined]
         return ours
 
 

@@ -180,6 +180,23 @@ def mask_at(mask: np.ndarray, xy: np.ndarray) -> np.ndarray:
     return out
 
 
+def near_border(xy: np.ndarray, distance: np.ndarray, within_px: float) -> np.ndarray:
+    """``[N]`` bool: positions within ``within_px`` of the valid region's border, or outside
+    the region (``distance``: the ``[H, W]`` distance map of
+    :func:`spherefast_warp.valid_region.border_distance`, 0 outside the region).
+
+    Example:
+        >>> dist = np.array([[0.0, 1.0, 2.0, 3.0]])
+        >>> near_border(np.array([[0.0, 0], [1, 0], [3, 0]]), dist, 1.0).tolist()
+        [True, True, False]
+    """
+    xy = np.asarray(xy, dtype=np.float64).reshape(-1, 2)
+    h, w = distance.shape
+    col = np.clip(np.round(xy[:, 0]), 0, w - 1).astype(int)
+    row = np.clip(np.round(xy[:, 1]), 0, h - 1).astype(int)
+    return distance[row, col] <= within_px
+
+
 def _incidence(bearings: np.ndarray) -> np.ndarray:
     b = np.asarray(bearings, dtype=np.float64).reshape(-1, 3)
     with np.errstate(invalid="ignore", divide="ignore"):  # a zero vector gives NaN

@@ -249,3 +249,95 @@ def overlays(
         cv2.imwrite(str(path), side_by_side(*panels))
         paths.append(path)
     return paths
+
+
+def _by(agg: list[dict], by: str) -> dict[tuple, dict]:
+    return {
+        (a["data"], a[by], a["detector"], a["n"], a["t"], a["budget"], a["band"]): a for a in agg
+    }
+
+
+def rim_table(
+    agg_class: list[dict],
+    agg_source: list[dict],
+    *,
+    plain: str = "default",
+    calibration: str = "default+calibration",
+    auto: str = "default+auto",
+    n: int = 9,
+    t: int = 25,
+) -> str:
+    """Rim false positives per image, per lens class (synthetic) and per real set, with
+    the recall of the masked detector against the unmasked one (Markdown).
+
+    ``agg_class`` comes from ``aggregate(rows)``, ``agg_source`` from
+    ``aggregate(rows, by="source")``.
+    """
+    head = (
+        "| lens class / set | data | images | rim FP/img planar FAST | ours: no mask | "
+        "calibration mask | auto mask | within 10 px: planar / no mask / auto | "
+        "R3 all: no mask -> auto | R3 outer: no mask -> auto |"
+    )
+    lines = [head, "|---" * 10 + "|"]
+    for agg, by in ((agg_class, "lens_class"), (agg_source, "source")):
+        idx = _by(agg, by)
+        groups_ = sorted({(a["data"], a[by]) for a in agg if by == "lens_class" or
+                          a["data"] == "real"})  # fmt: skip
+        for data, group in groups_:
+            if by == "lens_class" and data == "real":
+                continue  # real sets are listed one by one
+            cell = {d: idx.get((data, group, d, n, t, "all", "all"))
+                    for d in (BASELINE, plain, calibration, auto)}  # fmt: skip
+            if any(v is None for v in cell.values()):
+                continue
+            out_p = idx.get((data, group, plain, n, t, "all", "outer"))
+            out_a = idx.get((data, group, auto, n, t, "all", "outer"))
+
+            def rec(p: dict | None, a: dict | None) -> str:
+                if p is None or a is None or not p["n_true"]:
+                    return "-"
+                return (
+                    f"{_f(p['recall3'])} -> {_f(a['recall3'])} ({a['recall3'] - p['recall3']:+.3f})"
+                )
+
+            name = group.removeprefix("real-")
+            lines.append(
+                f"| {name} | {data} | {int(cell[plain]['n_images'])} | "
+                f"{_f(cell[BASELINE]['rim_per_image'], 2)} | "
+                f"{_f(cell[plain]['rim_per_image'], 2)} | "
+                f"{_f(cell[calibration]['rim_per_image'], 2)} | "
+                f"{_f(cell[auto]['rim_per_image'], 2)} | "
+                f"{_f(cell[BASELINE]['rim_wide_per_image'], 1)} / "
+                f"{_f(cell[plain]['rim_wide_per_image'], 1)} / "
+                f"{_f(cell[auto]['rim_wide_per_image'], 1)} | "
+                f"{rec(cell[plain], cell[auto])} | {rec(out_p, out_a)} |"
+            )
+    return "\n".join(lines) + "\n"
+
+
+def ablation_table(agg_data: list[dict], detectors: list[str], *, n: int = 9, t: int = 25) -> str:
+    """Each detector's figures with all lens classes pooled, per data kind (Markdown);
+    ``agg_data`` from ``aggregate(rows, by="data")``."""
+    idx = _by(agg_data, "data")
+    out = []
+    for data in sorted({a["data"] for a in agg_data}):
+        out.append(f"\n**{data}, all lens classes pooled, fast{n}, t={t}**\n")
+        out.append(
+            "| detector | R3 outer | R3 all | P all | equal budget vs planar FAST: P all "
+            "(ours / planar) | rep all | err px | rim FP/img |"
+        )
+        out.append("|---" * 8 + "|")
+        for d in detectors:
+            a = idx.get((data, data, d, n, t, "all", "all"))
+            o = idx.get((data, data, d, n, t, "all", "outer"))
+            if a is None:
+                continue
+            e = idx.get((data, data, d, n, t, "equal", "all"))
+            p = idx.get((data, data, BASELINE, n, t, f"equal:{d}", "all"))
+            eq = "-" if e is None or p is None else f"{_f(e['precision'])} / {_f(p['precision'])}"
+            out.append(
+                f"| {d} | {_f(o['recall3']) if o else '-'} | {_f(a['recall3'])} | "
+                f"{_f(a['precision'])} | {eq} | {_f(a['repeatability'])} | "
+                f"{_f(a['error_px'], 2)} | {_f(a['rim_per_image'], 2)} |"
+            )
+    return "\n".join(out) + "\n"

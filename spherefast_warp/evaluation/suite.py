@@ -7,6 +7,10 @@ corners, not by image. The equal-budget variant compares each detector with the 
 (the first spec) with both cut to the top-K by score, K = the smaller of their two
 counts on that image (rows ``budget="equal"`` for the detector and
 ``budget="equal:<detector>"`` for the baseline's matching cut).
+
+Rim false positives (``SuiteConfig.borders``): detections within :data:`RIM_PX` (a ring's
+reach) of the case's ``border_area``, or outside it, that match no true corner; also
+counted within :data:`RIM_WIDE_PX`. Per-image figures divide by ``n_images``.
 """
 
 from __future__ import annotations
@@ -21,10 +25,17 @@ from typing import Any
 
 import numpy as np
 
+from ..valid_region import ValidRegion, border_distance, calibration_region, valid_region
 from .cases import Case, real_cases, synthetic_cases
 from .detectors import Detections, DetectorSpec
-from .metrics import mask_at, repeatability, score_detections
+from .metrics import greedy_match, mask_at, near_border, repeatability, score_detections
 from .render import depth_at, transfer_bearings
+
+#: Rim false positives: unmatched detections this close to the border (the reach of the
+#: default ring), pixels.
+RIM_PX = 4.0
+#: ... and within this distance (the issue's first measure), pixels.
+RIM_WIDE_PX = 10.0
 
 COUNT_KEYS = (
     "n_true",
@@ -39,6 +50,9 @@ COUNT_KEYS = (
     "rept_n1",
     "rept_n2",
     "rept_matched",
+    "n_images",
+    "n_rim",
+    "n_rim_wide",
 )
 
 
@@ -52,6 +66,9 @@ class SuiteConfig:
     synthetic: bool = True
     scenes: tuple[str, ...] | None = None
     lenses: tuple[str, ...] | None = None
+    #: Rim cases: black outside each real camera's area, every real image set (see
+    #: :mod:`.cases`), rim false positives counted.
+    borders: bool = False
 
 
 def _rotation_rep(case: Case, d: Detections, d2: Detections, valid: np.ndarray) -> dict:
@@ -78,14 +95,25 @@ def _translation_rep(case: Case, d: Detections, d3: Detections, valid: np.ndarra
     )
 
 
+def _rim_counts(case: Case, d: Detections, distance: np.ndarray | None) -> tuple[int, int]:
+    """Unmatched detections within :data:`RIM_PX` and :data:`RIM_WIDE_PX` of the border."""
+    if distance is None or len(d) == 0:
+        return 0, 0
+    free = np.ones(len(d), bool)
+    free[greedy_match(d.xy, case.gt_xy, 3.0)[0]] = False
+    return (int((free & near_border(d.xy, distance, RIM_PX)).sum()),
+            int((free & near_border(d.xy, distance, RIM_WIDE_PX)).sum()))  # fmt: skip
+
+
 def _score(
     case: Case,
     d: Detections,
     radius: np.ndarray,
     view2: Detections | None,
     view3: Detections | None = None,
+    distance: np.ndarray | None = None,
 ) -> dict:
-    """Counts per band and for the outer region."""
+    """Counts per band and for the outer region (rim counts in the ``"all"`` band)."""
     gi = np.clip(np.rint(case.gt_xy).astype(int), 0, [case.model.width - 1, case.model.height - 1])
     ring_tol = (
         np.maximum(radius[gi[:, 1], gi[:, 0]], 1.0)
@@ -124,6 +152,7 @@ def _score(
     if view3 is not None and case.view3 is not None:
         rept = _translation_rep(case, d, view3, case.region)
         rept["outer"] = _translation_rep(case, d, view3, case.region & case.outer)["all"]
+    rim, rim_wide = _rim_counts(case, d, distance)
     for band, s in res.items():
         row = {
             "n_true": s.n_true,
@@ -138,6 +167,9 @@ def _score(
             "rept_n1": 0,
             "rept_n2": 0,
             "rept_matched": 0,
+            "n_images": 1,
+            "n_rim": rim if band == "all" else 0,
+            "n_rim_wide": rim_wide if band == "all" else 0,
         }
         if band in rep:
             r = rep[band]
@@ -179,19 +211,26 @@ def run_suite(
     if config.synthetic:
         cases.append(
             synthetic_cases(
-                quick=config.quick, size=config.size, scenes=config.scenes, lenses=config.lenses
+                quick=config.quick,
+                size=config.size,
+                scenes=config.scenes,
+                lenses=config.lenses,
+                borders=config.borders,
             )
         )
     if config.real:
-        cases.append(real_cases(quick=config.quick))
+        cases.append(real_cases(quick=config.quick, borders=config.borders))
     rows: list[dict] = []
     examples: list[tuple[Case, dict[str, Detections]]] = []
     built: dict[tuple, Any] = {}
     t0 = time.perf_counter()
     count = 0
+    calib: dict[int, tuple[Any, np.ndarray]] = {}  # id(model) -> (model, region)
     for stream in cases:
         for case in stream:
             count += 1
+            distance = None if case.border_area is None else border_distance(case.border_area)
+            regions = _Regions(case, calib)
             for n in config.arcs:
                 for t in config.thresholds:
                     scored = case.detectable(t)
@@ -201,9 +240,12 @@ def run_suite(
                         if key not in built:
                             built[key] = spec.build(case.model, n=n, threshold=t, mask=case.mask)
                         fn = built[key]
-                        dets[spec.name] = fn(case.image)
-                        dets2[spec.name] = fn(case.image2) if case.image2 is not None else None
-                        dets3[spec.name] = fn(case.view3.image) if case.view3 is not None else None
+                        m = regions.mask(spec.mask, getattr(fn, "reach_px", 0.0))
+                        dets[spec.name] = fn(case.image, m)
+                        dets2[spec.name] = fn(case.image2, m) if case.image2 is not None else None
+                        dets3[spec.name] = (
+                            fn(case.view3.image, m) if case.view3 is not None else None
+                        )
                         radii[spec.name] = getattr(fn, "radius_px", np.asarray(3.0))
                     base = specs[0].name
                     meta = {
@@ -226,7 +268,8 @@ def run_suite(
                                 (base, f"equal:{spec.name}", theirs),
                             ]
                         for name, budget, (d, d2, d3) in runs:
-                            for band, c in _score(scored, d, radii[name], d2, d3).items():
+                            counts = _score(scored, d, radii[name], d2, d3, distance)
+                            for band, c in counts.items():
                                 rows.append(
                                     {**meta, "detector": name, "budget": budget, "band": band, **c}
                                 )
@@ -240,19 +283,48 @@ def run_suite(
     return rows, examples
 
 
-def aggregate(rows: list[dict]) -> list[dict]:
-    """Sum counts by (data, lens_class, detector, n, t, budget, band) and derive ratios."""
+class _Regions:
+    """A case's detection masks, computed when first asked for: the calibration's valid
+    region (one per camera model, shared) and the automatic one from the case's image."""
+
+    def __init__(self, case: Case, calib: dict[int, tuple[Any, np.ndarray]]) -> None:
+        self.case, self.calib = case, calib
+        self.regions: dict[str, ValidRegion] = {}
+        self.masks: dict[tuple[str, float], np.ndarray] = {}
+
+    def mask(self, kind: str, reach_px: float) -> np.ndarray | None:
+        if kind == "none":
+            return None
+        key = (kind, round(float(reach_px), 3))
+        if key not in self.masks:
+            if kind not in self.regions:
+                model = self.case.model
+                if id(model) not in self.calib:
+                    self.calib[id(model)] = (model, calibration_region(model))
+                area = self.calib[id(model)][1]
+                frames = self.case.image if kind == "auto" else None
+                self.regions[kind] = valid_region(model, frames, calibration=area)
+            self.masks[key] = self.regions[kind].for_ring(reach_px).mask
+        return self.masks[key]
+
+
+def aggregate(rows: list[dict], by: str = "lens_class") -> list[dict]:
+    """Sum counts by (data, ``by``, detector, n, t, budget, band) and derive ratios.
+
+    ``by`` is the grouping field (``"lens_class"``, ``"source"`` for one real set, or
+    ``"data"`` for everything pooled); the output rows carry it under its own name.
+    """
     acc: dict[tuple, dict[str, float]] = defaultdict(lambda: dict.fromkeys(COUNT_KEYS, 0.0))
     for r in rows:
-        k = (r["data"], r["lens_class"], r["detector"], r["n"], r["t"], r["budget"], r["band"])
+        k = (r["data"], r[by], r["detector"], r["n"], r["t"], r["budget"], r["band"])
         for name in COUNT_KEYS:
-            acc[k][name] += r[name]
+            acc[k][name] += r.get(name, 0)
     out = []
     for (data, cls, det, n, t, budget, band), c in sorted(acc.items()):
         out.append(
             {
                 "data": data,
-                "lens_class": cls,
+                by: cls,
                 "detector": det,
                 "n": n,
                 "t": t,
@@ -267,6 +339,8 @@ def aggregate(rows: list[dict]) -> list[dict]:
                 "repeatability_translation": _div(
                     c["rept_matched"], min(c["rept_n1"], c["rept_n2"])
                 ),
+                "rim_per_image": _div(c["n_rim"], c["n_images"]),
+                "rim_wide_per_image": _div(c["n_rim_wide"], c["n_images"]),
             }
         )
     return out

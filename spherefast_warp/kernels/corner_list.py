@@ -1,12 +1,13 @@
 """The CPU path's sparse kernels: work on a list of corners instead of every pixel.
 
-On the CPU a pre-filter (:mod:`spherefast_warp.prefilter`) passes the few pixels that
-can be corners to :func:`~spherefast_warp.kernels.fast.candidate_score_kernel`, which
-writes their scores into an otherwise all-zero score image and lists the corners. The
-kernels here finish that frame from the list alone: the 3x3 NMS and the apex shift of
-:mod:`~spherefast_warp.kernels.nms` (the same suppression, the same output slots), and the reset
-of the written scores so the image is all zero for the next frame. One more kernel,
-run once per ring, bounds the ring's integer sample positions for the pre-filter.
+On the CPU a pre-filter (:mod:`spherefast_warp.prefilter`) passes the pixels that can
+be corners to :func:`~spherefast_warp.kernels.fast.candidate_score_kernel`, which writes
+their scores into an otherwise all-zero score image and lists the corners. The kernels
+here finish the frame from the list alone: the 3x3 NMS and apex shift of
+:mod:`~spherefast_warp.kernels.nms` (the same suppression, the same output slots; no
+scan of every pixel), and the reset of the written scores, so the image is all zero for
+the next frame. One more kernel, run once per ring, bounds the ring's integer sample
+positions for the pre-filter.
 """
 
 from __future__ import annotations
@@ -17,26 +18,8 @@ import warp as wp
 
 from .fast import longest_run
 from .frame import FrameParams
+from .nms import is_local_max
 from .sampling import LAYOUTS, RingTable, ring_point, ring_words, vec16i
-
-
-@wp.func
-def beats_neighbours(scores: wp.array2d(dtype=wp.int32), x: int, y: int, s: int) -> bool:
-    """:func:`~spherefast_warp.kernels.nms.is_local_max` without branches: ``s`` is
-    strictly greater than every in-image neighbour's score (scores are >= 0). On the CPU a
-    corner's neighbours are corners about half the time: a branch per neighbour would
-    mispredict."""
-    h = scores.shape[0]
-    w = scores.shape[1]
-    best = wp.int32(0)
-    for dy in range(-1, 2):
-        for dx in range(-1, 2):
-            if dx != 0 or dy != 0:
-                yy = wp.clamp(y + dy, 0, h - 1)
-                xx = wp.clamp(x + dx, 0, w - 1)
-                v = scores[yy, xx]
-                best = wp.max(best, wp.where(yy == y + dy and xx == x + dx, v, 0))
-    return s > best
 
 
 @wp.func
@@ -96,7 +79,7 @@ def corner_nms_kernel(layout: str) -> wp.Kernel:
             y = p // w
             x = p - y * w
             s = scores[y, x]
-            if fp.nonmax != 0 and not beats_neighbours(scores, x, y, s):
+            if fp.nonmax != 0 and not is_local_max(scores, x, y, s):
                 continue
             cand_pix[start + kept] = wp.vec3i(x, y, s)
             cand_xy[start + kept] = apex_xy(

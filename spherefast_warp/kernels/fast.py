@@ -8,11 +8,13 @@ min |s - c|`` (the pixel is a corner at ``t`` iff ``score > 256 t``).
 
 Speed (the 2010 report left it open): as in Rosten's FAST, the compass points are tested
 first. Every arc of ``n >= 9`` contains point 0 or 8, and at least ``n // 4`` of the
-points 0, 4, 8, 12, so most pixels are rejected after 2 or 4 samples. A thread scans
-``span`` pixels of one row: ``span = width`` on the CPU (one call per row: Warp's
-per-thread overhead would otherwise dominate), ``span = 1`` on CUDA. The ring layout is
-a compile-time constant of the kernel factory; ``t`` and ``n`` are read per frame from
-:class:`~spherefast_warp.kernels.frame.FrameParams`.
+points 0, 4, 8, 12, so most pixels are rejected after 2 or 4 samples. A thread of
+:func:`score_kernel` scans ``span`` pixels of one row: ``span = width`` on the CPU (one
+call per row: Warp's per-thread overhead would otherwise dominate), ``span = 1`` on CUDA.
+The CPU detector normally runs :func:`candidate_score_kernel` instead, on the pixels a
+host pre-filter (:mod:`spherefast_warp.prefilter`) could not reject; both call the same
+:func:`corner_test`. The ring layout is a compile-time constant of the kernel factories;
+``t`` and ``n`` are read per frame from :class:`~spherefast_warp.kernels.frame.FrameParams`.
 """
 
 from __future__ import annotations
@@ -195,11 +197,11 @@ def score_kernel(layout: str) -> wp.Kernel:
 def candidate_score_kernel(layout: str) -> wp.Kernel:
     """The segment test on the candidates of a pre-filter only (the CPU path).
 
-    ``cand`` holds one byte per pixel of rows ``row0 ..`` (row i: image row ``row0 + i``;
-    non-zero: test it, the pixel's masks are already applied), read 8 at a time as
-    ``uint64`` words so that runs of rejected pixels cost one load per 8. Thread ``i``
-    scans image row ``row0 + i``. Scores are written for corners
-    only (``scores`` is all zero elsewhere: the caller clears what a frame wrote, see
+    ``cand`` holds 16 bits per pixel of rows ``row0 ..`` (row i: image row ``row0 + i``;
+    non-zero: test it, the ring table's mask already applied), read 4 at a time as
+    ``uint64`` words so that runs of rejected pixels cost one load per 4. Thread ``i``
+    scans image row ``row0 + i``. Scores are written for corners only (``scores`` is all
+    zero elsewhere: the caller clears what a frame wrote, see
     :func:`~spherefast_warp.kernels.corner_list.clear_scores`); each corner of rows
     ``keep0 .. keep1 - 1`` is appended as (pixel index, arc mask) to ``corners`` at
     ``count[0]``.
@@ -209,6 +211,7 @@ def candidate_score_kernel(layout: str) -> wp.Kernel:
     @wp.kernel(enable_backward=False, module="unique")
     def fast_score_candidates(
         img: wp.array2d(dtype=wp.uint8),
+        frame_mask: wp.array2d(dtype=wp.uint8),
         cand: wp.array2d(dtype=wp.uint64),
         ring: RingTable,
         params: wp.array(dtype=FrameParams),
@@ -225,14 +228,16 @@ def candidate_score_kernel(layout: str) -> wp.Kernel:
         fp = params[0]
         tt = fp.threshold * 256
         keep = y >= keep0 and y < keep1
-        bytes_per_word = 8 + 0 * i  # a run-time bound: the byte loop stays rolled
+        lanes = 4 + 0 * i  # a run-time bound: the lane loop stays rolled
         for j in range(cand.shape[1]):
             word = cand[i, j]
             if word == wp.uint64(0):
                 continue
-            for b in range(bytes_per_word):
-                if ((word >> wp.uint64(8 * b)) & wp.uint64(255)) != wp.uint64(0):
-                    x = 8 * j + b
+            for b in range(lanes):
+                if ((word >> wp.uint64(16 * b)) & wp.uint64(0xFFFF)) != wp.uint64(0):
+                    x = 4 * j + b
+                    if fp.use_frame_mask != 0 and frame_mask[y, x] == wp.uint8(0):
+                        continue
                     r = corner(img, ring, x, y, fp.n, tt)
                     if r[0] != 0:
                         scores[y, x] = r[0]
