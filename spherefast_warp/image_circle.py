@@ -63,6 +63,9 @@ MIN_SOLIDITY = 0.8
 #: and its mount seen in the mirror fill a good part of it (KaidanOmni: 0.28); a smaller
 #: black centre is a scene object.
 MIN_INNER_FRACTION = 0.15
+#: A blind spot's centroid lies within this fraction of the outer radius of its centre
+#: (KaidanOmni: 0.05, its mount's shadow pulls the centroid aside).
+MAX_INNER_OFFSET = 0.1
 
 
 @dataclass(frozen=True)
@@ -496,10 +499,12 @@ def _blind_spot(image: np.ndarray, hint: tuple[float, float], outer: Circle) -> 
     blind spot). The darkest connected region at the centre is a blind spot when it does
     not reach that limit (a dark scene region usually does), fills at least
     :data:`MIN_SOLIDITY` of its convex hull, has a mean radius of at least
-    :data:`MIN_INNER_FRACTION` of the outer one, is at most :data:`DARK_RATIO` as bright
-    as the band around it, and is as dark as the border outside the outer circle (a
-    black object in the scene rarely is). Its outline is then taken at the grey level
-    halfway between inside and band.
+    :data:`MIN_INNER_FRACTION` of the outer one and a centroid within
+    :data:`MAX_INNER_OFFSET` of it of the outer centre, is at most :data:`DARK_RATIO` as
+    bright as the band around it, and is as dark as the border outside the outer circle
+    (a black object in the scene rarely is). Its outline is then taken at the grey level
+    halfway between inside and band. In one frame, dark scene parts that touch the blind
+    spot make it ambiguous; over a few frames they move away.
     """
     h, w = image.shape
     r_lim = INNER_MAX_FRACTION * outer.radius_px
@@ -512,6 +517,10 @@ def _blind_spot(image: np.ndarray, hint: tuple[float, float], outer: Circle) -> 
         if vals.size < 100:
             return None
         t, _ = cv2.threshold(vals.reshape(-1, 1), 0, 255, cv2.THRESH_BINARY + cv2.THRESH_OTSU)
+    # no brighter than the border outside the outer circle: dark scene parts next to the
+    # blind spot (often as dark as Otsu's second level) stay out
+    border_grey = outer.dark_grey
+    t = min(t, _as_dark_as(border_grey))
     rim = disc & ~cv2.erode(disc.astype(np.uint8), np.ones((3, 3), np.uint8)).astype(bool)
     col, row = int(round(hint[0])), int(round(hint[1]))
     if not (0 <= col < w and 0 <= row < h):
@@ -531,8 +540,7 @@ def _blind_spot(image: np.ndarray, hint: tuple[float, float], outer: Circle) -> 
     band = cv2.dilate(filled, np.ones((21, 21), np.uint8)).astype(bool) & ~filled.astype(bool)
     inside_grey = float(np.median(image[blob]))
     band_grey = float(np.median(image[band])) if band.any() else math.nan
-    border_grey = outer.dark_grey
-    as_dark = inside_grey <= max(2.0 * border_grey, border_grey + 8.0)
+    as_dark = inside_grey <= _as_dark_as(border_grey)
     area = int(blob.sum())
     if (
         math.sqrt(area / math.pi) < MIN_INNER_FRACTION * outer.radius_px
@@ -541,17 +549,28 @@ def _blind_spot(image: np.ndarray, hint: tuple[float, float], outer: Circle) -> 
         or not as_dark
     ):
         return None
-    # Otsu's level lies low on the step: take the region at the halfway level instead
+    # the dark level lies low on the step: take the region at the halfway level, where
+    # it only moves the outline (by up to 3 px), not where it joins dark scene parts
     half = region_at(0.5 * (inside_grey + band_grey))
-    if half is not None and half.sum() <= 2 * area:
-        blob = half
+    near = cv2.dilate(filled, np.ones((7, 7), np.uint8)).astype(bool)
+    if half is not None and (half & ~near).sum() <= 0.01 * area:
+        blob = half & near
         hull, _ = _hull(blob)
     ys, xs = np.nonzero(blob)
     c = (float(xs.mean()), float(ys.mean()))
+    if math.hypot(c[0] - outer.centre_xy[0], c[1] - outer.centre_xy[1]) > (
+        MAX_INNER_OFFSET * outer.radius_px
+    ):
+        return None  # the camera sees itself at the mirror's centre
     outline = hull.reshape(-1, 2).astype(np.float64)
     radius = float(np.hypot(*(outline - c).T).max())
     mean_r = math.sqrt(blob.sum() / math.pi)
     return BlindSpot(c, radius, mean_r, outline, band_grey - inside_grey)
+
+
+def _as_dark_as(border_grey: float) -> float:
+    """The brightest grey level still counted as dark as a border of ``border_grey``."""
+    return max(2.0 * border_grey, border_grey + 12.0)
 
 
 def _hull(blob: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

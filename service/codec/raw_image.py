@@ -131,7 +131,8 @@ def decode_raw_image(
 
     Returns:
         ``uint8`` ``[H, W]`` or ``[H, W, 3]`` BGR, C-contiguous. It may share memory with
-        ``data`` (read-only) when ``data`` is ``bytes`` and needs no conversion.
+        ``data`` (read-only) when ``data`` is ``bytes`` (or a memoryview of ``bytes``) and
+        needs no conversion.
 
     Raises:
         ImageDecodeError: ``unknown-encoding`` (an encoding not in
@@ -177,7 +178,8 @@ def decode_raw_image(
     pixels = _to_u8(samples.reshape(shape))
     if layout.to_bgr is not None:
         return cv2.cvtColor(pixels, layout.to_bgr)
-    if not isinstance(data, bytes) and np.may_share_memory(pixels, buf):
+    owner = data.obj if isinstance(data, memoryview) else data
+    if not isinstance(owner, bytes) and np.may_share_memory(pixels, buf):
         return pixels.copy()  # a view of a buffer its owner may reuse
     return pixels
 
