@@ -10,4 +10,6 @@ Installed as ``spherefast_service`` (built from the ``service/`` folder). Module
 (``spherefast-service``). Documentation: docs/service.md, docs/wire-format.md.
 """
 
-__version__ = "0.1.0"
+from importlib.metadata import version as _version
+
+__version__ = _version("spherefast")

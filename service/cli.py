@@ -182,7 +182,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     """Entry point of ``spherefast-service``."""
     parser = argparse.ArgumentParser(prog="spherefast-service", description=__doc__.splitlines()[0])
     parser.add_argument("--version", action="version", version=f"%(prog)s {__version__}")
-    parser.add_argument("--log-level", default="INFO", help="DEBUG, INFO, WARNING, ERROR")
+    parser.add_argument("--log-level", default="INFO", help="DEBUG, INFO, WARNING, ERROR [default: INFO]")
     args = parse_args(parser, COMMANDS, argv)
     logging.basicConfig(
         level=args.log_level.upper(), format="%(asctime)s %(levelname)s %(name)s: %(message)s"

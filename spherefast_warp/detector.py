@@ -314,8 +314,9 @@ class SphereFast:
         """Detect corners in one image.
 
         Args:
-            image: ``[H, W]`` uint8 gray (or BGR/BGRA, or 0..255 numbers), the
-                calibration's size.
+            image: ``[H, W]`` uint8 gray (or BGR/BGRA; other dtypes by the rule of
+                :func:`~spherefast_warp.images.to_gray_u8`: integers 0..255, floats 0..1
+                or 0..255), the calibration's size.
             mask: optional ``[H, W]`` array for this call only, non-zero where detection is
                 allowed (on top of the detector's own mask).
             overrides: per-call values of the per-frame options (threshold, n, nonmax,

@@ -66,6 +66,10 @@ MIN_INNER_FRACTION = 0.15
 #: A blind spot's centroid lies within this fraction of the outer radius of its centre
 #: (KaidanOmni: 0.05, its mount's shadow pulls the centroid aside).
 MAX_INNER_OFFSET = 0.1
+#: A blind spot is compact: the circle about its centroid that encloses it is at most
+#: this many times the radius of the disc of its area (a disc: 1; KaidanOmni with its
+#: mount's shadow: 1.1-1.35).
+MAX_INNER_ELONGATION = 1.4
 
 
 @dataclass(frozen=True)
@@ -500,7 +504,8 @@ def _blind_spot(image: np.ndarray, hint: tuple[float, float], outer: Circle) -> 
     not reach that limit (a dark scene region usually does), fills at least
     :data:`MIN_SOLIDITY` of its convex hull, has a mean radius of at least
     :data:`MIN_INNER_FRACTION` of the outer one and a centroid within
-    :data:`MAX_INNER_OFFSET` of it of the outer centre, is at most :data:`DARK_RATIO` as
+    :data:`MAX_INNER_OFFSET` of it of the outer centre, is compact
+    (:data:`MAX_INNER_ELONGATION`), is at most :data:`DARK_RATIO` as
     bright as the band around it, and is as dark as the border outside the outer circle
     (a black object in the scene rarely is). Its outline is then taken at the grey level
     halfway between inside and band. In one frame, dark scene parts that touch the blind
@@ -536,6 +541,16 @@ def _blind_spot(image: np.ndarray, hint: tuple[float, float], outer: Circle) -> 
     blob = region_at(t)
     if blob is None:
         return None
+    # dark scene parts that touch the blind spot hang off it by narrow necks: an opening
+    # by a tenth of its radius cuts them, the component at the centre stays
+    k = 2 * max(2, int(0.1 * math.sqrt(blob.sum() / math.pi))) + 1
+    opened = cv2.morphologyEx(
+        blob.astype(np.uint8), cv2.MORPH_OPEN, cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (k, k))
+    )
+    _, parts = cv2.connectedComponents(opened, None, 8)
+    if parts[row, col] == 0:
+        return None
+    blob = parts == parts[row, col]
     hull, filled = _hull(blob)
     band = cv2.dilate(filled, np.ones((21, 21), np.uint8)).astype(bool) & ~filled.astype(bool)
     inside_grey = float(np.median(image[blob]))
@@ -565,6 +580,8 @@ def _blind_spot(image: np.ndarray, hint: tuple[float, float], outer: Circle) -> 
     outline = hull.reshape(-1, 2).astype(np.float64)
     radius = float(np.hypot(*(outline - c).T).max())
     mean_r = math.sqrt(blob.sum() / math.pi)
+    if radius > MAX_INNER_ELONGATION * mean_r:
+        return None  # dark scene parts joined to it: ambiguous in these frames
     return BlindSpot(c, radius, mean_r, outline, band_grey - inside_grey)
 
 

@@ -14,9 +14,9 @@ border. The valid region keeps detection away from it, with no file from the use
   A fit that disagrees is dropped, and the region falls back to the calibration alone;
 * a **user** mask, when given, wins and is used exactly as given.
 
-The detection mask is the region shrunk by the ring's reach plus a margin (one pixel of
-bilinear support and half the width of the rim's grey-level fall-off), so that no ring
-sample reads the border. :class:`ValidRegionTracker` keeps the region current on a live
+The detection mask is the region shrunk by the ring's reach plus a margin (half the width
+of the rim's grey-level fall-off, which also holds a sample's bilinear neighbour), so that
+no ring sample reads the border. :class:`ValidRegionTracker` keeps the region current on a live
 stream: it refits over the first frames and re-checks the rim cheaply every N frames.
 """
 
@@ -210,8 +210,9 @@ def valid_region(
             and blind spot to; None: the calibration alone.
         user_mask: an ``[H, W]`` mask (non-zero = detect) that replaces everything else.
         ring_radius_px: the sampling ring's reach, pixels: a number or an ``[H, W]`` map.
-        margin_px: kept beyond the ring's reach (None: 1 px plus half the width of the
-            rim's fall-off, measured on the frames; :data:`DEFAULT_EDGE_PX` without).
+        margin_px: kept beyond the ring's reach (None: half the width of the rim's
+            grey-level fall-off, measured on the frames; of :data:`DEFAULT_EDGE_PX`
+            without them).
         round_trip_px: see :func:`calibration_region`.
         calibration: ``calibration_region(model, round_trip_px=...)`` when already known
             (it costs a round trip of every pixel: seconds for a 1440x1440 lens).
@@ -256,7 +257,7 @@ def valid_region(
             spot = np.zeros((h, w), np.uint8)
             cv2.fillConvexPoly(spot, np.round(inner.outline_xy).astype(np.int32), 1)
             area &= ~spot.astype(bool)
-    margin = 1.0 + 0.5 * edge if margin_px is None else float(margin_px)
+    margin = 0.5 * edge if margin_px is None else float(margin_px)
     source = "frames" if outer is not None else "calibration"
     mask = shrink(area, radius + margin)
     return ValidRegion(source, area, mask, float(radius.max()) + margin, outer, inner, note, radius)
@@ -272,24 +273,21 @@ def _check_radius(ring_radius_px: Any, size_hw: tuple[int, int]) -> np.ndarray:
     return radius
 
 
-def ring_reach_px(lut: RingLUT, near: np.ndarray | None = None) -> float:
-    """The farthest any ring sample of ``lut`` lies from its centre pixel, pixels, over
-    the pixels of ``near`` (``[H, W]`` bool, e.g. a band along a border; None: every
-    tested pixel). The bilinear neighbour of a sample adds up to one pixel more, which
-    :func:`valid_region`'s margin covers.
+def ring_reach_px(lut: RingLUT, near: np.ndarray | None = None) -> np.ndarray:
+    """``[H, W]`` float32: how far the farthest ring sample of each pixel's ring in
+    ``lut`` lies from it, pixels; over the tested pixels of ``near`` (``[H, W]`` bool,
+    e.g. a band along a border: only there does the reach matter), 0 elsewhere.
 
     Example:
         >>> from spherefast_warp import EquidistantModel, build_lut
         >>> lut = build_lut(EquidistantModel.from_fov(190.0, (64, 64)), ring="planar")
-        >>> round(ring_reach_px(lut), 2)
+        >>> round(float(ring_reach_px(lut).max()), 2)
         3.16
     """
     h, w = lut.size_hw
     sel = lut.mask.astype(bool) if near is None else lut.mask.astype(bool) & near
     idx = np.flatnonzero(sel.ravel())
-    if idx.size == 0:
-        return 0.0
-    reach = 0.0
+    out = np.zeros(h * w, np.float32)
     for start in range(0, idx.size, 1 << 16):
         part = idx[start : start + (1 << 16)]
         if lut.layout == "uniform":
@@ -303,10 +301,8 @@ def ring_reach_px(lut: RingLUT, near: np.ndarray | None = None) -> float:
             xy = np.stack([part % w, part // w], axis=1).astype(np.float64)
             params, _ = lut.radial.expand(xy)
             q = affine_offsets(pack_affine(params))
-        reach = max(reach, float(np.linalg.norm(q / FIXED_ONE, axis=2).max()))
-        if lut.layout == "uniform":
-            break
-    return reach
+        out[part] = np.linalg.norm(q / FIXED_ONE, axis=2).max(axis=1)
+    return out.reshape(h, w)
 
 
 def _disc(centre: tuple[float, float], radius: float, size_hw: tuple[int, int]) -> np.ndarray:
