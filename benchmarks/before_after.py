@@ -52,8 +52,11 @@ print(json.dumps(out))
 def run(checkout: Path, repeat: int) -> dict[str, list[float]]:
     proc = subprocess.run(
         [sys.executable, "-c", _CHILD, str(checkout.resolve()), str(GOLDEN), str(repeat)],
-        capture_output=True, text=True, check=True, cwd="/",
-    )  # fmt: skip
+        capture_output=True,
+        text=True,
+        check=True,
+        cwd="/",
+    )
     return json.loads(proc.stdout.strip().splitlines()[-1])
 
 
@@ -76,8 +79,10 @@ def main(argv: list[str] | None = None) -> int:
         cells = []
         for label in ("before", "after"):
             runs = np.array(results[label][key])
-            cells += [f"{np.median(runs[:, 0]) * 1e3:.2f}",
-                      f"{np.median(runs[:, 0] / runs[:, 1]):.1f}x"]  # fmt: skip
+            cells += [
+                f"{np.median(runs[:, 0]) * 1e3:.2f}",
+                f"{np.median(runs[:, 0] / runs[:, 1]):.1f}x",
+            ]
         print(f"| {key} | " + " | ".join(cells) + " |")
     return 0
 

@@ -25,13 +25,13 @@ for step in $STEPS; do
   echo "=== $step ($(date -u +%T))"
   case "$step" in
     parity)
-      timeout 240 python3 -m pytest tests/test_golden.py tests/test_post_kernels.py \
+      timeout 170 python3 -m pytest tests/test_golden.py tests/test_post_kernels.py \
         tests/test_kernels_reference.py tests/test_bearings_device.py tests/test_detector.py \
         tests/test_batch.py -q -k cuda -p no:cacheprovider 2>&1 | tee "$OUT/parity.txt" \
         | tail -n 30 ;;
     pipeline)
-      timeout 200 python3 benchmarks/pipeline.py --device cuda:0 --scene-dir .bench \
-        --repeat 100 --json "$OUT/pipeline.json" 2>&1 | tee "$OUT/pipeline.txt" ;;
+      timeout 170 python3 benchmarks/pipeline.py --device cuda:0 --scene-dir .bench \
+        --repeat 50 --json "$OUT/pipeline.json" 2>&1 | tee "$OUT/pipeline.txt" ;;
     service)
       timeout 150 python3 -m spherefast_service.cli bench --device cuda:0 \
         --sizes 640x480,2048x2048 --json "$OUT/service.json" 2>&1 | tee "$OUT/service.txt" ;;

@@ -246,8 +246,7 @@ def run_load(
         port = free_port()
         with ServeProcess(serve_args(calibs, port, device)) as svc:
             svc.wait_ready()
-            return _drive(svc, port, clients, requests, fps, bad_every, timeout, deadline_s,
-                          greedy)  # fmt: skip
+            return _drive(svc, port, clients, requests, fps, bad_every, timeout, deadline_s, greedy)
     finally:
         if tmp:
             tmp.cleanup()
@@ -450,8 +449,13 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--timeout", type=float, default=10.0, help="per request, seconds")
     p.add_argument("--deadline", type=float, default=600.0, help="whole run, seconds")
     p.add_argument("--device", default="cpu")
-    p.add_argument("--greedy", type=int, default=0, metavar="N",
-                   help="one more client keeping N requests in flight on front")  # fmt: skip
+    p.add_argument(
+        "--greedy",
+        type=int,
+        default=0,
+        metavar="N",
+        help="one more client keeping N requests in flight on front",
+    )
     p.add_argument("--json", metavar="FILE", help="also write the report as JSON")
     args = p.parse_args(argv)
     report = run_load(

@@ -84,9 +84,16 @@ def _client_process(
     out.put(("done", (lat, kps, errors, time.perf_counter())))
 
 
-def run_topology(devices: list[str], *, cameras_per_instance: int, clients_per_instance: int,
-                 requests: int, size_hw: tuple[int, int], timeout: float,
-                 workdir: Path) -> ScaleResult:  # fmt: skip
+def run_topology(
+    devices: list[str],
+    *,
+    cameras_per_instance: int,
+    clients_per_instance: int,
+    requests: int,
+    size_hw: tuple[int, int],
+    timeout: float,
+    workdir: Path,
+) -> ScaleResult:
     """Start the router, ``len(devices)`` instances and the clients; measure; tear down."""
     n = len(devices)
     model = EquidistantModel.from_fov(185.0, size_hw=size_hw)
@@ -101,9 +108,21 @@ def run_topology(devices: list[str], *, cameras_per_instance: int, clients_per_i
         for i, dev in enumerate(devices):
             mine = [f"cam{i}_{j}" for j in range(cameras_per_instance)]
             cameras += mine
-            args = ["--log-level", "ERROR", "serve", "--mode", "client", "--connect",
-                    endpoint(port), "--multicast-scouting", "off", "--instance", f"sf{i}",
-                    "--device", dev]  # fmt: skip
+            args = [
+                "--log-level",
+                "ERROR",
+                "serve",
+                "--mode",
+                "client",
+                "--connect",
+                endpoint(port),
+                "--multicast-scouting",
+                "off",
+                "--instance",
+                f"sf{i}",
+                "--device",
+                dev,
+            ]
             for cam in mine:
                 args += ["--camera", f"{cam}={calib}"]
             services.append(ServeProcess(args))
@@ -114,9 +133,11 @@ def run_topology(devices: list[str], *, cameras_per_instance: int, clients_per_i
         clients = n * clients_per_instance
         for k in range(clients):
             cam = cameras[k % len(cameras)]
-            p = ctx.Process(target=_client_process, daemon=True,
-                            args=(endpoint(port), cam, size_hw, 100 * k, requests, timeout,
-                                  start, out))  # fmt: skip
+            p = ctx.Process(
+                target=_client_process,
+                daemon=True,
+                args=(endpoint(port), cam, size_hw, 100 * k, requests, timeout, start, out),
+            )
             p.start()
             procs.append(p)
         deadline = time.monotonic() + 120
@@ -137,17 +158,27 @@ def run_topology(devices: list[str], *, cameras_per_instance: int, clients_per_i
         router.close()
     lat = np.concatenate([np.asarray(r[0]) for r in results]) * 1e3
     return ScaleResult(
-        n=n, devices=devices, clients=clients, requests=clients * requests,
-        answered=int(lat.size), errors=sum(r[2] for r in results), wall_s=wall,
-        frames_per_s=lat.size / wall, keypoints_per_s=sum(r[1] for r in results) / wall,
-        p50_ms=float(np.percentile(lat, 50)), p99_ms=float(np.percentile(lat, 99)),
-    )  # fmt: skip
+        n=n,
+        devices=devices,
+        clients=clients,
+        requests=clients * requests,
+        answered=int(lat.size),
+        errors=sum(r[2] for r in results),
+        wall_s=wall,
+        frames_per_s=lat.size / wall,
+        keypoints_per_s=sum(r[1] for r in results) / wall,
+        p50_ms=float(np.percentile(lat, 50)),
+        p99_ms=float(np.percentile(lat, 99)),
+    )
 
 
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--devices", default="cpu,cpu", help="one instance per entry, e.g. "
-                   "cuda:0,cuda:1 (or cpu,cpu: N instances on the CPU)")  # fmt: skip
+    p.add_argument(
+        "--devices",
+        default="cpu,cpu",
+        help="one instance per entry, e.g. cuda:0,cuda:1 (or cpu,cpu: N instances on the CPU)",
+    )
     p.add_argument("--cameras-per-instance", type=int, default=1)
     p.add_argument("--clients-per-instance", type=int, default=2)
     p.add_argument("--requests", type=int, default=200, help="per client process")
@@ -160,17 +191,27 @@ def main(argv: list[str] | None = None) -> int:
     runs = []
     with tempfile.TemporaryDirectory() as tmp:
         for subset in [devices[:1], devices] if len(devices) > 1 else [devices]:
-            runs.append(run_topology(
-                subset, cameras_per_instance=args.cameras_per_instance,
-                clients_per_instance=args.clients_per_instance, requests=args.requests,
-                size_hw=(h, w), timeout=args.timeout, workdir=Path(tmp),
-            ))  # fmt: skip
-    print(f"{'N':>2} {'devices':<24} {'clients':>7} {'answered':>9} {'frames/s':>9} "
-          f"{'kpts/s':>10} {'p50 ms':>7} {'p99 ms':>7}")  # fmt: skip
+            runs.append(
+                run_topology(
+                    subset,
+                    cameras_per_instance=args.cameras_per_instance,
+                    clients_per_instance=args.clients_per_instance,
+                    requests=args.requests,
+                    size_hw=(h, w),
+                    timeout=args.timeout,
+                    workdir=Path(tmp),
+                )
+            )
+    print(
+        f"{'N':>2} {'devices':<24} {'clients':>7} {'answered':>9} {'frames/s':>9} "
+        f"{'kpts/s':>10} {'p50 ms':>7} {'p99 ms':>7}"
+    )
     for r in runs:
-        print(f"{r.n:>2} {','.join(r.devices):<24} {r.clients:>7} {r.answered:>5}/{r.requests:<4}"
-              f"{r.frames_per_s:>9.1f} {r.keypoints_per_s:>10.0f} {r.p50_ms:>7.1f} "
-              f"{r.p99_ms:>7.1f}")  # fmt: skip
+        print(
+            f"{r.n:>2} {','.join(r.devices):<24} {r.clients:>7} {r.answered:>5}/{r.requests:<4}"
+            f"{r.frames_per_s:>9.1f} {r.keypoints_per_s:>10.0f} {r.p50_ms:>7.1f} "
+            f"{r.p99_ms:>7.1f}"
+        )
     eff = None
     if len(runs) == 2:
         eff = runs[1].frames_per_s / (runs[1].n * runs[0].frames_per_s)

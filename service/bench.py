@@ -38,12 +38,28 @@ import cv2
 import numpy as np
 
 #: Full run; ``--quick`` replaces these.
-FULL = {"sizes": "640x480,2048x2048", "clients": "1,4,8", "duration": 3.0,
-        "stream_cameras": 8, "stream_fps": 60.0, "stream_seconds": 3.0, "stream_size": "640x480",
-        "requests": 20000, "reps": 200}  # fmt: skip
-QUICK = {"sizes": "160x120", "clients": "1,2", "duration": 1.0, "stream_cameras": 2,
-         "stream_fps": 20.0, "stream_seconds": 1.0, "stream_size": "160x120", "requests": 200,
-         "reps": 20}  # fmt: skip
+FULL = {
+    "sizes": "640x480,2048x2048",
+    "clients": "1,4,8",
+    "duration": 3.0,
+    "stream_cameras": 8,
+    "stream_fps": 60.0,
+    "stream_seconds": 3.0,
+    "stream_size": "640x480",
+    "requests": 20000,
+    "reps": 200,
+}
+QUICK = {
+    "sizes": "160x120",
+    "clients": "1,2",
+    "duration": 1.0,
+    "stream_cameras": 2,
+    "stream_fps": 20.0,
+    "stream_seconds": 1.0,
+    "stream_size": "160x120",
+    "requests": 200,
+    "reps": 20,
+}
 
 
 def noise_frame(size_hw: tuple[int, int], seed: int) -> np.ndarray:
@@ -122,8 +138,15 @@ def _in_process(model: Any, img: np.ndarray, device: str | None, n: int) -> dict
     batch_fps = 8 * rounds / (time.perf_counter() - t)
     p50, p99 = _pct(times)
     det.close()
-    return {"p50_ms": p50, "p99_ms": p99, "fps": n / total, "batch8_fps": batch_fps,
-            "device": det.device, "keypoints": len(ref), "ref": ref}  # fmt: skip
+    return {
+        "p50_ms": p50,
+        "p99_ms": p99,
+        "fps": n / total,
+        "batch8_fps": batch_fps,
+        "device": det.device,
+        "keypoints": len(ref),
+        "ref": ref,
+    }
 
 
 class _Processes:
@@ -165,9 +188,22 @@ class _Processes:
 
 
 def _start_service(cameras: dict[str, Path], port: int, router: int, device: str | None):
-    cmd = [sys.executable, "-m", "spherefast_service.cli", "--log-level", "WARNING", "serve",
-           "--listen", f"tcp/127.0.0.1:{port}", "--connect", f"tcp/127.0.0.1:{router}",
-           "--multicast-scouting", "off", "--request-queue", "64"]  # fmt: skip
+    cmd = [
+        sys.executable,
+        "-m",
+        "spherefast_service.cli",
+        "--log-level",
+        "WARNING",
+        "serve",
+        "--listen",
+        f"tcp/127.0.0.1:{port}",
+        "--connect",
+        f"tcp/127.0.0.1:{router}",
+        "--multicast-scouting",
+        "off",
+        "--request-queue",
+        "64",
+    ]
     for cam, calib in cameras.items():
         cmd += ["--camera", f"{cam}={calib}"]
     if device:
@@ -189,14 +225,30 @@ def _counter_delta(before: dict[str, int], after: dict[str, int]) -> dict[str, i
     return {k: after[k] - before.get(k, 0) for k in keys if after[k] - before.get(k, 0)}
 
 
-def _clients(procs: _Processes, endpoint: str, camera: str, size_hw: tuple[int, int],
-             n: int, s: dict[str, Any], fmt: str, control: Any) -> dict[str, Any]:  # fmt: skip
+def _clients(
+    procs: _Processes,
+    endpoint: str,
+    camera: str,
+    size_hw: tuple[int, int],
+    n: int,
+    s: dict[str, Any],
+    fmt: str,
+    control: Any,
+) -> dict[str, Any]:
     from . import bench_workers
 
     start = procs.ctx.Event()
     for _ in range(n):
-        procs.start(bench_workers.request_client, endpoint, camera, size_hw, fmt,
-                    s["duration"], s["requests"], start)  # fmt: skip
+        procs.start(
+            bench_workers.request_client,
+            endpoint,
+            camera,
+            size_hw,
+            fmt,
+            s["duration"],
+            s["requests"],
+            start,
+        )
     try:
         procs.wait("ready", n, 300)
         before = _service_counters(control, camera)
@@ -211,8 +263,10 @@ def _clients(procs: _Processes, endpoint: str, camera: str, size_hw: tuple[int, 
         for code, k in d["errors"].items():
             errors[code] = errors.get(code, 0) + k
     p50, p99 = _pct(latencies)
-    service = {f"{k[:-2]}_p50_ms": _pct([t for d in done for t in d["service"][k]])[0]
-               for k in ("total_s", "queue_s", "detect_s")}  # fmt: skip
+    service = {
+        f"{k[:-2]}_p50_ms": _pct([t for d in done for t in d["service"][k]])[0]
+        for k in ("total_s", "queue_s", "detect_s")
+    }
     return {
         "clients": n,
         "answered": len(latencies),
@@ -225,14 +279,27 @@ def _clients(procs: _Processes, endpoint: str, camera: str, size_hw: tuple[int, 
     }
 
 
-def _stream(procs: _Processes, endpoint: str, cameras: list[str], size_hw: tuple[int, int],
-            s: dict[str, Any], control: Any) -> dict[str, Any]:  # fmt: skip
+def _stream(
+    procs: _Processes,
+    endpoint: str,
+    cameras: list[str],
+    size_hw: tuple[int, int],
+    s: dict[str, Any],
+    control: Any,
+) -> dict[str, Any]:
     from . import bench_workers
 
     start = procs.ctx.Event()
     for cam in cameras:
-        procs.start(bench_workers.stream_camera, endpoint, cam, size_hw, s["stream_fps"],
-                    s["stream_seconds"], start)  # fmt: skip
+        procs.start(
+            bench_workers.stream_camera,
+            endpoint,
+            cam,
+            size_hw,
+            s["stream_fps"],
+            s["stream_seconds"],
+            start,
+        )
     try:
         procs.wait("ready", len(cameras), 300)
         before = {c: _service_counters(control, c) for c in cameras}
@@ -288,8 +355,9 @@ def run(args: argparse.Namespace) -> int:
 
     report["frame_path"] = bench_frame_path.measure([(480, 640), (2048, 2048)], args.device)
     models = {hw: EquidistantModel.from_fov(190.0, size_hw=hw) for hw in {*sizes, stream_hw}}
-    local = {hw: _in_process(models[hw], noise_frame(hw, 0), args.device, s["reps"])
-             for hw in sizes}  # fmt: skip
+    local = {
+        hw: _in_process(models[hw], noise_frame(hw, 0), args.device, s["reps"]) for hw in sizes
+    }
     report["device"] = next(iter(local.values()))["device"]
     _print_head(report)
     stage_done()
@@ -314,10 +382,16 @@ def run(args: argparse.Namespace) -> int:
                     cam = f"bench{hw[1]}x{hw[0]}"
                     got = control.detect(cam, noise_frame(hw, 0), format=args.format)
                     ref = local[hw].pop("ref")
-                    same = all(np.array_equal(getattr(got, f), getattr(ref, f))
-                               for f in ("xy", "bearings", "scores"))  # fmt: skip
-                    result = {"size": f"{hw[1]}x{hw[0]}", "in_process": local[hw],
-                              "identical_to_in_process": same, "runs": []}  # fmt: skip
+                    same = all(
+                        np.array_equal(getattr(got, f), getattr(ref, f))
+                        for f in ("xy", "bearings", "scores")
+                    )
+                    result = {
+                        "size": f"{hw[1]}x{hw[0]}",
+                        "in_process": local[hw],
+                        "identical_to_in_process": same,
+                        "runs": [],
+                    }
                     report["sizes"].append(result)
                     for n in counts:
                         result["runs"].append(
@@ -362,13 +436,17 @@ def targets(report: dict[str, Any]) -> list[dict[str, Any]]:
             v for k, v in many["service_errors"].items() if k == "busy" or k.startswith("errors.")
         )
         out += [
-            _target("round trip p50 <= in-process detect p50 + 0.5 ms",
-                    f"{size}, {one['clients']} client", overhead, "ms over in-process",
-                    overhead <= 0.5),
+            _target(
+                "round trip p50 <= in-process detect p50 + 0.5 ms",
+                f"{size}, {one['clients']} client",
+                overhead,
+                "ms over in-process",
+                overhead <= 0.5,
+            ),
             _target(">= 1,000 frames/s", at, many["fps"], "frames/s", many["fps"] >= 1000),
             _target("p99 <= 10 ms", at, many["p99_ms"], "ms", many["p99_ms"] <= 10.0),
             _target("no error replies", at, errors, "error replies", errors == 0),
-        ]  # fmt: skip
+        ]
     st = report.get("stream")
     if st:
         where = f"{st['cameras']} cameras x {st['fps_per_camera']:g} fps, {st['size']}"
@@ -381,8 +459,10 @@ def _print_head(report: dict[str, Any]) -> None:
     from . import bench_frame_path
 
     quick = " --quick (a smoke run: the targets are for the GPU host)" if report["quick"] else ""
-    print(f"spherefast-service bench on {report['device']}, frames {report['format']}; "
-          f"{report['topology']}{quick}")  # fmt: skip
+    print(
+        f"spherefast-service bench on {report['device']}, frames {report['format']}; "
+        f"{report['topology']}{quick}"
+    )
     print(f"{report['date_utc']} UTC\n")
     bench_frame_path.print_table(report["frame_path"])
 
@@ -390,13 +470,19 @@ def _print_head(report: dict[str, Any]) -> None:
 def _print_size(r: dict[str, Any]) -> None:
     loc = r["in_process"]
     same = "identical to" if r["identical_to_in_process"] else "DIFFERS from"
-    print(f"\n{r['size']}: {loc['keypoints']} keypoints; the service's result is {same} "
-          f"in-process detect")  # fmt: skip
-    print(f"  in-process detect   p50 {loc['p50_ms']:8.3f} ms   p99 {loc['p99_ms']:8.3f} ms"
-          f"   {loc['fps']:8.1f} frames/s; detect_batch(8) {loc['batch8_fps']:8.1f} "
-          "frames/s")  # fmt: skip
-    print(f"  {'clients':>8} {'frames/s':>10} {'p50 ms':>9} {'p99 ms':>9}   service p50 ms: "
-          "total (queue, detect)   errors (client; service)")  # fmt: skip
+    print(
+        f"\n{r['size']}: {loc['keypoints']} keypoints; the service's result is {same} "
+        f"in-process detect"
+    )
+    print(
+        f"  in-process detect   p50 {loc['p50_ms']:8.3f} ms   p99 {loc['p99_ms']:8.3f} ms"
+        f"   {loc['fps']:8.1f} frames/s; detect_batch(8) {loc['batch8_fps']:8.1f} "
+        "frames/s"
+    )
+    print(
+        f"  {'clients':>8} {'frames/s':>10} {'p50 ms':>9} {'p99 ms':>9}   service p50 ms: "
+        "total (queue, detect)   errors (client; service)"
+    )
     for x in r["runs"]:
         sv = x["service"]
         service = f"{sv['total_p50_ms']:8.3f} ({sv['queue_p50_ms']:.3f}, {sv['detect_p50_ms']:.3f})"
@@ -406,11 +492,13 @@ def _print_size(r: dict[str, Any]) -> None:
 
 
 def _print_stream(st: dict[str, Any]) -> None:
-    print(f"\nstream: {st['cameras']} cameras x {st['fps_per_camera']:g} fps x "
-          f"{st['seconds']:g} s ({st['size']}): sent {st['sent']}, results {st['received']}, "
-          f"dropped {st['dropped']} (service's count {st['service_stream_dropped']}); "
-          f"publish to result p50 {st['latency_p50_ms']:.2f} ms, p99 "
-          f"{st['latency_p99_ms']:.2f} ms")  # fmt: skip
+    print(
+        f"\nstream: {st['cameras']} cameras x {st['fps_per_camera']:g} fps x "
+        f"{st['seconds']:g} s ({st['size']}): sent {st['sent']}, results {st['received']}, "
+        f"dropped {st['dropped']} (service's count {st['service_stream_dropped']}); "
+        f"publish to result p50 {st['latency_p50_ms']:.2f} ms, p99 "
+        f"{st['latency_p99_ms']:.2f} ms"
+    )
 
 
 def _print_targets(found: list[dict[str, Any]]) -> None:

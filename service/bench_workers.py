@@ -70,8 +70,12 @@ def request_client(
             except ServiceError as exc:  # counted: the target is "no error replies"
                 errors[exc.code] += 1
         wall = time.perf_counter() - t0
-    out.put(("done", {"latencies_s": latencies, "service": service, "errors": dict(errors),
-                      "wall_s": wall}))  # fmt: skip
+    out.put(
+        (
+            "done",
+            {"latencies_s": latencies, "service": service, "errors": dict(errors), "wall_s": wall},
+        )
+    )
 
 
 def stream_camera(

@@ -166,23 +166,32 @@ def run_serve(args: argparse.Namespace) -> int:
 
 #: Every sub-command: name -> where it lives (imported only when chosen).
 COMMANDS: dict[str, Subcommand] = {
-    "serve": Subcommand("run the detection service", __name__, "add_serve_arguments",
-                        "run_serve"),
+    "serve": Subcommand("run the detection service", __name__, "add_serve_arguments", "run_serve"),
     "bench": Subcommand(
         "latency and throughput against in-process detect", "spherefast_service.bench"
     ),
-    "process": Subcommand("detect corners in an MCAP recording", "spherefast_service.process",
-                          "add_process_arguments", "process_main"),
-    "replay": Subcommand("publish an MCAP recording's frames to the service",
-                         "spherefast_service.replay", "add_replay_arguments", "replay_main"),
-}  # fmt: skip
+    "process": Subcommand(
+        "detect corners in an MCAP recording",
+        "spherefast_service.process",
+        "add_process_arguments",
+        "process_main",
+    ),
+    "replay": Subcommand(
+        "publish an MCAP recording's frames to the service",
+        "spherefast_service.replay",
+        "add_replay_arguments",
+        "replay_main",
+    ),
+}
 
 
 def main(argv: Sequence[str] | None = None) -> int:
     """Entry point of ``spherefast-service``."""
     parser = argparse.ArgumentParser(prog="spherefast-service", description=__doc__.splitlines()[0])
     parser.add_argument("--version", action="version", version=f"%(prog)s {__version__}")
-    parser.add_argument("--log-level", default="INFO", help="DEBUG, INFO, WARNING, ERROR [default: INFO]")
+    parser.add_argument(
+        "--log-level", default="INFO", help="DEBUG, INFO, WARNING, ERROR [default: INFO]"
+    )
     args = parse_args(parser, COMMANDS, argv)
     logging.basicConfig(
         level=args.log_level.upper(), format="%(asctime)s %(levelname)s %(name)s: %(message)s"

@@ -243,6 +243,11 @@ class DetectorClient:
         wait = max(0.0, min(self.discovery_s, deadline - time.monotonic()))
         if self._seen_service.is_set() or self._seen_service.wait(wait):
             return
+        # A policy may allow the liveliness query but not the subscriber: ask once.
+        replies = self._session.liveliness().get(liveliness_key("*"), timeout=1.0)
+        if any(r.ok is not None for r in replies):
+            self._seen_service.set()
+            return
         nodes = len(self._session.info.peers_zid()) + len(self._session.info.routers_zid())
         where = (f"connected to {nodes} Zenoh node(s), none of them a spherefast service"
                  if nodes else "nothing answers there")  # fmt: skip

@@ -90,6 +90,7 @@ _CORRUPT = (
     IndexError,
     UnicodeDecodeError,
     EOFError,
+    OverflowError,  # a length of 2^64 - 1 handed to BytesIO.read
 )
 _DECODE_ERRORS = (McapError, DecodeError, struct.error, ValueError, IndexError, TypeError,
                   AttributeError, UnicodeDecodeError, KeyError)  # fmt: skip
@@ -392,7 +393,7 @@ class McapImageReader:
         if channel.id not in self._decoders:
             try:
                 self._decoders[channel.id] = self._decoder_for(schema, channel)
-            except _DECODE_ERRORS:
+            except Exception:  # a schema text mcap-ros2 cannot parse raises anything (NameError)
                 self._decoders[channel.id] = None
         decoder = self._decoders[channel.id]
         if decoder is None:

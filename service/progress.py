@@ -24,8 +24,10 @@ class Progress:
             frac = min(frames / self.total, 1.0)
             bar = "#" * int(frac * 24)
             eta = (self.total - frames) / rate if rate > 0 else 0.0
-            text = (f"[{bar:<24}] {frames}/{self.total} frames {rate:6.1f} fps "
-                    f"ETA {int(eta) // 60}:{int(eta) % 60:02d}")  # fmt: skip
+            text = (
+                f"[{bar:<24}] {frames}/{self.total} frames {rate:6.1f} fps "
+                f"ETA {int(eta) // 60}:{int(eta) % 60:02d}"
+            )
         else:
             text = f"{frames} frames {rate:6.1f} fps"
         self.stream.write("\r" + text + "\x1b[K")

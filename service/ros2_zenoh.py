@@ -94,8 +94,9 @@ def check_topic(topic: str) -> str:
         Ros2ZenohError: a relative name, an empty token, a trailing ``/`` or bad characters.
     """
     if not _TOPIC.match(topic):
-        raise Ros2ZenohError(f"topic {topic!r} is not a fully qualified ROS 2 name like "
-                             f"'/front/image_raw'")  # fmt: skip
+        raise Ros2ZenohError(
+            f"topic {topic!r} is not a fully qualified ROS 2 name like '/front/image_raw'"
+        )
     return topic
 
 
@@ -156,10 +157,21 @@ class QoS:
         return f"{reliability}:{durability}:{history},{depth}:,:,:,,"
 
 
-def liveliness_key(domain_id: int, zid: str, node_id: int, entity_id: int, kind: str,
-                   node: str, *, namespace: str = "/", enclave: str = "/",
-                   topic: str | None = None, type_name: str | None = None,
-                   hash_: str | None = None, qos: QoS | None = None) -> str:  # fmt: skip
+def liveliness_key(
+    domain_id: int,
+    zid: str,
+    node_id: int,
+    entity_id: int,
+    kind: str,
+    node: str,
+    *,
+    namespace: str = "/",
+    enclave: str = "/",
+    topic: str | None = None,
+    type_name: str | None = None,
+    hash_: str | None = None,
+    qos: QoS | None = None,
+) -> str:
     """The liveliness token key of a node (``kind="NN"``) or of an ``MP``/``MS`` entity.
 
     Raises:
@@ -175,13 +187,26 @@ def liveliness_key(domain_id: int, zid: str, node_id: int, entity_id: int, kind:
     """
     if not _NAME.match(node):
         raise Ros2ZenohError(f"node name {node!r} is not a valid ROS 2 name")
-    parts = [LIVELINESS_PREFIX, str(int(domain_id)), zid, str(node_id), str(entity_id), kind,
-             mangle(enclave), mangle(namespace), node]  # fmt: skip
+    parts = [
+        LIVELINESS_PREFIX,
+        str(int(domain_id)),
+        zid,
+        str(node_id),
+        str(entity_id),
+        kind,
+        mangle(enclave),
+        mangle(namespace),
+        node,
+    ]
     if kind != "NN":
         if topic is None or type_name is None:
             raise Ros2ZenohError(f"a {kind} token needs a topic and a type")
-        parts += [mangle(check_topic(topic)), dds_type_name(type_name),
-                  hash_ or type_hash(type_name), (qos or QoS()).keyexpr()]  # fmt: skip
+        parts += [
+            mangle(check_topic(topic)),
+            dds_type_name(type_name),
+            hash_ or type_hash(type_name),
+            (qos or QoS()).keyexpr(),
+        ]
     return "/".join(parts)
 
 
@@ -236,11 +261,11 @@ class Attachment:
                 else:
                     (values[name],) = struct.unpack_from("<q", data, pos)
                     pos += 8
-            return cls(values["sequence_number"], values["source_timestamp"],
-                       values["source_gid"])  # fmt: skip
+            return cls(values["sequence_number"], values["source_timestamp"], values["source_gid"])
         except (KeyError, UnicodeDecodeError, struct.error) as exc:
-            raise Ros2ZenohError(f"attachment of {len(data)} bytes is not rmw_zenoh's "
-                                 f"({type(exc).__name__})") from None  # fmt: skip
+            raise Ros2ZenohError(
+                f"attachment of {len(data)} bytes is not rmw_zenoh's ({type(exc).__name__})"
+            ) from None
 
 
 def _leb128(data: bytes, pos: int) -> tuple[int, int]:
@@ -299,8 +324,14 @@ def image_from_sample(sample: zenoh.Sample) -> Ros2Image:
     payload = sample.payload.to_bytes()
     if type_name == IMAGE_TYPE:
         m = decode_image_cdr(payload)
-        image = decode_raw_image(m.data, width=m.width, height=m.height, encoding=m.encoding,
-                                 step=m.step, is_bigendian=m.is_bigendian)  # fmt: skip
+        image = decode_raw_image(
+            m.data,
+            width=m.width,
+            height=m.height,
+            encoding=m.encoding,
+            step=m.step,
+            is_bigendian=m.is_bigendian,
+        )
         return Ros2Image(topic, image, m.stamp_ns, m.frame_id, m.encoding, _attachment(sample))
     if type_name == COMPRESSED_IMAGE_TYPE:
         c = decode_compressed_image_cdr(payload)
@@ -325,10 +356,18 @@ def frame_from_sample(sample: zenoh.Sample) -> bytes:
     if type_name == IMAGE_TYPE:
         m = decode_image_cdr(payload)
         if m.is_bigendian:
-            raise CodecError(ErrorCode.UNSUPPORTED_ENCODING,
-                             f"{topic}: big-endian images are not carried by frames")  # fmt: skip
-        raw = PbRawImage(frame_id=m.frame_id, width=m.width, height=m.height,
-                         encoding=m.encoding, step=m.step, data=bytes(m.data))  # fmt: skip
+            raise CodecError(
+                ErrorCode.UNSUPPORTED_ENCODING,
+                f"{topic}: big-endian images are not carried by frames",
+            )
+        raw = PbRawImage(
+            frame_id=m.frame_id,
+            width=m.width,
+            height=m.height,
+            encoding=m.encoding,
+            step=m.step,
+            data=bytes(m.data),
+        )
         raw.timestamp.FromNanoseconds(m.stamp_ns)
         return wrap_frame_message(RAW_SCHEMA, raw.SerializeToString(), sequence=seq)
     if type_name == COMPRESSED_IMAGE_TYPE:
@@ -403,12 +442,12 @@ class Ros2Subscription:
     which case :attr:`subscriber` is read with ``recv()`` / ``try_recv()``.
     """
 
-    def __init__(self, node: Ros2Node, topic: str, type_name: str, handler: Any,
-                 qos: QoS) -> None:  # fmt: skip
+    def __init__(self, node: Ros2Node, topic: str, type_name: str, handler: Any, qos: QoS) -> None:
         self.topic, self.type_name = check_topic(topic), type_name
         self.key = topic_key(node.domain_id, topic, type_name, "*")
-        self.token_key = node.entity_key(next(_ids), "MS", topic, type_name,
-                                         type_hash(type_name), qos)  # fmt: skip
+        self.token_key = node.entity_key(
+            next(_ids), "MS", topic, type_name, type_hash(type_name), qos
+        )
         session = node.session
         self.subscriber = session.declare_subscriber(self.key, handler)
         self._token = session.liveliness().declare_token(self.token_key)
@@ -433,43 +472,73 @@ class Ros2Node:
         ...     pub.publish(encode_keypoints_cdr(msg))
     """
 
-    def __init__(self, session: zenoh.Session, name: str = "spherefast", *,
-                 namespace: str = "/", enclave: str = "/", domain_id: int = 0) -> None:  # fmt: skip
+    def __init__(
+        self,
+        session: zenoh.Session,
+        name: str = "spherefast",
+        *,
+        namespace: str = "/",
+        enclave: str = "/",
+        domain_id: int = 0,
+    ) -> None:
         self.session, self.name = session, name
         self.namespace, self.enclave, self.domain_id = namespace, enclave, int(domain_id)
         self.zid = str(session.zid())
         self.node_id = next(_ids)
-        self.token_key = liveliness_key(self.domain_id, self.zid, self.node_id,
-                                        self.node_id, "NN", name, namespace=namespace,
-                                        enclave=enclave)  # fmt: skip
+        self.token_key = liveliness_key(
+            self.domain_id,
+            self.zid,
+            self.node_id,
+            self.node_id,
+            "NN",
+            name,
+            namespace=namespace,
+            enclave=enclave,
+        )
         self._entities: list[Ros2Publisher | Ros2Subscription] = []
         self._token = session.liveliness().declare_token(self.token_key)
 
-    def entity_key(self, entity_id: int, kind: str, topic: str, type_name: str, hash_: str,
-                   qos: QoS) -> str:  # fmt: skip
+    def entity_key(
+        self, entity_id: int, kind: str, topic: str, type_name: str, hash_: str, qos: QoS
+    ) -> str:
         """The liveliness token key of one of this node's publishers or subscriptions."""
-        return liveliness_key(self.domain_id, self.zid, self.node_id, entity_id, kind,
-                              self.name, namespace=self.namespace, enclave=self.enclave,
-                              topic=topic, type_name=type_name, hash_=hash_, qos=qos)  # fmt: skip
+        return liveliness_key(
+            self.domain_id,
+            self.zid,
+            self.node_id,
+            entity_id,
+            kind,
+            self.name,
+            namespace=self.namespace,
+            enclave=self.enclave,
+            topic=topic,
+            type_name=type_name,
+            hash_=hash_,
+            qos=qos,
+        )
 
-    def create_publisher(self, topic: str, type_name: str, qos: QoS | None = None
-                         ) -> Ros2Publisher:  # fmt: skip
+    def create_publisher(self, topic: str, type_name: str, qos: QoS | None = None) -> Ros2Publisher:
         """A publisher of ``type_name`` (a type committed in :mod:`spherefast_service.msgs`)."""
         pub = Ros2Publisher(self, topic, type_name, qos or QoS())
         self._entities.append(pub)
         return pub
 
-    def create_subscription(self, topic: str, type_name: str, handler: Any,
-                            qos: QoS | None = None) -> Ros2Subscription:  # fmt: skip
+    def create_subscription(
+        self, topic: str, type_name: str, handler: Any, qos: QoS | None = None
+    ) -> Ros2Subscription:
         """A subscription to ``topic`` (any type hash; see :class:`Ros2Subscription`)."""
         sub = Ros2Subscription(self, topic, type_name, handler, qos or QoS())
         self._entities.append(sub)
         return sub
 
-    def create_image_subscription(self, topic: str, callback: Callable[[Ros2Image], None],
-                                  *, compressed: bool | None = None,
-                                  on_error: Callable[[str, Exception], None] | None = None
-                                  ) -> Ros2Subscription:  # fmt: skip
+    def create_image_subscription(
+        self,
+        topic: str,
+        callback: Callable[[Ros2Image], None],
+        *,
+        compressed: bool | None = None,
+        on_error: Callable[[str, Exception], None] | None = None,
+    ) -> Ros2Subscription:
         """Subscribe to images, decoded for the detector, delivered to ``callback``.
 
         ``compressed=None`` picks ``CompressedImage`` for topics ending in

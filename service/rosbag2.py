@@ -70,8 +70,10 @@ def bag_files(path: str | os.PathLike[str]) -> list[str]:
     except (OSError, YAMLError, KeyError, TypeError, AttributeError) as exc:
         raise McapInputError(f"{meta} is not a rosbag2 metadata file: {exc}") from exc
     if storage != "mcap":
-        raise McapInputError(f"{folder} is a {storage or 'non-MCAP'} bag; convert it with "
-                             f"'ros2 bag convert' to MCAP storage first")  # fmt: skip
+        raise McapInputError(
+            f"{folder} is a {storage or 'non-MCAP'} bag; convert it with "
+            f"'ros2 bag convert' to MCAP storage first"
+        )
     if not relative:
         raise McapInputError(f"{meta} lists no files")
     return [os.fspath(folder / p) for p in relative]
@@ -108,9 +110,12 @@ def input_profile(path: str | os.PathLike[str]) -> str:
     if summary is None or not summary.channels:
         return PROFILE_FOXGLOVE
     schemas = summary.schemas
-    cdr = all(ch.message_encoding == "cdr" and ch.schema_id in schemas
-              and schemas[ch.schema_id].encoding in _ROS2_SCHEMAS
-              for ch in summary.channels.values())  # fmt: skip
+    cdr = all(
+        ch.message_encoding == "cdr"
+        and ch.schema_id in schemas
+        and schemas[ch.schema_id].encoding in _ROS2_SCHEMAS
+        for ch in summary.channels.values()
+    )
     return PROFILE_ROS2 if cdr else PROFILE_FOXGLOVE
 
 
@@ -153,8 +158,9 @@ class BagReader:
         include_raw: bool = False,
     ) -> None:
         self.path = os.fspath(path)
-        self._readers = [McapImageReader(f, topics=topics, include_raw=include_raw)
-                         for f in bag_files(path)]  # fmt: skip
+        self._readers = [
+            McapImageReader(f, topics=topics, include_raw=include_raw) for f in bag_files(path)
+        ]
         self.report = ReadReport()
 
     def __iter__(self) -> Iterator[ImageMessage | RawMessage]:

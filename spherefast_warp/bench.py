@@ -40,11 +40,17 @@ from .ring.cache_cli import format_size
 
 #: Real images (name, calibration, image) under the shared data sets, when present.
 REAL = [
-    ("real 752x480 office (OCam)", "jingdongzhang-fisheye-752x480/calib_results.txt",
-     "jingdongzhang-fisheye-752x480/images/m2.jpg"),
-    ("real 1440x1440 Kodak 235deg (OCam)", "kodak-pixpro-sp360/calib_results_kodak.txt",
-     "kodak-pixpro-sp360/images/image2.jpg"),
-]  # fmt: skip
+    (
+        "real 752x480 office (OCam)",
+        "jingdongzhang-fisheye-752x480/calib_results.txt",
+        "jingdongzhang-fisheye-752x480/images/m2.jpg",
+    ),
+    (
+        "real 1440x1440 Kodak 235deg (OCam)",
+        "kodak-pixpro-sp360/calib_results_kodak.txt",
+        "kodak-pixpro-sp360/images/image2.jpg",
+    ),
+]
 
 #: The sweep of a full run and of ``--quick``; a flag given on the command line beats both.
 #: ``--help`` quotes their times on the 2-core sandbox (Intel Xeon, load 3-6 from other jobs,
@@ -90,8 +96,9 @@ def synthetic_scene(size_hw: tuple[int, int], folder: Path | None) -> np.ndarray
     from .evaluation.scenes import checkerboard_room
 
     model = EquidistantModel.from_fov(190.0, size_hw=size_hw)
-    view = render(model, checkerboard_room(seed=1), supersample=1, blur_sigma=0.8,
-                  noise_sigma=1.0, seed=1)  # fmt: skip
+    view = render(
+        model, checkerboard_room(seed=1), supersample=1, blur_sigma=0.8, noise_sigma=1.0, seed=1
+    )
     if path is not None:
         path.parent.mkdir(parents=True, exist_ok=True)
         cv2.imwrite(str(path), view.image)
@@ -112,8 +119,12 @@ def scenes(sizes: list[tuple[int, int]], real: bool, folder: Path | None) -> lis
         if img is not None:
             out.append((name, functools.partial(_real, shared / calib, img)))
     for h, w in sizes:
-        out.append((f"synthetic {w}x{h} room (equidistant 190deg)",
-                    functools.partial(_synthetic, (h, w), folder)))  # fmt: skip
+        out.append(
+            (
+                f"synthetic {w}x{h} room (equidistant 190deg)",
+                functools.partial(_synthetic, (h, w), folder),
+            )
+        )
     return out
 
 
@@ -170,9 +181,14 @@ def _h2d_time(device: str, img: np.ndarray, repeat: int) -> float:
     return _event_time(lambda: wp.copy(dev, host, stream=stream), stream, repeat)
 
 
-def bench_one(name: str, model: CameraModel, img: np.ndarray, a: argparse.Namespace,
-              device: str, progress: Callable[[str], None] = lambda _: None,
-              ) -> list[dict[str, Any]]:  # fmt: skip
+def bench_one(
+    name: str,
+    model: CameraModel,
+    img: np.ndarray,
+    a: argparse.Namespace,
+    device: str,
+    progress: Callable[[str], None] = lambda _: None,
+) -> list[dict[str, Any]]:
     """One row per ring and n on one image; ``progress`` is told of each row before it."""
     rows = []
     h, w = img.shape
@@ -188,8 +204,9 @@ def bench_one(name: str, model: CameraModel, img: np.ndarray, a: argparse.Namesp
             spec = cfg.ring_spec()  # "auto": the ring and radius the detector picks for n
             if spec not in luts:
                 t0 = time.perf_counter()
-                built = build_lut(model, ring=spec.ring, rc=spec.rc, k=spec.k,
-                                  layout=spec.layout, cache=False)  # fmt: skip
+                built = build_lut(
+                    model, ring=spec.ring, rc=spec.rc, k=spec.k, layout=spec.layout, cache=False
+                )
                 luts[spec] = (built, time.perf_counter() - t0)
             lut, build_s = luts[spec]
             ring = spec.ring
@@ -198,14 +215,23 @@ def bench_one(name: str, model: CameraModel, img: np.ndarray, a: argparse.Namesp
             kps = det.detect(img)
             kern = _kernel_time(det, img, a.repeat)
             row = {
-                "image": name, "size": f"{w}x{h}", "layout": lut.layout, "n": n,
+                "image": name,
+                "size": f"{w}x{h}",
+                "layout": lut.layout,
+                "n": n,
                 "ring": ring if ring_name != "auto" else f"auto={ring}",
-                "lut_build_s": build_s, "lut_bytes": lut.nbytes,
-                "lut_bytes_per_px": lut.bytes_per_pixel, "lut_max_error_px": lut.max_error_px,
-                "kernel_s": kern, "detect_s": e2e, "keypoints": len(kps),
-                "opencv_s": ocv_s, "opencv_keypoints": ocv_n, "ratio": e2e / ocv_s,
+                "lut_build_s": build_s,
+                "lut_bytes": lut.nbytes,
+                "lut_bytes_per_px": lut.bytes_per_pixel,
+                "lut_max_error_px": lut.max_error_px,
+                "kernel_s": kern,
+                "detect_s": e2e,
+                "keypoints": len(kps),
+                "opencv_s": ocv_s,
+                "opencv_keypoints": ocv_n,
+                "ratio": e2e / ocv_s,
                 "h2d_s": h2d,
-            }  # fmt: skip
+            }
             if device != "cpu" and a.batch > 0:
                 frames = [img] * a.batch
                 det.detect_batch(frames)
@@ -237,8 +263,20 @@ def _num(x: float | None, digits: int = 3) -> str:
 
 
 def _fmt(rows: list[dict[str, Any]], device: str) -> str:
-    cols = ["size", "ring", "layout", "n", "build s", "LUT B/px", "LUT", "kernel ms",
-            "detect ms", "kps", "OpenCV ms", "ours/OCV"]  # fmt: skip
+    cols = [
+        "size",
+        "ring",
+        "layout",
+        "n",
+        "build s",
+        "LUT B/px",
+        "LUT",
+        "kernel ms",
+        "detect ms",
+        "kps",
+        "OpenCV ms",
+        "ours/OCV",
+    ]
     if device != "cpu":
         cols += ["H2D ms", "det/H2D", "batch fps"]
     lines = ["| " + " | ".join(cols) + " |", "|" + "---|" * len(cols)]
@@ -247,24 +285,41 @@ def _fmt(rows: list[dict[str, Any]], device: str) -> str:
         if r["image"] != last:
             lines.append(f"| **{r['image']}** |" + " |" * (len(cols) - 1))
             last = r["image"]
-        vals = [r["size"], r["ring"], r["layout"], str(r["n"]), _num(r["lut_build_s"], 2),
-                _num(r["lut_bytes_per_px"], 2), format_size(r["lut_bytes"]),
-                _num(r["kernel_s"] * 1e3), _num(r["detect_s"] * 1e3), str(r["keypoints"]),
-                _num(r["opencv_s"] * 1e3), _num(r["ratio"])]  # fmt: skip
+        vals = [
+            r["size"],
+            r["ring"],
+            r["layout"],
+            str(r["n"]),
+            _num(r["lut_build_s"], 2),
+            _num(r["lut_bytes_per_px"], 2),
+            format_size(r["lut_bytes"]),
+            _num(r["kernel_s"] * 1e3),
+            _num(r["detect_s"] * 1e3),
+            str(r["keypoints"]),
+            _num(r["opencv_s"] * 1e3),
+            _num(r["ratio"]),
+        ]
         if device != "cpu":
-            vals += [_num(r["h2d_s"] * 1e3), _num(r["detect_s"] / r["h2d_s"]),
-                     _num(r.get("batch_fps"), 4)]  # fmt: skip
+            vals += [
+                _num(r["h2d_s"] * 1e3),
+                _num(r["detect_s"] / r["h2d_s"]),
+                _num(r.get("batch_fps"), 4),
+            ]
         lines.append("| " + " | ".join(vals) + " |")
     return "\n".join(lines)
 
 
 def machine(device: str) -> dict[str, Any]:
     info: dict[str, Any] = {
-        "date": time.strftime("%Y-%m-%d"), "cpu": platform.processor() or platform.machine(),
-        "cores": os.cpu_count(), "device": device, "warp": wp.__version__,
-        "opencv": cv2.__version__, "opencv_threads": cv2.getNumThreads(),
+        "date": time.strftime("%Y-%m-%d"),
+        "cpu": platform.processor() or platform.machine(),
+        "cores": os.cpu_count(),
+        "device": device,
+        "warp": wp.__version__,
+        "opencv": cv2.__version__,
+        "opencv_threads": cv2.getNumThreads(),
         "load_avg": os.getloadavg()[0] if hasattr(os, "getloadavg") else None,
-    }  # fmt: skip
+    }
     try:
         with open("/proc/cpuinfo") as f:
             info["cpu"] = next(ln.split(":", 1)[1].strip() for ln in f if "model name" in ln)
@@ -290,27 +345,45 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         "which also compiles Warp's kernels). Progress goes to stderr, the table to stdout."
     )
     p.add_argument("--device", default=None, help="cpu or cuda:0 (default: CUDA if present)")
-    p.add_argument("--quick", action="store_true",
-                   help=f"a smoke run: the default detector (ring {QUICK['rings'][0]}) at n "
-                        f"{' and '.join(map(str, QUICK['arcs']))} on one {QUICK['sizes'][0]} "
-                        f"scene, {QUICK['repeat']} repeats, no real images; flags given beat "
-                        "it")  # fmt: skip
+    p.add_argument(
+        "--quick",
+        action="store_true",
+        help=f"a smoke run: the default detector (ring {QUICK['rings'][0]}) at n "
+        f"{' and '.join(map(str, QUICK['arcs']))} on one {QUICK['sizes'][0]} "
+        f"scene, {QUICK['repeat']} repeats, no real images; flags given beat "
+        "it",
+    )
     DetectorConfig.add_arguments(p, title="detector (every measured configuration)")
     group = p.add_argument_group("sweep (one row per ring and n)")
-    group.add_argument("--rings", "--ring", nargs="+", dest="rings", metavar="RING[:LAYOUT]",
-                       help="rings, e.g. auto shape constant:radial "
-                            f"{_default('rings')}")  # fmt: skip
-    group.add_argument("--n", nargs="+", type=int, dest="arcs", metavar="N",
-                       help=f"arc lengths {_default('arcs')}")  # fmt: skip
-    p.add_argument("--sizes", nargs="*", metavar="WxH",
-                   help=f"synthetic scene sizes {_default('sizes')}")  # fmt: skip
-    p.add_argument("--repeat", type=int, metavar="R",
-                   help=f"timed runs per figure (median) {_default('repeat')}")  # fmt: skip
-    p.add_argument("--batch", type=int, metavar="B",
-                   help=f"frames for detect_batch (CUDA) {_default('batch')}")  # fmt: skip
-    p.add_argument("--real", action=argparse.BooleanOptionalAction, default=None,
-                   help="also the real images of the shared data sets, when present "
-                        f"{_default('real')}")  # fmt: skip
+    group.add_argument(
+        "--rings",
+        "--ring",
+        nargs="+",
+        dest="rings",
+        metavar="RING[:LAYOUT]",
+        help=f"rings, e.g. auto shape constant:radial {_default('rings')}",
+    )
+    group.add_argument(
+        "--n", nargs="+", type=int, dest="arcs", metavar="N", help=f"arc lengths {_default('arcs')}"
+    )
+    p.add_argument(
+        "--sizes", nargs="*", metavar="WxH", help=f"synthetic scene sizes {_default('sizes')}"
+    )
+    p.add_argument(
+        "--repeat",
+        type=int,
+        metavar="R",
+        help=f"timed runs per figure (median) {_default('repeat')}",
+    )
+    p.add_argument(
+        "--batch", type=int, metavar="B", help=f"frames for detect_batch (CUDA) {_default('batch')}"
+    )
+    p.add_argument(
+        "--real",
+        action=argparse.BooleanOptionalAction,
+        default=None,
+        help=f"also the real images of the shared data sets, when present {_default('real')}",
+    )
     p.add_argument(
         "--scene-dir",
         default=None,
@@ -362,9 +435,11 @@ def run(a: argparse.Namespace) -> int:
         rows.extend(bench_one(name, model, img, a, device, progress))
     print(f"bench: {len(rows)} rows in {_clock(t0)}", file=sys.stderr)
     info = machine(device)
-    print(f"spherefast bench on {device} ({info.get('gpu', info['cpu'])}, {info['cores']} cores, "
-          f"load {_num(info['load_avg'], 2)}), {info['date']}, warp {info['warp']}, "
-          f"OpenCV {info['opencv']} ({info['opencv_threads']} threads)")  # fmt: skip
+    print(
+        f"spherefast bench on {device} ({info.get('gpu', info['cpu'])}, {info['cores']} cores, "
+        f"load {_num(info['load_avg'], 2)}), {info['date']}, warp {info['warp']}, "
+        f"OpenCV {info['opencv']} ({info['opencv_threads']} threads)"
+    )
     print(_fmt(rows, device))
     if a.json:
         Path(a.json).write_text(json.dumps({"machine": info, "rows": rows}, indent=1))

@@ -697,7 +697,11 @@ class SphereFast:
             task = lambda b: self._launch_candidates(ws, sp, gray, fmask, cfg, stage, b)  # noqa: E731
         else:
             img: wp.array = wp.array(gray, dtype=wp.uint8, device="cpu", copy=False)
-            fm = ws.no_mask if fmask is None else wp.array(fmask, dtype=wp.uint8, copy=False)
+            fm = (
+                ws.no_mask
+                if fmask is None
+                else wp.array(fmask, dtype=wp.uint8, device="cpu", copy=False)
+            )
             st = self._stages[stage]
             task = lambda b: self._launch_band(ws, img, fm, st, b)  # noqa: E731
         if self._pool is None:

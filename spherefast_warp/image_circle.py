@@ -3,14 +3,15 @@
 A circular fisheye projects the scene into a disc and leaves the rest of the sensor black;
 a catadioptric camera also sees itself in the mirror, a dark disc at the centre. Neither
 border is in the calibration file, and where the scene meets it the segment test fires
-on corners that are not in the world. This module finds both borders in the frames:
+on corners that are not in the world. This module fits the circle to the frames (and
+has :mod:`spherefast_warp.blind_spot` look for the dark centre inside it):
 
 1. The frames are reduced to their per-pixel maximum: the scene moves, the border does
    not, so dark scene parts of one frame are lit in another.
 2. Profiles of that image are sampled along rays from a centre hint (the calibration's
    principal point). On each ray the candidate rim points are the local maxima of the
    drop ``p(r - d) - p(r + d)`` (``d`` = :data:`STEP_HALF_PX`) whose outer side is much
-   darker than its inner side; for the blind spot, the rises.
+   darker than its inner side.
 3. RANSAC (Fischler & Bolles 1981) over triples of candidates, plus circles about the
    centre hint at the peaks of the candidates' radius histogram. A circle scores the
    sum, over rays, of the strongest drop within :data:`INLIER_PX` of it: the real rim is
@@ -22,8 +23,9 @@ on corners that are not in the world. This module finds both borders in the fram
    in-frame arc (so a circle clipped by the sensor edge still counts) and the band
    outside it is at most half as bright as the band inside it.
 
-The check against the calibration (centre near the principal point, radius inside the
-calibrated field of view) is the caller's: :mod:`spherefast_warp.valid_region`.
+The check against the calibration (centre near the
+principal point, radius inside the calibrated field of view) is the caller's:
+:mod:`spherefast_warp.valid_region`.
 """
 
 from __future__ import annotations
@@ -36,6 +38,7 @@ from typing import Any
 import cv2
 import numpy as np
 
+from .blind_spot import DARK_RATIO, BlindSpot, find_blind_spot
 from .errors import ImageShapeError, ParameterError
 from .images import to_gray_u8
 
@@ -51,25 +54,8 @@ CANDIDATES_PER_RAY = 4
 MIN_COVERAGE = 0.35
 #: Smallest fraction of a circle's circumference inside the frame (about 36 degrees).
 MIN_VISIBLE = 0.1
-#: The dark side of a border: at most this fraction of the bright side's grey level.
-DARK_RATIO = 0.5
 #: RANSAC hypotheses (triples of candidates).
 RANSAC_ITERATIONS = 1500
-#: A blind spot lies inside this fraction of the outer circle's radius.
-INNER_MAX_FRACTION = 0.75
-#: A blind spot fills at least this fraction of its convex hull.
-MIN_SOLIDITY = 0.8
-#: A blind spot's mean radius is at least this fraction of the outer radius: the camera
-#: and its mount seen in the mirror fill a good part of it (KaidanOmni: 0.28); a smaller
-#: black centre is a scene object.
-MIN_INNER_FRACTION = 0.15
-#: A blind spot's centroid lies within this fraction of the outer radius of its centre
-#: (KaidanOmni: 0.05, its mount's shadow pulls the centroid aside).
-MAX_INNER_OFFSET = 0.1
-#: A blind spot is compact: the circle about its centroid that encloses it is at most
-#: this many times the radius of the disc of its area (a disc: 1; KaidanOmni with its
-#: mount's shadow: 1.1-1.35).
-MAX_INNER_ELONGATION = 1.4
 
 
 @dataclass(frozen=True)
@@ -106,36 +92,6 @@ class Circle:
             "edge_px": round(self.edge_px, 2),
             "contrast": round(self.contrast, 1),
             "dark_grey": round(self.dark_grey, 1),
-        }
-
-
-@dataclass(frozen=True, eq=False)
-class BlindSpot:
-    """The dark centre of a catadioptric image (the camera seen in its mirror, its mount).
-
-    Not a circle in general (the mount casts its own shadow), so it is kept as the convex
-    hull of the dark region about the centre.
-
-    Attributes:
-        centre_xy: the region's centroid (x = column, y = row), pixels.
-        radius_px: radius of the circle about ``centre_xy`` that encloses the hull, pixels.
-        mean_radius_px: radius of the disc of the region's area, pixels.
-        outline_xy: ``[K, 2]`` float64 vertices of the convex hull, pixels.
-        contrast: median grey level of the band around the hull minus that inside it.
-    """
-
-    centre_xy: tuple[float, float]
-    radius_px: float
-    mean_radius_px: float
-    outline_xy: np.ndarray
-    contrast: float
-
-    def describe(self) -> dict[str, Any]:
-        return {
-            "centre_xy": [round(self.centre_xy[0], 2), round(self.centre_xy[1], 2)],
-            "radius_px": round(self.radius_px, 2),
-            "mean_radius_px": round(self.mean_radius_px, 2),
-            "contrast": round(self.contrast, 1),
         }
 
 
@@ -230,7 +186,10 @@ def fit_image_circle(
     outer, reason = None, "no circle of edge points with a dark outside about the centre"
     if guess is not None:
         outer, reason = _accept(rays, guess, drops, min_coverage)
-    inner = None if outer is None else _blind_spot(smooth, (float(cx), float(cy)), outer)
+    inner = None
+    if outer is not None:
+        inner = find_blind_spot(smooth, (float(cx), float(cy)), outer.centre_xy,
+                                outer.radius_px, outer.dark_grey)  # fmt: skip
     return CircleFit(outer, inner, reason)
 
 
@@ -245,9 +204,6 @@ class _Points:
     r: np.ndarray
     xy: np.ndarray
     strength: np.ndarray
-
-    def select(self, keep: np.ndarray) -> _Points:
-        return _Points(self.ray[keep], self.r[keep], self.xy[keep], self.strength[keep])
 
     def __len__(self) -> int:
         return int(self.ray.size)
@@ -394,8 +350,8 @@ def _best_circle(
         return None
     hint = np.asarray(rays.centre)
     # concentric seeds: the peaks of the strength-weighted radius histogram
-    hist = np.bincount(np.round(pts.r).astype(int), weights=pts.strength)
-    hist = np.convolve(hist, np.ones(3), mode="same")
+    hist = np.convolve(np.bincount(np.round(pts.r).astype(int), weights=pts.strength),
+                       np.ones(3), mode="same")  # fmt: skip
     seeds_r = np.argsort(-hist)[:8].astype(np.float64)
     prob = pts.strength / pts.strength.sum()
     triples = rng.choice(len(pts), size=(RANSAC_ITERATIONS, 3), p=prob)
@@ -410,7 +366,7 @@ def _best_circle(
     best = int(np.argmax(_scores(pts, centres, radii)))
     centre, radius = centres[best], float(radii[best])
     for tol in (2 * INLIER_PX, INLIER_PX, INLIER_PX):
-        sel = _inliers(pts, rays.n, centre, radius, tol)
+        sel = _inliers(pts, centre, radius, tol)
         if sel.size < 3:
             return None
         centre, radius = _refine(pts.xy[sel], centre, radius)
@@ -419,7 +375,7 @@ def _best_circle(
     return centre, radius
 
 
-def _inliers(pts: _Points, n_rays: int, centre: np.ndarray, radius: float, tol: float):
+def _inliers(pts: _Points, centre: np.ndarray, radius: float, tol: float) -> np.ndarray:
     """Indices of the candidates within ``tol`` of the circle, the strongest per ray."""
     dist = np.abs(np.hypot(*(pts.xy - centre).T) - radius)
     near = np.flatnonzero(dist <= tol)
@@ -459,7 +415,7 @@ def _accept(
     px, py = cx + radius * np.cos(ang), cy + radius * np.sin(ang)
     inside = (px >= margin) & (px <= w - 1 - margin) & (py >= margin) & (py <= h - 1 - margin)
     visible = float(inside.mean())
-    sel = _inliers(pts, n, centre, radius, INLIER_PX)
+    sel = _inliers(pts, centre, radius, INLIER_PX)
     # which angles about the fitted centre carry an edge point
     a = np.arctan2(pts.xy[sel, 1] - cy, pts.xy[sel, 0] - cx) % (2 * math.pi)
     hit = np.zeros(n, bool)
@@ -495,126 +451,16 @@ def _accept(
     return circle, ""
 
 
-def _blind_spot(image: np.ndarray, hint: tuple[float, float], outer: Circle) -> BlindSpot | None:
-    """The dark region about the centre of a catadioptric image, or None.
-
-    The pixels within :data:`INNER_MAX_FRACTION` of the outer radius are split twice by
-    Otsu's threshold (the second time within the darker class: scene, shadows, then the
-    blind spot). The darkest connected region at the centre is a blind spot when it does
-    not reach that limit (a dark scene region usually does), fills at least
-    :data:`MIN_SOLIDITY` of its convex hull, has a mean radius of at least
-    :data:`MIN_INNER_FRACTION` of the outer one and a centroid within
-    :data:`MAX_INNER_OFFSET` of it of the outer centre, is compact
-    (:data:`MAX_INNER_ELONGATION`), is at most :data:`DARK_RATIO` as
-    bright as the band around it, and is as dark as the border outside the outer circle
-    (a black object in the scene rarely is). Its outline is then taken at the grey level
-    halfway between inside and band. In one frame, dark scene parts that touch the blind
-    spot make it ambiguous; over a few frames they move away.
-    """
-    h, w = image.shape
-    r_lim = INNER_MAX_FRACTION * outer.radius_px
-    yy, xx = np.mgrid[0:h, 0:w]
-    disc = np.hypot(xx - outer.centre_xy[0], yy - outer.centre_xy[1]) <= r_lim
-    grey = np.clip(np.rint(image), 0, 255).astype(np.uint8)
-    t = 255.0
-    for _ in range(2):
-        vals = grey[disc & (grey <= t)]
-        if vals.size < 100:
-            return None
-        t, _ = cv2.threshold(vals.reshape(-1, 1), 0, 255, cv2.THRESH_BINARY + cv2.THRESH_OTSU)
-    # no brighter than the border outside the outer circle: dark scene parts next to the
-    # blind spot (often as dark as Otsu's second level) stay out
-    border_grey = outer.dark_grey
-    t = min(t, _as_dark_as(border_grey))
-    rim = disc & ~cv2.erode(disc.astype(np.uint8), np.ones((3, 3), np.uint8)).astype(bool)
-    col, row = int(round(hint[0])), int(round(hint[1]))
-    if not (0 <= col < w and 0 <= row < h):
-        return None
-
-    def region_at(level: float) -> np.ndarray | None:
-        """The dark region at the centre below ``level``; None if it reaches the limit
-        (a dark scene region, not a closed blind spot)."""
-        _, labels = cv2.connectedComponents(((grey <= level) & disc).astype(np.uint8), None, 8)
-        blob = labels == labels[row, col]
-        return None if labels[row, col] == 0 or (blob & rim).any() else blob
-
-    blob = region_at(t)
-    if blob is None:
-        return None
-    # dark scene parts that touch the blind spot hang off it by narrow necks: an opening
-    # by a tenth of its radius cuts them, the component at the centre stays
-    k = 2 * max(2, int(0.1 * math.sqrt(blob.sum() / math.pi))) + 1
-    opened = cv2.morphologyEx(
-        blob.astype(np.uint8), cv2.MORPH_OPEN, cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (k, k))
-    )
-    _, parts = cv2.connectedComponents(opened, None, 8)
-    if parts[row, col] == 0:
-        return None
-    blob = parts == parts[row, col]
-    hull, filled = _hull(blob)
-    band = cv2.dilate(filled, np.ones((21, 21), np.uint8)).astype(bool) & ~filled.astype(bool)
-    inside_grey = float(np.median(image[blob]))
-    band_grey = float(np.median(image[band])) if band.any() else math.nan
-    as_dark = inside_grey <= _as_dark_as(border_grey)
-    area = int(blob.sum())
-    if (
-        math.sqrt(area / math.pi) < MIN_INNER_FRACTION * outer.radius_px
-        or area < MIN_SOLIDITY * int(filled.sum())
-        or not inside_grey <= DARK_RATIO * band_grey
-        or not as_dark
-    ):
-        return None
-    # the dark level lies low on the step: take the region at the halfway level, where
-    # it only moves the outline (by up to 3 px), not where it joins dark scene parts
-    half = region_at(0.5 * (inside_grey + band_grey))
-    near = cv2.dilate(filled, np.ones((7, 7), np.uint8)).astype(bool)
-    if half is not None and (half & ~near).sum() <= 0.01 * area:
-        blob = half & near
-        hull, _ = _hull(blob)
-    ys, xs = np.nonzero(blob)
-    c = (float(xs.mean()), float(ys.mean()))
-    if math.hypot(c[0] - outer.centre_xy[0], c[1] - outer.centre_xy[1]) > (
-        MAX_INNER_OFFSET * outer.radius_px
-    ):
-        return None  # the camera sees itself at the mirror's centre
-    outline = hull.reshape(-1, 2).astype(np.float64)
-    radius = float(np.hypot(*(outline - c).T).max())
-    mean_r = math.sqrt(blob.sum() / math.pi)
-    if radius > MAX_INNER_ELONGATION * mean_r:
-        return None  # dark scene parts joined to it: ambiguous in these frames
-    return BlindSpot(c, radius, mean_r, outline, band_grey - inside_grey)
-
-
-def _as_dark_as(border_grey: float) -> float:
-    """The brightest grey level still counted as dark as a border of ``border_grey``."""
-    return max(2.0 * border_grey, border_grey + 12.0)
-
-
-def _hull(blob: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """The convex hull of a region (OpenCV points) and its filled ``[H, W]`` uint8 mask."""
-    hull = cv2.convexHull(cv2.findNonZero(blob.astype(np.uint8)))
-    filled = np.zeros(blob.shape, np.uint8)
-    cv2.fillConvexPoly(filled, hull, 1)
-    return hull, filled
-
-
 def _edge_width(prof: np.ndarray, offs: np.ndarray) -> float:
     """Median 10-90 % width of the falling steps in ``prof`` (rows: rays), pixels."""
     widths = []
-    for row in prof:
-        if np.isnan(row).any():
-            continue
+    for row in prof[~np.isnan(prof).any(axis=1)]:
         hi, lo = float(np.median(row[offs < -4])), float(np.median(row[offs > 4]))
         if hi - lo < 1:
             continue
         frac = (row - lo) / (hi - lo)
-        above90 = np.flatnonzero(frac >= 0.9)
-        below10 = np.flatnonzero(frac <= 0.1)
-        if above90.size and below10.size:
-            widths.append(
-                offs[below10[0]] - offs[above90[above90 < below10[0]][-1]]
-                if (above90 < below10[0]).any()
-                else np.nan
-            )
-    widths = [v for v in widths if np.isfinite(v)]
+        below = np.flatnonzero(frac <= 0.1)
+        above = np.flatnonzero(frac[: below[0]] >= 0.9) if below.size else below
+        if above.size:
+            widths.append(offs[below[0]] - offs[above[-1]])
     return float(np.median(widths)) if widths else math.nan

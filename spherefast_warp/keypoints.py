@@ -70,9 +70,14 @@ class Keypoints:
     def top(self, k: int) -> Keypoints:
         """The ``k`` best-scoring keypoints (they are already sorted)."""
         return Keypoints(
-            self.xy[:k], self.bearings[:k], self.scores[:k], self.pixels[:k],
-            self.truncated or k < len(self), self.total, self.image_size_hw,
-        )  # fmt: skip
+            self.xy[:k],
+            self.bearings[:k],
+            self.scores[:k],
+            self.pixels[:k],
+            self.truncated or k < len(self),
+            self.total,
+            self.image_size_hw,
+        )
 
     def select(self, index: Any) -> Keypoints:
         """The keypoints at ``index`` (``[M]`` ints or an ``[N]`` bool mask), in that order.
@@ -83,9 +88,14 @@ class Keypoints:
         if idx.dtype != bool:
             idx = idx.astype(np.intp).reshape(-1)
         return Keypoints(
-            self.xy[idx], self.bearings[idx], self.scores[idx], self.pixels[idx],
-            self.truncated, self.total, self.image_size_hw,
-        )  # fmt: skip
+            self.xy[idx],
+            self.bearings[idx],
+            self.scores[idx],
+            self.pixels[idx],
+            self.truncated,
+            self.total,
+            self.image_size_hw,
+        )
 
     def to_cv2(self, size: Any = FAST_KEYPOINT_SIZE) -> list[cv2.KeyPoint]:
         """These keypoints as OpenCV's ``cv2.KeyPoint``, best score first.

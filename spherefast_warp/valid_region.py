@@ -16,8 +16,9 @@ border. The valid region keeps detection away from it, with no file from the use
 
 The detection mask is the region shrunk by the ring's reach plus a margin (half the width
 of the rim's grey-level fall-off, which also holds a sample's bilinear neighbour), so that
-no ring sample reads the border. :class:`ValidRegionTracker` keeps the region current on a live
-stream: it refits over the first frames and re-checks the rim cheaply every N frames.
+no ring sample reads the border. :class:`~spherefast_warp.region_tracker.ValidRegionTracker`
+keeps the region current on a live stream: it refits over the first frames and re-checks
+the rim cheaply every N frames.
 """
 
 from __future__ import annotations
@@ -25,21 +26,22 @@ from __future__ import annotations
 import math
 import os
 from collections.abc import Iterable
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, replace
 from typing import Any
 
 import cv2
 import numpy as np
 
+from .blind_spot import BlindSpot
 from .camera.base import CameraModel
 from .errors import ParameterError
-from .image_circle import BlindSpot, Circle, fit_image_circle
+from .image_circle import Circle, fit_image_circle
 from .masks import check_mask
 from .ring import FIXED_ONE, RingLUT, affine_offsets, pack_affine, unpack_offsets
 
 #: Default reach of the sampling ring, pixels: the default rings (``shape`` rc 3 for
 #: fast9, ``circle`` rc 3.75 for fast12) reach at most about 4.2 px from the centre.
-DEFAULT_RING_RADIUS_PX = 4.0
+DEFAULT_RING_RADIUS_PX = 4.2
 #: Largest pixel -> ray -> pixel round-trip error of a valid pixel, pixels.
 ROUND_TRIP_PX = 0.5
 #: A fitted circle's centre may lie this far from the principal point: this fraction of
@@ -52,8 +54,6 @@ MIN_RIM_INCIDENCE = 0.5
 MAX_ARC_OUTSIDE = 0.05
 #: Width assumed for a border of unknown sharpness (the calibration's), pixels.
 DEFAULT_EDGE_PX = 2.0
-
-SOURCES = ("user", "frames", "calibration")
 
 
 def calibration_region(model: CameraModel, *, round_trip_px: float = ROUND_TRIP_PX) -> np.ndarray:
@@ -91,7 +91,9 @@ class ValidRegion:
         area: ``[H, W]`` bool, pixels that see the scene.
         mask: ``[H, W]`` bool, the detection mask: ``area`` shrunk by ``shrink_px``
             (a user mask as given).
-        shrink_px: how far the mask keeps from the border of ``area``, pixels.
+        shrink_px: how far the mask keeps from the border of ``area``, pixels: the
+            ring's (largest) reach plus ``margin_px``.
+        margin_px: kept beyond the ring's reach, pixels.
         outer: the fitted image circle, when the frames were used.
         inner: the fitted blind spot of a catadioptric camera, when found.
         note: why the frames' fit was not used (empty when it was, or not tried).
@@ -103,8 +105,8 @@ class ValidRegion:
     shrink_px: float
     outer: Circle | None = None
     inner: BlindSpot | None = None
+    margin_px: float = 0.0
     note: str = ""
-    _ring_radius_px: Any = field(default=0.0, repr=False)
 
     @property
     def size_hw(self) -> tuple[int, int]:
@@ -120,11 +122,12 @@ class ValidRegion:
         """
         if self.source == "user":
             return self
-        old = _check_radius(self._ring_radius_px, self.size_hw)
-        new = _check_radius(ring_radius_px, self.size_hw)
-        margin = self.shrink_px - float(old.max())
-        mask = shrink(self.area, new + margin)
-        return replace(self, mask=mask, shrink_px=float(new.max()) + margin, _ring_radius_px=new)
+        radius = _check_radius(ring_radius_px, self.size_hw)
+        return replace(
+            self,
+            mask=shrink(self.area, radius + self.margin_px),
+            shrink_px=float(radius.max()) + self.margin_px,
+        )
 
     def border_distance(self) -> np.ndarray:
         """``[H, W]`` float32 distance of each pixel of ``area`` to the nearest pixel
@@ -260,7 +263,8 @@ def valid_region(
     margin = 0.5 * edge if margin_px is None else float(margin_px)
     source = "frames" if outer is not None else "calibration"
     mask = shrink(area, radius + margin)
-    return ValidRegion(source, area, mask, float(radius.max()) + margin, outer, inner, note, radius)
+    shrink_px = float(radius.max()) + margin
+    return ValidRegion(source, area, mask, shrink_px, outer, inner, margin, note)
 
 
 def _check_radius(ring_radius_px: Any, size_hw: tuple[int, int]) -> np.ndarray:
@@ -377,151 +381,3 @@ def _checked_fit(
             ),
         )
     return c, fit.inner, ""
-
-
-class ValidRegionTracker:
-    """Keeps a camera's valid region current over a stream of its frames.
-
-    The region starts from the calibration alone. The first ``warmup_frames`` frames are
-    accumulated (per-pixel maximum) and fitted after frames 1, 2, 4, ... and the last,
-    so a usable mask exists from the first frame on. After that, every ``check_every``-th
-    frame costs a few hundred pixel reads: the rim's outside must stay dark and its
-    inside must light up at least once in a few checks. When either fails (another lens,
-    a moved sensor, a changed crop) the warm-up starts again from that frame. While no
-    circle was accepted (a full-frame lens), the tracker keeps accumulating one frame
-    per check and refits at doubling intervals.
-
-    A user mask is final: the tracker then never changes the region.
-
-    Args:
-        model: the camera model.
-        user_mask: an ``[H, W]`` mask that replaces everything (see :func:`valid_region`).
-        ring_radius_px: the sampling ring's reach (see :func:`valid_region`).
-        warmup_frames: frames accumulated before the region is settled.
-        check_every: frames between two checks of a settled region.
-        seed: seeds the circle fits.
-
-    Raises:
-        ParameterError: see :func:`valid_region`; counts below 1.
-
-    Example:
-        >>> from spherefast_warp import EquidistantModel
-        >>> cam = EquidistantModel.from_fov(190.0, (120, 160), margin_px=4.0)
-        >>> tracker = ValidRegionTracker(cam, warmup_frames=2)
-        >>> yy, xx = np.mgrid[0:120, 0:160]
-        >>> frame = np.where(np.hypot(xx - 79.5, yy - 59.5) <= 56, 200, 0).astype(np.uint8)
-        >>> tracker.update(frame), tracker.region.source
-        (True, 'frames')
-    """
-
-    #: Checks over which the rim's inside must light up at least once.
-    INSIDE_CHECKS = 8
-
-    def __init__(
-        self,
-        model: CameraModel,
-        *,
-        user_mask: Any = None,
-        ring_radius_px: float | np.ndarray = DEFAULT_RING_RADIUS_PX,
-        warmup_frames: int = 8,
-        check_every: int = 30,
-        seed: int = 0,
-    ) -> None:
-        if warmup_frames < 1 or check_every < 1:
-            raise ParameterError(
-                f"warmup_frames and check_every must be >= 1, got {warmup_frames}, {check_every}"
-            )
-        self.model = model
-        self._opts: dict[str, Any] = dict(ring_radius_px=ring_radius_px, seed=seed)
-        self.region = valid_region(model, None, user_mask=user_mask, **self._opts)
-        self._opts["calibration"] = self.region.area if user_mask is None else None
-        self.warmup_frames, self.check_every = int(warmup_frames), int(check_every)
-        self.frames = 0
-        self.refits = 0
-        self._restart()
-
-    def _restart(self) -> None:
-        self._acc: np.ndarray | None = None
-        self._n_acc = 0
-        self._since = 0
-        self._next_fit = 1
-        self._inside_max: np.ndarray | None = None
-        self._inside_checks = 0
-
-    def update(self, frame: np.ndarray) -> bool:
-        """Take one frame (gray, BGR or BGRA, the model's size); True when
-        :attr:`region` changed (a new mask to hand to the detector).
-
-        Raises:
-            ImageShapeError: not an image of the model's size.
-        """
-        from .images import to_gray_u8
-
-        self.frames += 1
-        if self.region.source == "user":
-            return False
-        gray = to_gray_u8(frame, self.model.size_hw)
-        self._since += 1
-        settled = self._n_acc >= self.warmup_frames
-        if not settled or self.region.outer is None:
-            if settled and self._since % self.check_every:
-                return False
-            self._acc = gray.copy() if self._acc is None else np.maximum(self._acc, gray)
-            self._n_acc += 1
-            if self._n_acc < self._next_fit:
-                return False
-            self._next_fit = (
-                self._next_fit * 2 if self._n_acc < self.warmup_frames else self._n_acc * 2
-            )
-            if self._n_acc < self.warmup_frames and self._next_fit > self.warmup_frames:
-                self._next_fit = self.warmup_frames
-            return self._refit()
-        if self._since % self.check_every:
-            return False
-        if self._rim_changed(gray):
-            self._restart()
-            self._acc, self._n_acc, self._next_fit = gray.copy(), 1, 2
-            return self._refit()
-        return False
-
-    def _refit(self) -> bool:
-        assert self._acc is not None
-        self.refits += 1
-        new = valid_region(self.model, self._acc, **self._opts)
-        changed = new.source != self.region.source or not np.array_equal(new.mask, self.region.mask)
-        self.region = new
-        return changed
-
-    def _rim_samples(self, gray: np.ndarray, offset_px: float) -> np.ndarray:
-        c = self.region.outer
-        assert c is not None
-        h, w = gray.shape
-        ang = np.linspace(0.0, 2 * math.pi, 360, endpoint=False)
-        r = c.radius_px + offset_px
-        px = np.round(c.centre_xy[0] + r * np.cos(ang)).astype(int)
-        py = np.round(c.centre_xy[1] + r * np.sin(ang)).astype(int)
-        seen = (px >= 0) & (px < w) & (py >= 0) & (py < h)
-        out = np.full(ang.shape, np.nan)
-        out[seen] = gray[py[seen], px[seen]]
-        return out
-
-    def _rim_changed(self, gray: np.ndarray) -> bool:
-        """The cheap check: is the settled rim still where it was?"""
-        c = self.region.outer
-        assert c is not None
-        dark_limit = max(2.0 * c.dark_grey, c.dark_grey + 16.0)
-        reach = self.region.shrink_px
-        outside = self._rim_samples(gray, reach + 4.0)
-        seen = np.isfinite(outside)
-        if seen.sum() >= 10 and float((outside[seen] > dark_limit).mean()) > 0.25:
-            return True  # the border lit up: the image circle grew or moved
-        inside = self._rim_samples(gray, -(reach + 2.0))
-        self._inside_max = inside if self._inside_max is None else np.fmax(self._inside_max, inside)
-        self._inside_checks += 1
-        if self._inside_checks < self.INSIDE_CHECKS:
-            return False
-        lit = self._inside_max
-        self._inside_max, self._inside_checks = None, 0
-        seen = np.isfinite(lit)
-        # the rim's inside stayed dark over all those checks: the circle shrank or moved
-        return seen.sum() >= 10 and float((lit[seen] <= dark_limit).mean()) > 0.5

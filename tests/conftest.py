@@ -47,8 +47,10 @@ def shared_datasets() -> Path:
     """The shared data sets (``$SPHEREFAST_DATASETS`` or ``../shared/datasets``); tests
     that need them skip when they are absent."""
     if SHARED is None:
-        pytest.skip("real third-party data not found: set SPHEREFAST_DATASETS or put them in "
-                    "../shared/datasets (only in the dev sandbox)")  # fmt: skip
+        pytest.skip(
+            "real third-party data not found: set SPHEREFAST_DATASETS or put them in "
+            "../shared/datasets (only in the dev sandbox)"
+        )
     return SHARED
 
 

@@ -73,8 +73,9 @@ def merge_mask(xy: np.ndarray, radius: float, size_hw: tuple[int, int]) -> np.nd
     return keep
 
 
-def merge_positions(xy: np.ndarray, radius: float, size_hw: tuple[int, int]
-                    ) -> tuple[np.ndarray, np.ndarray]:  # fmt: skip
+def merge_positions(
+    xy: np.ndarray, radius: float, size_hw: tuple[int, int]
+) -> tuple[np.ndarray, np.ndarray]:
     """:func:`merge_mask`, and each survivor moved to the mean of itself and the
     detections within ``radius`` of it (the duplicates it suppresses)."""
     i, j = close_pairs(xy, radius, size_hw)

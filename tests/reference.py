@@ -57,8 +57,12 @@ def ring_samples(img: np.ndarray, lut: RingLUT) -> np.ndarray:
         y1 = np.minimum(y0 + 1, h - 1)
         x0c, y0c = np.clip(x0, 0, w - 1), np.clip(y0, 0, h - 1)
         x1c, y1c = np.clip(x1, 0, w - 1), np.clip(y1, 0, h - 1)
-        acc = ((256 - fx) * (256 - fy) * I[y0c, x0c] + fx * (256 - fy) * I[y0c, x1c]
-               + (256 - fx) * fy * I[y1c, x0c] + fx * fy * I[y1c, x1c])  # fmt: skip
+        acc = (
+            (256 - fx) * (256 - fy) * I[y0c, x0c]
+            + fx * (256 - fy) * I[y0c, x1c]
+            + (256 - fx) * fy * I[y1c, x0c]
+            + fx * fy * I[y1c, x1c]
+        )
         out[:, k] = np.where(m, (acc + 128) // 256, 0)
     return out.reshape(h, w, 16)
 
@@ -99,8 +103,14 @@ def fast_scores(img: np.ndarray, lut: RingLUT, threshold: int, n: int):
     return scores, arcs
 
 
-def detect(img: np.ndarray, lut: RingLUT, threshold: int, n: int, nonmax: bool = True,
-           apex_shift: float = 0.0):  # fmt: skip
+def detect(
+    img: np.ndarray,
+    lut: RingLUT,
+    threshold: int,
+    n: int,
+    nonmax: bool = True,
+    apex_shift: float = 0.0,
+):
     """Reference keypoints: ``(pixels [N, 2] int, xy [N, 2] float, score_fp [N])``, sorted."""
     scores, arcs = fast_scores(img, lut, threshold, n)
     h, w = img.shape

@@ -32,8 +32,14 @@ TOLERANCE_RAD = 1e-5
 SIZE = (480, 640)
 # The real Basalt calibration of ../shared/datasets/matsuren-dscamera-doublesphere
 # (its SOURCE.md), as in test_camera_models.py.
-DS_REAL = (122.5533262583915, 121.79271712838818, 318.86121757059797, 235.7432966284313,
-           -0.02235598738719681, 0.562863934931952)  # fmt: skip
+DS_REAL = (
+    122.5533262583915,
+    121.79271712838818,
+    318.86121757059797,
+    235.7432966284313,
+    -0.02235598738719681,
+    0.562863934931952,
+)
 FOLD = np.deg2rad(100.0)  # k1 = -1 / (3 FOLD^2): theta_d stops increasing at 100 degrees
 
 PARAMETRIC = {
@@ -41,22 +47,29 @@ PARAMETRIC = {
     "kb_strong": KannalaBrandtModel(190.0, 190.5, 320.3, 240.1, (0.02, -0.01, 3e-3, -5e-4), SIZE),
     "kb_to_180deg": KannalaBrandtModel(140.0, 140.0, 320.0, 240.0, (-0.01, 0, 0, 0), SIZE),
     "kb_fold_in_image": KannalaBrandtModel(150.0, 150.0, 320.0, 240.0, (-0.05, 0, 0, 0), SIZE),
-    "kb_fold_100deg": KannalaBrandtModel(50.0, 50.0, 320.0, 240.0, (-1 / (3 * FOLD**2), 0, 0, 0), SIZE),
-    "unified_radtan": UnifiedModel(500.0, 502.0, 321.0, 241.0, 1.3, SIZE,
-                                   dist=(-0.2, 0.05, 1e-3, -5e-4), skew=0.4),
-    "unified_xi_1": UnifiedModel(260.0, 261.0, 319.6, 240.3, 0.98, SIZE,
-                                 dist=(-0.05, 0.01, 2e-4, -3e-4)),
+    "kb_fold_100deg": KannalaBrandtModel(
+        50.0, 50.0, 320.0, 240.0, (-1 / (3 * FOLD**2), 0, 0, 0), SIZE
+    ),
+    "unified_radtan": UnifiedModel(
+        500.0, 502.0, 321.0, 241.0, 1.3, SIZE, dist=(-0.2, 0.05, 1e-3, -5e-4), skew=0.4
+    ),
+    "unified_xi_1": UnifiedModel(
+        260.0, 261.0, 319.6, 240.3, 0.98, SIZE, dist=(-0.05, 0.01, 2e-4, -3e-4)
+    ),
     "unified_xi_gt_1": UnifiedModel(250.0, 250.0, 320.0, 240.0, 1.8, SIZE),
-    "unified_radtan_fold": UnifiedModel(300.0, 300.0, 320.0, 240.0, 0.9, SIZE,
-                                        dist=(-0.3, 0.0, 1e-3, 0.0)),
+    "unified_radtan_fold": UnifiedModel(
+        300.0, 300.0, 320.0, 240.0, 0.9, SIZE, dist=(-0.3, 0.0, 1e-3, 0.0)
+    ),
     "eucm": EUCMModel(160.0, 161.0, 320.0, 240.0, 0.62, 1.05, SIZE),
     "double_sphere_real": DoubleSphereModel(*DS_REAL, SIZE),
     "double_sphere_alpha_lt_half": DoubleSphereModel(180.0, 181.0, 320.0, 240.0, 0.3, 0.4, SIZE),
-    "pinhole_radtan": PinholeRadtanModel(400.0, 401.0, 320.0, 240.0,
-                                         (-0.28, 0.07, 1e-3, -1e-3, 0.01), SIZE),
-    "pinhole_radtan_fold": PinholeRadtanModel(400.0, 400.0, 320.0, 240.0,
-                                              (-0.4, 0.0, 2e-3, -1e-3), SIZE),
-}  # fmt: skip
+    "pinhole_radtan": PinholeRadtanModel(
+        400.0, 401.0, 320.0, 240.0, (-0.28, 0.07, 1e-3, -1e-3, 0.01), SIZE
+    ),
+    "pinhole_radtan_fold": PinholeRadtanModel(
+        400.0, 400.0, 320.0, 240.0, (-0.4, 0.0, 2e-3, -1e-3), SIZE
+    ),
+}
 #: Models whose valid region ends at a fold of the lens map inside the image: the Newton
 #: solves converge slowest there.
 FOLDS = ["kb_strong", "kb_fold_in_image", "pinhole_radtan_fold", "unified_radtan_fold"]
@@ -153,12 +166,22 @@ def test_centre_rim_and_invalid_pixels_give_finite_output(name: str, device: str
     )
     h, w = model.size_hw
     cx, cy = model.principal_point_xy
-    pts = np.array([
-        [cx, cy], [cx + 1e-3, cy], [cx, cy - 1e-3],    # at and next to the centre
-        [0, 0], [w - 1, h - 1], [-0.5, cy], [cx, h - 0.5],  # corners, rim
-        [-3 * w, -3 * h], [4 * w, cy], [1e5, 1e5],       # far outside: invalid for most
-        [np.nan, cy], [cx, np.inf],                      # not pixels at all
-    ])  # fmt: skip
+    pts = np.array(
+        [
+            [cx, cy],
+            [cx + 1e-3, cy],
+            [cx, cy - 1e-3],  # at and next to the centre
+            [0, 0],
+            [w - 1, h - 1],
+            [-0.5, cy],
+            [cx, h - 0.5],  # corners, rim
+            [-3 * w, -3 * h],
+            [4 * w, cy],
+            [1e5, 1e5],  # far outside: invalid for most
+            [np.nan, cy],
+            [cx, np.inf],  # not pixels at all
+        ]
+    )
     got = unproject_on_device(model, pts, device)
     assert np.isfinite(got).all()
     norms = np.linalg.norm(got, axis=1)

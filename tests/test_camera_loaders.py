@@ -40,8 +40,13 @@ def write_filestorage(path: Path, entries: dict) -> Path:
 
 
 def check_k(cam, k: np.ndarray = K, size_hw: tuple[int, int] = (H, W)) -> None:
-    assert (cam.fx, cam.fy, cam.cx, cam.cy, cam.skew) == (k[0, 0], k[1, 1], k[0, 2], k[1, 2],
-                                                         k[0, 1])  # fmt: skip
+    assert (cam.fx, cam.fy, cam.cx, cam.cy, cam.skew) == (
+        k[0, 0],
+        k[1, 1],
+        k[0, 2],
+        k[1, 2],
+        k[0, 1],
+    )
     assert cam.size_hw == size_hw
 
 
@@ -50,8 +55,10 @@ def check_k(cam, k: np.ndarray = K, size_hw: tuple[int, int] = (H, W)) -> None:
 
 @pytest.mark.parametrize("ext", [".yaml", ".json", ".xml"])
 def test_opencv_fisheye_file_written_by_filestorage(tmp_path: Path, ext: str) -> None:
-    path = write_filestorage(tmp_path / f"fisheye{ext}",
-                             {"K": K, "D": KB_D[None, :], "image_width": W, "image_height": H})  # fmt: skip
+    path = write_filestorage(
+        tmp_path / f"fisheye{ext}",
+        {"K": K, "D": KB_D[None, :], "image_width": W, "image_height": H},
+    )
     cam = load(path)
     assert isinstance(cam, KannalaBrandtModel)
     check_k(cam)
@@ -62,10 +69,18 @@ def test_opencv_omnidir_file_as_its_calibration_sample_writes_it(tmp_path: Path)
     d = np.array([[-0.2, 0.05, 1e-3, -5e-4]])
     k = K.copy()
     k[0, 1] = 0.4  # cv2.omnidir's skew s
-    path = write_filestorage(tmp_path / "omni.yml", {
-        "calibration_time": "today", "image_width": W, "image_height": H, "flags": 0,
-        "camera_matrix": k, "distortion_coefficients": d, "xi": np.array([[1.3]]),
-    })  # fmt: skip
+    path = write_filestorage(
+        tmp_path / "omni.yml",
+        {
+            "calibration_time": "today",
+            "image_width": W,
+            "image_height": H,
+            "flags": 0,
+            "camera_matrix": k,
+            "distortion_coefficients": d,
+            "xi": np.array([[1.3]]),
+        },
+    )
     cam = load(path)
     assert isinstance(cam, UnifiedModel)
     check_k(cam, k)
@@ -75,8 +90,9 @@ def test_opencv_omnidir_file_as_its_calibration_sample_writes_it(tmp_path: Path)
 
 def test_opencv_pinhole_file_with_five_coefficients(tmp_path: Path) -> None:
     d = np.array([[-0.28, 0.07, 1e-3, -1e-3, 0.01]])
-    path = write_filestorage(tmp_path / "pinhole.yaml",
-                             {"cameraMatrix": K, "distCoeffs": d, "image_size": (W, H)})  # fmt: skip
+    path = write_filestorage(
+        tmp_path / "pinhole.yaml", {"cameraMatrix": K, "distCoeffs": d, "image_size": (W, H)}
+    )
     cam = load(path)
     assert isinstance(cam, PinholeRadtanModel)
     check_k(cam)
@@ -98,15 +114,25 @@ def test_old_opencv_yaml_header_and_model_key(tmp_path: Path) -> None:
 
 def test_plain_json_with_nested_lists(tmp_path: Path) -> None:
     path = tmp_path / "cam.json"
-    path.write_text(json.dumps({"model": "pinhole", "K": K.tolist(), "D": [0.1, 0.0, 0.0, 0.0],
-                                "width": W, "height": H}))  # fmt: skip
+    path.write_text(
+        json.dumps(
+            {
+                "model": "pinhole",
+                "K": K.tolist(),
+                "D": [0.1, 0.0, 0.0, 0.0],
+                "width": W,
+                "height": H,
+            }
+        )
+    )
     cam = load(path)
     assert isinstance(cam, PinholeRadtanModel)  # 4 terms, but the model key says pinhole
     np.testing.assert_array_equal(cam.dist, [0.1, 0, 0, 0, 0])
 
 
-@pytest.mark.parametrize("dist_model, cls", [("plumb_bob", PinholeRadtanModel),
-                                             ("equidistant", KannalaBrandtModel)])  # fmt: skip
+@pytest.mark.parametrize(
+    "dist_model, cls", [("plumb_bob", PinholeRadtanModel), ("equidistant", KannalaBrandtModel)]
+)
 def test_ros_camera_info_yaml(tmp_path: Path, dist_model: str, cls: type) -> None:
     n = 5 if dist_model == "plumb_bob" else 4
     coeffs = ", ".join(["0.01"] * n)
@@ -176,15 +202,18 @@ cam5:
 @pytest.mark.parametrize(
     "camera, cls, k, lens",
     [
-        (0, PinholeRadtanModel, (458.654, 457.296, 367.215, 248.375),
-         {"dist": [-0.28340811, 0.07395907, 0.00019359, 1.76187114e-05, 0]}),
+        (
+            0,
+            PinholeRadtanModel,
+            (458.654, 457.296, 367.215, 248.375),
+            {"dist": [-0.28340811, 0.07395907, 0.00019359, 1.76187114e-05, 0]},
+        ),
         ("cam1", DoubleSphereModel, (300, 301, 376, 240), {"xi": -0.2, "alpha": 0.6}),
         (2, EUCMModel, (320, 321, 376, 240), {"alpha": 0.62, "beta": 1.05}),
-        (3, UnifiedModel, (700, 702, 376, 240),
-         {"xi": 1.3, "dist": [-0.2, 0.05, 0.001, -0.0005]}),
+        (3, UnifiedModel, (700, 702, 376, 240), {"xi": 1.3, "dist": [-0.2, 0.05, 0.001, -0.0005]}),
         (4, KannalaBrandtModel, (250, 251, 376, 240), {"k": [0.05, -0.02, 0.004, -0.0003]}),
     ],
-)  # fmt: skip
+)
 def test_kalibr_camchain(tmp_path: Path, camera, cls: type, k: tuple, lens: dict) -> None:
     (tmp_path / "camchain.yaml").write_text(CAMCHAIN)
     cam = load(tmp_path / "camchain.yaml", camera=camera)
@@ -246,8 +275,9 @@ def test_real_basalt_double_sphere_file(shared_datasets: Path) -> None:
 )
 def test_basalt_camera_types(tmp_path: Path, kind: str, intr: dict, cls: type) -> None:
     k = {"fx": 190.0, "fy": 191.0, "cx": 320.0, "cy": 240.0}
-    path = basalt_file(tmp_path / "calib.json", [("ds", {**k, "xi": -0.1, "alpha": 0.6}),
-                                                 (kind, {**k, **intr})])  # fmt: skip
+    path = basalt_file(
+        tmp_path / "calib.json", [("ds", {**k, "xi": -0.1, "alpha": 0.6}), (kind, {**k, **intr})]
+    )
     cam = load(path, camera=1)
     assert type(cam) is cls
     if kind == "ucm":  # Mei's parameters: xi = alpha / (1 - alpha), f = f_ucm / (1 - alpha)
@@ -261,8 +291,10 @@ def test_basalt_unsupported_type_and_missing_field(tmp_path: Path) -> None:
     path = basalt_file(tmp_path / "a.json", [("fov", {"fx": 1, "fy": 1, "cx": 1, "cy": 1})])
     with pytest.raises(CalibrationError, match=r"camera_type 'fov' is not supported"):
         load(path)
-    path = basalt_file(tmp_path / "b.json", [("ds", {"fx": 190.0, "fy": 190.0, "cx": 320.0,
-                                                     "cy": 240.0, "xi": 0.1})])  # fmt: skip
+    path = basalt_file(
+        tmp_path / "b.json",
+        [("ds", {"fx": 190.0, "fy": 190.0, "cx": 320.0, "cy": 240.0, "xi": 0.1})],
+    )
     with pytest.raises(CalibrationError, match=r"b.json: Basalt ds camera 0 lacks \['alpha'\]"):
         load(path)
     with pytest.raises(CalibrationError, match=r"has 1 cameras; camera 3 asked"):
@@ -297,21 +329,34 @@ def _toolbox_json(path: Path, calibrations: dict) -> Path:
     return path
 
 
-MATLAB = {"ss": [-200.0, 0.0, 1e-3], "xc": 240.5, "yc": 320.5, "c": 1.0, "d": 0.0, "e": 0.0,
-          "width": 640.0, "height": 480.0}  # fmt: skip
+MATLAB = {
+    "ss": [-200.0, 0.0, 1e-3],
+    "xc": 240.5,
+    "yc": 320.5,
+    "c": 1.0,
+    "d": 0.0,
+    "e": 0.0,
+    "width": 640.0,
+    "height": 480.0,
+}
 
 
 def test_ocamcalib_toolbox_json(tmp_path: Path) -> None:
     shifted = {**MATLAB, "xc": 250.5}
-    path = _toolbox_json(tmp_path / "calibration_and_corners.json", {
-        "CalibData_ALL1 (plain corners)": {"ocam_model_matlab": shifted, "images": []},
-        "CalibData_ALL2 (sub-pixel corners)": {"ocam_model_matlab": MATLAB, "images": []},
-    })  # fmt: skip
+    path = _toolbox_json(
+        tmp_path / "calibration_and_corners.json",
+        {
+            "CalibData_ALL1 (plain corners)": {"ocam_model_matlab": shifted, "images": []},
+            "CalibData_ALL2 (sub-pixel corners)": {"ocam_model_matlab": MATLAB, "images": []},
+        },
+    )
     cam = load(path)  # the sub-pixel calibration, MATLAB's 1-based centre made 0-based
     assert isinstance(cam, OCamModel) and cam.size_hw == (480, 640)
     assert cam.center_rc == (239.5, 319.5)
-    assert cam.params() == OCamModel(MATLAB["ss"], (239.5, 319.5), (1.0, 0.0, 0.0),
-                                     (480, 640)).params()  # fmt: skip
+    assert (
+        cam.params()
+        == OCamModel(MATLAB["ss"], (239.5, 319.5), (1.0, 0.0, 0.0), (480, 640)).params()
+    )
     assert load(path, camera="CalibData_ALL1").center_rc == (249.5, 319.5)
     with pytest.raises(CalibrationError, match=r"0 calibrations named 'Calib3'"):
         load(path, camera="Calib3")
@@ -361,11 +406,27 @@ def test_bad_params_raise_calibration_error() -> None:
     with pytest.raises(CalibrationError, match="unknown camera model type 'fov'"):
         from_params({"type": "fov", "size_hw": [480, 640]})
     with pytest.raises(CalibrationError, match="'eucm' lack 'beta'"):
-        from_params({"type": "eucm", "fx": 1, "fy": 1, "cx": 0, "cy": 0, "alpha": 0.5,
-                     "size_hw": [480, 640]})  # fmt: skip
+        from_params(
+            {
+                "type": "eucm",
+                "fx": 1,
+                "fy": 1,
+                "cx": 0,
+                "cy": 0,
+                "alpha": 0.5,
+                "size_hw": [480, 640],
+            }
+        )
     with pytest.raises(CalibrationError, match="malformed 'ocamcalib' model parameters"):
-        from_params({"type": "ocamcalib", "pol": [-200.0, 0.0], "center_rc": 3,
-                     "affine": [1, 0, 0], "size_hw": [480, 640]})  # fmt: skip
+        from_params(
+            {
+                "type": "ocamcalib",
+                "pol": [-200.0, 0.0],
+                "center_rc": 3,
+                "affine": [1, 0, 0],
+                "size_hw": [480, 640],
+            }
+        )
 
 
 # Errors ---------------------------------------------------------------------------------
@@ -385,21 +446,54 @@ def test_unknown_format_lists_the_known_ones(tmp_path: Path) -> None:
 @pytest.mark.parametrize(
     "name, content, match",
     [
-        ("nan.json", {"K": [[np.nan, 0, 320], [0, 300, 240], [0, 0, 1]], "D": [0] * 4,
-                      "width": 640, "height": 480}, "K has non-finite values"),
-        ("absurd.json", {"K": [[3e7, 0, 320], [0, 3e7, 240], [0, 0, 1]], "D": [0] * 4,
-                         "width": 640, "height": 480}, "fx = 30000000.0 is outside"),
+        (
+            "nan.json",
+            {
+                "K": [[np.nan, 0, 320], [0, 300, 240], [0, 0, 1]],
+                "D": [0] * 4,
+                "width": 640,
+                "height": 480,
+            },
+            "K has non-finite values",
+        ),
+        (
+            "absurd.json",
+            {
+                "K": [[3e7, 0, 320], [0, 3e7, 240], [0, 0, 1]],
+                "D": [0] * 4,
+                "width": 640,
+                "height": 480,
+            },
+            "fx = 30000000.0 is outside",
+        ),
         ("nosize.json", {"K": K.tolist(), "D": [0] * 4}, "no image size"),
-        ("badk.json", {"K": [[300, 0, 320], [5, 300, 240], [0, 0, 1]], "D": [0] * 4,
-                       "width": 640, "height": 480}, r"K must be \[\[fx, s, cx\]"),
-        ("rational.json", {"K": K.tolist(), "D": [0.1] * 8, "width": 640, "height": 480},
-         "rational / thin-prism"),
-        ("model.json", {"K": K.tolist(), "D": [0] * 4, "model": "fov", "width": 640,
-                        "height": 480}, "unknown model 'fov'"),
-        ("size.json", {"K": K.tolist(), "D": [0] * 4, "width": 640.5, "height": 480},
-         "must be integers"),
+        (
+            "badk.json",
+            {
+                "K": [[300, 0, 320], [5, 300, 240], [0, 0, 1]],
+                "D": [0] * 4,
+                "width": 640,
+                "height": 480,
+            },
+            r"K must be \[\[fx, s, cx\]",
+        ),
+        (
+            "rational.json",
+            {"K": K.tolist(), "D": [0.1] * 8, "width": 640, "height": 480},
+            "rational / thin-prism",
+        ),
+        (
+            "model.json",
+            {"K": K.tolist(), "D": [0] * 4, "model": "fov", "width": 640, "height": 480},
+            "unknown model 'fov'",
+        ),
+        (
+            "size.json",
+            {"K": K.tolist(), "D": [0] * 4, "width": 640.5, "height": 480},
+            "must be integers",
+        ),
     ],
-)  # fmt: skip
+)
 def test_bad_files_raise_calibration_error_naming_the_file(
     tmp_path: Path, name: str, content: dict, match: str
 ) -> None:

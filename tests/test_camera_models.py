@@ -22,8 +22,14 @@ from spherefast_warp.evaluation.scenes import Polygons, Quad, Scene
 
 SIZE = (480, 640)
 # The real Basalt calibration of ../shared/datasets/matsuren-dscamera-doublesphere (SOURCE.md).
-DS_REAL = (122.5533262583915, 121.79271712838818, 318.86121757059797, 235.7432966284313,
-           -0.02235598738719681, 0.562863934931952)  # fmt: skip
+DS_REAL = (
+    122.5533262583915,
+    121.79271712838818,
+    318.86121757059797,
+    235.7432966284313,
+    -0.02235598738719681,
+    0.562863934931952,
+)
 
 
 def make_models() -> dict[str, object]:
@@ -102,8 +108,9 @@ def test_project_accepts_any_length_and_rejects_zero(model) -> None:
 
 def test_focal_px_is_pixels_per_radian_at_the_axis(model) -> None:
     eps = 1e-6
-    px, _ = model.project([[0.0, 0.0, 1.0], [np.sin(eps), 0.0, np.cos(eps)],
-                           [0.0, np.sin(eps), np.cos(eps)]])  # fmt: skip
+    px, _ = model.project(
+        [[0.0, 0.0, 1.0], [np.sin(eps), 0.0, np.cos(eps)], [0.0, np.sin(eps), np.cos(eps)]]
+    )
     gain_x, gain_y = (px[1, 0] - px[0, 0]) / eps, (px[2, 1] - px[0, 1]) / eps
     np.testing.assert_allclose(np.sqrt(gain_x * gain_y), model.focal_px, rtol=1e-5)
     np.testing.assert_allclose(px[0], model.principal_point_xy, atol=1e-12)
@@ -189,8 +196,9 @@ def test_kannala_brandt_max_incidence_option_and_image_border() -> None:
     cam = KannalaBrandtModel(140.0, 140.0, 320.0, 240.0, (0, 0, 0, 0), SIZE)
     # The farthest pixel corner is |(320.5, 240.5)| / 140 rad off the axis.
     assert cam.max_incidence == pytest.approx(np.hypot(320.5, 240.5) / 140.0, abs=1e-12)
-    capped = KannalaBrandtModel(140.0, 140.0, 320.0, 240.0, (0, 0, 0, 0), SIZE,
-                                max_incidence_deg=95.0)  # fmt: skip
+    capped = KannalaBrandtModel(
+        140.0, 140.0, 320.0, 240.0, (0, 0, 0, 0), SIZE, max_incidence_deg=95.0
+    )
     assert capped.max_incidence == pytest.approx(np.deg2rad(95.0), abs=1e-12)
 
 
@@ -214,12 +222,14 @@ def points_in_front(n: int, seed: int, max_deg: float) -> np.ndarray:
 
 
 def test_kannala_brandt_matches_cv2_fisheye_project_points() -> None:
-    cam = KannalaBrandtModel(310.0, 305.0, 640.2, 480.7, (0.05, -0.02, 0.004, -3e-4), (960, 1280),
-                             skew=0.9)  # fmt: skip
+    cam = KannalaBrandtModel(
+        310.0, 305.0, 640.2, 480.7, (0.05, -0.02, 0.004, -3e-4), (960, 1280), skew=0.9
+    )
     pts = points_in_front(5000, seed=6, max_deg=89.0)
     k = np.array([[cam.fx, cam.skew, cam.cx], [0, cam.fy, cam.cy], [0, 0, 1.0]])
-    ref, _ = cv2.fisheye.projectPoints(pts[:, None, :], np.zeros(3), np.zeros(3), k, cam.k,
-                                       alpha=cam.skew / cam.fx)  # fmt: skip
+    ref, _ = cv2.fisheye.projectPoints(
+        pts[:, None, :], np.zeros(3), np.zeros(3), k, cam.k, alpha=cam.skew / cam.fx
+    )
     ours, ok = cam.project(pts)
     assert ok.all()
     assert np.abs(ours - ref[:, 0, :]).max() < 1e-4
@@ -270,8 +280,9 @@ def test_unified_matches_cv2_omnidir_or_meis_formulas() -> None:
     pts = points_in_front(3000, seed=8, max_deg=100.0)
     if hasattr(cv2, "omnidir"):  # opencv-contrib: compare to OpenCV itself
         k = np.array([[cam.fx, cam.skew, cam.cx], [0, cam.fy, cam.cy], [0, 0, 1.0]])
-        ref = cv2.omnidir.projectPoints(pts[:, None, :], np.zeros(3), np.zeros(3), k, cam.xi,
-                                        cam.dist[None, :4])[0][:, 0, :]  # fmt: skip
+        ref = cv2.omnidir.projectPoints(
+            pts[:, None, :], np.zeros(3), np.zeros(3), k, cam.xi, cam.dist[None, :4]
+        )[0][:, 0, :]
     else:
         ref = mei_reference(pts, cam)
     ours, ok = cam.project(pts)
@@ -400,15 +411,18 @@ def squares_wall(depth_m: float = 1.0, half_m: float = 3.0, side_m: float = 0.25
 
 SMALL = (240, 320)
 E2E_MODELS = {
-    "kannala_brandt": KannalaBrandtModel(80.0, 80.5, 160.2, 120.1, (0.02, -0.01, 3e-3, -5e-4),
-                                         SMALL),
-    "unified_radtan": UnifiedModel(250.0, 251.0, 160.5, 120.5, 1.3, SMALL,
-                                   dist=(-0.2, 0.05, 1e-3, -5e-4)),
+    "kannala_brandt": KannalaBrandtModel(
+        80.0, 80.5, 160.2, 120.1, (0.02, -0.01, 3e-3, -5e-4), SMALL
+    ),
+    "unified_radtan": UnifiedModel(
+        250.0, 251.0, 160.5, 120.5, 1.3, SMALL, dist=(-0.2, 0.05, 1e-3, -5e-4)
+    ),
     "double_sphere_real": MODELS["ds_real"],
     "eucm": EUCMModel(80.0, 80.5, 160.0, 120.0, 0.62, 1.05, SMALL),
-    "pinhole_radtan": PinholeRadtanModel(160.0, 160.5, 160.0, 120.0,
-                                         (-0.28, 0.07, 1e-3, -1e-3, 0.01), SMALL),
-}  # fmt: skip
+    "pinhole_radtan": PinholeRadtanModel(
+        160.0, 160.5, 160.0, 120.0, (-0.28, 0.07, 1e-3, -1e-3, 0.01), SMALL
+    ),
+}
 
 
 @pytest.mark.parametrize("name", sorted(E2E_MODELS))

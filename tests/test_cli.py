@@ -39,8 +39,21 @@ def scene_files(tmp_path_factory):
 def test_detect_writes_json_and_overlay(scene_files, tmp_path, capsys):
     calib, image, view = scene_files
     out_png, out_json = tmp_path / "o.png", tmp_path / "k.json"
-    rc = main(["detect", str(image), "--calib", str(calib), "--device", "cpu",
-               "-o", str(out_png), "--json", str(out_json), "--compare"])  # fmt: skip
+    rc = main(
+        [
+            "detect",
+            str(image),
+            "--calib",
+            str(calib),
+            "--device",
+            "cpu",
+            "-o",
+            str(out_png),
+            "--json",
+            str(out_json),
+            "--compare",
+        ]
+    )
     assert rc == 0
     data = json.loads(out_json.read_text())
     xy = np.array(data["xy"])
@@ -80,8 +93,23 @@ def test_demo_writes_a_side_by_side_png(tmp_path, capsys):
 
 def test_eval_quick_subset_writes_tables_and_targets(tmp_path, capsys):
     out = tmp_path / "eval"
-    rc = main(["eval", "--quick", "--no-real", "--lenses", "ideal-190", "--size", "200",
-               "--scenes", "polygons", "--n", "9", "--out", str(out)])  # fmt: skip
+    rc = main(
+        [
+            "eval",
+            "--quick",
+            "--no-real",
+            "--lenses",
+            "ideal-190",
+            "--size",
+            "200",
+            "--scenes",
+            "polygons",
+            "--n",
+            "9",
+            "--out",
+            str(out),
+        ]
+    )
     assert rc == 0
     md = (out / "results.md").read_text()
     assert "## Targets: default vs planar FAST" in md and "| ideal-190 | synthetic | 9 |" in md
@@ -98,8 +126,25 @@ def test_detect_default_ring_follows_the_arc_length(scene_files, tmp_path):
     calib, image, _ = scene_files
     for n, ring, rc in ((9, "shape", 3.0), (12, "circle", 3.75)):
         out = tmp_path / f"k{n}.json"
-        assert main(["detect", str(image), "--calib", str(calib), "--device", "cpu",
-                     "--n", str(n), "--ring", "auto", "--json", str(out)]) == 0  # fmt: skip
+        assert (
+            main(
+                [
+                    "detect",
+                    str(image),
+                    "--calib",
+                    str(calib),
+                    "--device",
+                    "cpu",
+                    "--n",
+                    str(n),
+                    "--ring",
+                    "auto",
+                    "--json",
+                    str(out),
+                ]
+            )
+            == 0
+        )
         settings = json.loads(out.read_text())["settings"]
         assert (settings["ring"], settings["rc"], settings["merge"]) == (ring, rc, 1.3)
 
@@ -117,8 +162,10 @@ def test_one_subcommand_table_pattern_for_both_command_lines(capsys):
         assert isinstance(cmd, Subcommand) and cmd.available()
         assert callable(cmd.function(cmd.add)) and callable(cmd.function(cmd.run))
     # a module that is not installed hides its command; only the chosen one gets flags
-    table = {"here": Subcommand("present", "spherefast_warp.bench"),
-             "gone": Subcommand("absent", "spherefast_warp.no_such_module")}  # fmt: skip
+    table = {
+        "here": Subcommand("present", "spherefast_warp.bench"),
+        "gone": Subcommand("absent", "spherefast_warp.no_such_module"),
+    }
     args = parse_args(argparse.ArgumentParser(prog="x"), table, ["here", "--repeat", "3"])
     assert (args.command, args.repeat) == ("here", 3)
     with pytest.raises(SystemExit):
@@ -129,12 +176,21 @@ def test_one_subcommand_table_pattern_for_both_command_lines(capsys):
 def test_help_of_every_detector_command_shows_the_option_defaults(capsys):
     from spherefast_service.cli import main as service_main
 
-    for argv, prog in ((["detect", "--help"], main), (["demo", "--help"], main),
-                       (["bench", "--help"], main), (["serve", "--help"], service_main),
-                       (["process", "--help"], service_main)):  # fmt: skip
+    for argv, prog in (
+        (["detect", "--help"], main),
+        (["demo", "--help"], main),
+        (["bench", "--help"], main),
+        (["serve", "--help"], service_main),
+        (["process", "--help"], service_main),
+    ):
         with pytest.raises(SystemExit):
             prog(argv)
         text = " ".join(capsys.readouterr().out.split())
-        for flag in ("--threshold THRESHOLD FAST intensity threshold t [default: 20]",
-                     "--max-keypoints", "--no-nonmax", "--apex-shift", "--layout"):  # fmt: skip
+        for flag in (
+            "--threshold THRESHOLD FAST intensity threshold t [default: 20]",
+            "--max-keypoints",
+            "--no-nonmax",
+            "--apex-shift",
+            "--layout",
+        ):
             assert flag in text, (argv, flag)

@@ -41,30 +41,61 @@ def _parse(*argv: str) -> argparse.Namespace:
 def test_quick_fills_the_sweep_and_given_flags_beat_it():
     quick = _parse("--quick")
     assert (quick.sizes, quick.rings, quick.arcs, quick.repeat, quick.real) == (
-        ["640x480"], ["auto"], [9, 12], 10, False
-    )  # fmt: skip
+        ["640x480"],
+        ["auto"],
+        [9, 12],
+        10,
+        False,
+    )
     full = _parse()
     assert (full.sizes, full.rings, full.arcs, full.repeat, full.real) == (
-        ["640x480", "1440x1440", "2048x2048"], ["auto", "circle", "constant"], [9, 12], 50, True
-    )  # fmt: skip
+        ["640x480", "1440x1440", "2048x2048"],
+        ["auto", "circle", "constant"],
+        [9, 12],
+        50,
+        True,
+    )
     mixed = _parse("--quick", "--repeat", "3", "--sizes", "320x240", "--real")
     assert (mixed.sizes, mixed.rings, mixed.repeat, mixed.real) == (["320x240"], ["auto"], 3, True)
 
 
 @pytest.mark.parametrize(
     ("value", "digits", "text"),
-    [(3.61865234375, 2, "3.6"), (3.61865234375, 3, "3.62"), (0.000177, 2, "1.8e-04"),
-     (12.0, 2, "12"), (0.823, 3, "0.823"), (17.619, 3, "17.6"), (23.41, 3, "23.4"),
-     (48213.7, 4, "48214"), (0.0, 3, "0"), (None, 3, "n/a"), (float("nan"), 3, "n/a")],
-)  # fmt: skip
+    [
+        (3.61865234375, 2, "3.6"),
+        (3.61865234375, 3, "3.62"),
+        (0.000177, 2, "1.8e-04"),
+        (12.0, 2, "12"),
+        (0.823, 3, "0.823"),
+        (17.619, 3, "17.6"),
+        (23.41, 3, "23.4"),
+        (48213.7, 4, "48214"),
+        (0.0, 3, "0"),
+        (None, 3, "n/a"),
+        (float("nan"), 3, "n/a"),
+    ],
+)
 def test_numbers_for_people(value, digits, text):
     assert bench._num(value, digits) == text
 
 
 def test_bench_quick_reports_progress_and_readable_numbers(tmp_path):
     out = tmp_path / "b.json"
-    done = _run(str(BIN / "spherefast"), "bench", "--device", "cpu", "--quick", "--sizes", "320x240",
-                "--repeat", "3", "--scene-dir", str(tmp_path), "--json", str(out))  # fmt: skip
+    done = _run(
+        str(BIN / "spherefast"),
+        "bench",
+        "--device",
+        "cpu",
+        "--quick",
+        "--sizes",
+        "320x240",
+        "--repeat",
+        "3",
+        "--scene-dir",
+        str(tmp_path),
+        "--json",
+        str(out),
+    )
     assert done.returncode == 0, done.stderr
     progress = [ln for ln in done.stderr.splitlines() if ln.startswith("[")]
     assert [ln.split("]")[0] for ln in progress] == ["[1 of 2", "[2 of 2"]

@@ -49,9 +49,12 @@ def test_planar_equals_opencv_fast9_on_random_images(lens, device):
 
 def test_planar_equals_opencv_on_real_images(shared_datasets, device):
     for calib, image in [
-        ("vivekmudgal-fisheye-webcam/calib_results.txt", "vivekmudgal-fisheye-webcam/calib_images/cal5.jpg"),
+        (
+            "vivekmudgal-fisheye-webcam/calib_results.txt",
+            "vivekmudgal-fisheye-webcam/calib_images/cal5.jpg",
+        ),
         ("kodak-pixpro-sp360/calib_results_kodak.txt", "kodak-pixpro-sp360/images/image2.jpg"),
-    ]:  # fmt: skip
+    ]:
         model = OCamModel.from_file(shared_datasets / calib)
         img = cv2.imread(str(shared_datasets / image), cv2.IMREAD_GRAYSCALE)
         det = SphereFast(model, ring="planar", device=device)

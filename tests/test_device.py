@@ -17,8 +17,9 @@ _INIT = "from spherefast_warp.device import init_warp; init_warp(); print('ready
 
 def _start(env_extra: dict[str, str]) -> subprocess.CompletedProcess:
     env = {**os.environ, **env_extra}
-    return subprocess.run([sys.executable, "-c", _INIT], capture_output=True, text=True,
-                          env=env, timeout=120)  # fmt: skip
+    return subprocess.run(
+        [sys.executable, "-c", _INIT], capture_output=True, text=True, env=env, timeout=120
+    )
 
 
 def test_no_driver_notice_unless_verbose():

@@ -61,16 +61,22 @@ def test_float_bgr_0_1_is_scaled_then_converted_to_grey():
 @pytest.mark.parametrize(
     ("image", "match"),
     [
-        (np.array([[-0.5, 0.2, 1.0]]), r"values in \[-0.5, 1\]; a float image must hold intensities in 0..1 or grey levels in 0..255"),
+        (
+            np.array([[-0.5, 0.2, 1.0]]),
+            r"values in \[-0.5, 1\]; a float image must hold intensities in 0..1 or grey levels in 0..255",
+        ),
         (np.array([[0.0, 255.5]]), r"values in \[0, 255.5\]"),
         (np.array([[0.0, np.nan]], np.float32), "float32 has non-finite values"),
         (np.array([[0.0, np.inf]]), "non-finite values"),
-        (np.array([[-1, 3]], np.int16), r"int16 has values in \[-1, 3\]; expected grey levels 0..255"),
+        (
+            np.array([[-1, 3]], np.int16),
+            r"int16 has values in \[-1, 3\]; expected grey levels 0..255",
+        ),
         (np.array([[0, 4096]], np.uint16), r"uint16 has values in \[0, 4096\]"),
         (np.zeros((2, 2), bool), "dtype bool is not convertible"),
         (np.zeros((2, 2), np.complex64), "dtype complex64 is not convertible"),
     ],
-)  # fmt: skip
+)
 def test_anything_else_is_refused_with_its_values(image, match):
     with pytest.raises(ImageShapeError, match=match):
         to_gray_u8(image)

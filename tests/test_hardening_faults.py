@@ -34,7 +34,7 @@ from service_testing import (
 
 import spherefast_warp
 from spherefast_service.client import ServiceError
-from spherefast_service.codec import decode_keypoints
+from spherefast_service.codec.messages import decode_keypoints_proto
 from spherefast_service.node import build_detector
 from spherefast_warp import SphereFast
 from spherefast_warp.camera import load as load_camera
@@ -73,7 +73,7 @@ def recovered_sequences(path: Path) -> list[int]:
         try:
             for _, channel, message in NonSeekingReader(fh).iter_messages(log_time_order=False):
                 if channel.topic == "front/keypoints":
-                    seqs.append(decode_keypoints(message.data).sequence)
+                    seqs.append(decode_keypoints_proto(message.data).sequence)
         except McapError:  # the record the kill cut short
             pass
     return seqs
@@ -160,7 +160,7 @@ def test_sigkill_and_restart_mid_run(calibs, reference, tmp_path):
         reader = make_reader(fh)
         summary = reader.get_summary()
         clean = [
-            decode_keypoints(m.data).sequence
+            decode_keypoints_proto(m.data).sequence
             for _, ch, m in reader.iter_messages(topics=["front/keypoints"])
         ]
     assert summary is not None

@@ -523,6 +523,71 @@ def test_mcap_random_after_magic(tmp_path, payload):
     check_mcap_bytes(tmp_path / "r.mcap", b"\x89MCAP0\r\n" + payload)
 
 
+def _rechunk(
+    data: bytes, index: int, claimed: int, compression: str, crc: int | None, content_size: bool
+) -> bytes:
+    """``data`` (an MCAP file) with its ``index``-th chunk re-encoded: ``compression``
+    (zstd with or without a content size), a claimed uncompressed size and CRC; the
+    result has no summary (lengths changed), like a file whose writer died."""
+    import io
+
+    import lz4.frame
+    import zstandard
+    from mcap.data_stream import RecordBuilder
+    from mcap.records import Chunk, DataEnd
+    from mcap.stream_reader import StreamReader, get_chunk_data_stream
+
+    recs = []
+    for rec in StreamReader(io.BytesIO(data), emit_chunks=True).records:
+        if isinstance(rec, DataEnd):
+            break
+        recs.append(rec)
+    chunks = [i for i, r in enumerate(recs) if isinstance(r, Chunk)]
+    at = chunks[index % len(chunks)]
+    old = recs[at]
+    stream, length = get_chunk_data_stream(old)
+    plain = stream.read(length)
+    if compression == "zstd":
+        body = zstandard.ZstdCompressor(write_content_size=content_size).compress(plain)
+    elif compression == "lz4":
+        body = lz4.frame.compress(plain)
+    else:
+        body = plain
+    recs[at] = Chunk(compression=compression, data=body, message_start_time=0,
+                     message_end_time=0, uncompressed_size=claimed,
+                     uncompressed_crc=old.uncompressed_crc if crc is None else crc)  # fmt: skip
+    b = RecordBuilder()
+    for rec in recs:
+        rec.write(b)
+    return b"\x89MCAP0\r\n" + b.end()
+
+
+CLAIMED_SIZES = st.one_of(
+    st.sampled_from([0, 1, 255, 1 << 20, (1 << 28) + 1, 1 << 31, 1 << 36, (1 << 63) - 1,
+                     (1 << 64) - 1]),
+    st.integers(0, 1 << 16),
+)  # fmt: skip
+
+
+@FUZZ
+@given(st.data())
+def test_mcap_chunk_headers_claiming_any_size(tmp_path, mcap_seeds, data):
+    """Issue 17 item 3: a chunk's claimed uncompressed size (up to 2^64 - 1), compression
+    and CRC are hostile; reading stays within ALLOC_LIMIT and never raises."""
+    seed = data.draw(st.sampled_from(mcap_seeds))
+    bad = _rechunk(
+        seed,
+        data.draw(st.integers(0, 20)),
+        data.draw(CLAIMED_SIZES),
+        data.draw(st.sampled_from(["zstd", "lz4", "", "brotli"])),
+        data.draw(st.one_of(st.none(), st.integers(0, (1 << 32) - 1))),
+        data.draw(st.booleans()),
+    )
+    TRIED["MCAP chunk headers"] += 1
+    TRIED["MCAP inputs"] -= 1  # counted under its own name
+    check_mcap_bytes(tmp_path / "c.mcap", bad)
+
+
 # Config files ----------------------------------------------------------------------------
 
 CONFIG_SEED = """device = "cpu"

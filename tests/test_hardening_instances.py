@@ -120,15 +120,19 @@ def test_same_camera_with_other_settings_is_refused_at_start(calibs, router):
     img = noise_image(SIZE_HW, 4)
     with instance(calibs, router, "gpu0", "front") as a:
         clash = instance(calibs, router, "gpu1", "front", **{"detector.threshold": 35})
-        with pytest.raises(CameraClashError, match=(
-            r"camera 'front' is already served by instance 'gpu0' with other settings "
-            r"\(threshold: 20 there, 35 here\): give this camera another id, or the same "
-            r"calibration, mask and detector settings to run a replica"
-        )):  # fmt: skip
-            clash.start()
         other_lens = instance(calibs, router, "gpu2", "front", **{"detector.ring": "planar"})
-        with pytest.raises(CameraClashError, match="ring: 'shape' there, 'planar' here"):
-            other_lens.start()
+        try:
+            with pytest.raises(CameraClashError, match=(
+                r"camera 'front' is already served by instance 'gpu0' with other settings "
+                r"\(threshold: 20 there, 35 here\): give this camera another id, or the same "
+                r"calibration, mask and detector settings to run a replica"
+            )):  # fmt: skip
+                clash.start()
+            with pytest.raises(CameraClashError, match="ring: 'shape' there, 'planar' here"):
+                other_lens.start()
+        finally:
+            clash.close()
+            other_lens.close()
         with DetectorClient(endpoint(router), mode="client") as c:
             wait_for(lambda: c.services() == ["gpu0"], what="only gpu0 left")
             ref = SphereFast(load_camera(calibs["front"]), device="cpu")

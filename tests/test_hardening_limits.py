@@ -9,6 +9,7 @@ exited 0 with an unfinalised file.
 
 from __future__ import annotations
 
+import collections
 import json
 import resource
 import signal
@@ -94,8 +95,9 @@ def test_huge_queries_leave_the_service_bounded_and_get_too_large(calibs):
             big = bytes(3 << 20)  # under the link limit, over the camera's
             replies = list(s.get("spherefast/front/detect", payload=big, timeout=10))
             assert error_codes(replies) == ["too_large"]
-            assert f"more than the {limit} camera 'front' accepts" in (
-                decode_error(replies[0].err.payload.to_bytes())[1]
+            assert (
+                f"more than the {limit} camera 'front' accepts"
+                in (decode_error(replies[0].err.payload.to_bytes())[1])
             )
             s.put("spherefast/front/image", big)
         with pytest.raises(TooLargeError, match=r"\(not sent\)"):
@@ -157,6 +159,31 @@ def test_a_burst_past_the_control_queue_gets_a_reply_for_every_query(calibs,
     assert 1 <= sum(r.ok is not None for r in info) < 40
     assert set(error_codes([r[0] for r in replies[41:81]])) == {"busy"}
     assert set(error_codes([r[0] for r in replies[81:]])) <= {"busy", "unknown_camera"}
+
+
+@pytest.mark.slow
+def test_bursts_of_3000_queries_all_get_replies(calibs):
+    """The issue's burst, at the default limits: 3,000 info queries, then 3,000 small
+    detect queries, all sent before the first reply is read. Before: 808 and 680 of them
+    got no reply at all."""
+    port = free_port()
+    cfg = service_config({"front": calibs["front"]}, port)
+    frame = encode_raw_frame(noise_image((24, 32), 0))  # small: size_mismatch, cheap
+    counts = {}
+    with DetectionService(cfg), raw_session(port) as s:
+        for leaf, payload in (("info", None), ("detect", frame)):
+            handles = [s.get(f"spherefast/front/{leaf}", payload=payload, timeout=120)
+                       for _ in range(3000)]  # fmt: skip
+            replies = [list(h) for h in handles]
+            got = collections.Counter(
+                "ok" if r[0].ok is not None else decode_error(r[0].err.payload.to_bytes())[0]
+                for r in replies
+                if r
+            )
+            counts[leaf] = dict(got, unanswered=sum(not r for r in replies))
+            assert sum(len(r) for r in replies) == 3000 and counts[leaf]["unanswered"] == 0
+    assert set(counts["detect"]) <= {"size_mismatch", "busy", "unanswered"}
+    print(f"3000-query bursts: {counts}")
 
 
 # Item 13: a full disk while recording --------------------------------------------

@@ -23,13 +23,18 @@ from service_testing import (
     write_calibrations,
 )
 
-from spherefast_service.client import DetectorClient, DetectTimeoutError
+from spherefast_service.client import DetectorClient, DetectTimeoutError, ServiceUnreachableError
 from spherefast_service.config import load_config
 from spherefast_warp import SphereFast
 from spherefast_warp.camera import load as load_camera
 
 DOCS = Path(__file__).resolve().parents[1] / "docs" / "security"
-USERS = {"camera": "camera-secret", "client": "client-secret"}
+USERS = {
+    "camera-front": "front-camera-secret",
+    "camera-rear": "rear-camera-secret",
+    "client": "client-secret",
+}
+REAR_HW = (256, 288)
 
 pytestmark = pytest.mark.skipif(shutil.which("openssl") is None, reason="needs the openssl CLI")
 
@@ -128,8 +133,10 @@ def test_client_cannot_query_a_camera_outside_its_policy(secured):
     svc, port, render, _ = secured
     frames_before = svc.pipelines["front"].stats().get("stream_frames", 0)
     with connect(port, render("client.json5")) as c:
-        with pytest.raises(DetectTimeoutError):  # the query is dropped: no reply at all
+        with pytest.raises(DetectTimeoutError) as denied:  # the query is dropped: no reply
             c.detect("rear", noise_image((256, 288), 0), timeout=1.0)
+        # ... but the client does see that a service is there (its liveliness is allowed).
+        assert not isinstance(denied.value, ServiceUnreachableError)
         # It may not publish frames either; its next (allowed) query follows the put on the
         # same link, so once that is answered the put was seen and dropped.
         c.publish("front", noise_image(SIZE_HW, 0))
@@ -138,17 +145,52 @@ def test_client_cannot_query_a_camera_outside_its_policy(secured):
     assert svc.pipelines["front"].stats().get("stream_frames", 0) == frames_before
 
 
-def test_camera_may_only_publish_frames(secured):
+def camera_config(render, camera: str) -> Path:
+    """``camera.json5`` (written for camera front) for ``camera``'s credential."""
+    if camera == "front":
+        return render("camera.json5")
+    return render("camera.json5", **{'user: "camera-front"': f'user: "camera-{camera}"',
+                                     "front-camera-secret": f"{camera}-camera-secret"})  # fmt: skip
+
+
+def published_until_seen(cam: DetectorClient, pipe, camera: str, hw) -> int:
+    """Routing of the service's subscription to a new session is asynchronous: publish
+    until the first frame arrives."""
+
+    def published() -> int:
+        cam.publish(camera, noise_image(hw, 3))
+        return pipe.stats().get("stream_frames", 0)
+
+    return wait_for(published, timeout=10, what=f"a frame from camera {camera}")
+
+
+@pytest.mark.parametrize(("camera", "other"), [("front", "rear"), ("rear", "front")])
+def test_each_camera_credential_feeds_only_its_own_camera(secured, camera, other):
+    """Issue 17 item 13: the documented ACL used to let the camera credential feed every
+    camera; it is scoped per camera now."""
     svc, port, render, _ = secured
-    pipe = svc.pipelines["front"]
-    with connect(port, render("camera.json5")) as cam:
-        with pytest.raises(DetectTimeoutError):
-            cam.detect("front", noise_image(SIZE_HW, 0), timeout=1.0)
+    hw = {"front": SIZE_HW, "rear": REAR_HW}
+    mine, theirs = svc.pipelines[camera], svc.pipelines[other]
+    with connect(port, camera_config(render, camera)) as cam:
+        with pytest.raises(DetectTimeoutError):  # no queries at all, not even its own
+            cam.detect(camera, noise_image(hw[camera], 0), timeout=1.0)
+        theirs_before = theirs.stats().get("stream_frames", 0)
+        cam.publish(other, noise_image(hw[other], 1))  # denied: dropped at the service
+        assert published_until_seen(cam, mine, camera, hw[camera]) >= 1
+        # Its own frames arrive on the same link after the denied one: that one is gone.
+        assert theirs.stats().get("stream_frames", 0) == theirs_before
 
-        # Routing of the service's subscription to a new session is asynchronous:
-        # publish until the first frame arrives.
-        def published() -> int:
-            cam.publish("front", noise_image(SIZE_HW, 3))
-            return pipe.stats().get("stream_frames", 0)
 
-        assert wait_for(published, timeout=10, what="a frame from the camera") >= 1
+def test_camera_credential_may_replay_and_wait_for_its_own_results(secured, tmp_path):
+    from test_mcap_fixtures import write_ros2
+
+    from spherefast_service.replay import run_replay
+
+    svc, port, render, _ = secured
+    src = write_ros2(tmp_path / "front.mcap", [noise_image(SIZE_HW, s) for s in range(5)],
+                     topic="/front/image_raw")  # fmt: skip
+    conf = zenoh.Config.from_file(str(camera_config(render, "front")))
+    with zenoh.open(conf) as session:
+        summary = run_replay(str(src), session, rate=None, wait_s=10.0, wait_results=True,
+                             result_timeout_s=30.0, log=None)  # fmt: skip
+    assert summary.published == summary.answered == {"front": 5}

@@ -120,6 +120,8 @@ def test_merge_matches_the_reference_filtered_by_brute_force(ring, small_lens, l
     np.testing.assert_array_equal(kps.pixels, pix[keep])
     # each survivor sits at the mean of itself and the duplicates it suppressed
     worse = np.triu(np.ones_like(better), 1)
-    means = [xy[np.r_[i, np.flatnonzero((d[i] <= 1.3 * lut.rc) & worse[i])]].mean(axis=0)
-             for i in np.flatnonzero(keep)]  # fmt: skip
+    means = [
+        xy[np.r_[i, np.flatnonzero((d[i] <= 1.3 * lut.rc) & worse[i])]].mean(axis=0)
+        for i in np.flatnonzero(keep)
+    ]
     np.testing.assert_allclose(kps.xy, np.clip(means, 0, None), atol=1e-4)

@@ -112,7 +112,10 @@ def test_detect_cli_auto_mask(tmp_path, capsys):
     assert main(base) == 0
     n_free = int(capsys.readouterr().out.split()[0])
     png = tmp_path / "mask.png"
-    assert main([*base, "--auto-mask", "--write-mask", str(png), "--json", str(tmp_path / "k.json")]) == 0
+    assert (
+        main([*base, "--auto-mask", "--write-mask", str(png), "--json", str(tmp_path / "k.json")])
+        == 0
+    )
     out = capsys.readouterr().out
     n_masked = int(out.split()[0])
     assert 0 < n_masked < n_free

@@ -149,8 +149,9 @@ def test_chunk_claiming_2_to_the_36_bytes_is_skipped_not_allocated(tmp_path):
     finally:
         tracemalloc.stop()
     assert frame_indexes(msgs) == list(range(PER_CHUNK, 18))
-    assert f"claims {1 << 36} bytes uncompressed, over the {MAX_CHUNK_BYTES}-byte limit" in (
-        reader.report.skipped_chunks[0]
+    assert (
+        f"claims {1 << 36} bytes uncompressed, over the {MAX_CHUNK_BYTES}-byte limit"
+        in (reader.report.skipped_chunks[0])
     )
     assert peak < 16 << 20
 

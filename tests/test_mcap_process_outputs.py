@@ -54,9 +54,7 @@ def _digest(path: Path) -> str:
 
 def _keypoint_frames(path: Path) -> int:
     with open(path, "rb") as fh:
-        return sum(
-            ch.topic.endswith("/keypoints") for _, ch, _ in make_reader(fh).iter_messages()
-        )
+        return sum(ch.topic.endswith("/keypoints") for _, ch, _ in make_reader(fh).iter_messages())
 
 
 def _leftovers(folder: Path) -> list[str]:
@@ -175,8 +173,11 @@ def test_full_disk_is_a_clean_error_and_removes_the_partial_output(tmp_path, src
     full_disk.budget = budget
     before = _digest(src)
     out = tmp_path / "out.mcap"
-    with pytest.raises(ProcessError, match=r"No space left on device \(errno 28\); nothing "
-                                           r"was written \(the partial output .* removed\)"):
+    with pytest.raises(
+        ProcessError,
+        match=r"No space left on device \(errno 28\); nothing "
+        r"was written \(the partial output .* removed\)",
+    ):
         run_process(_opts(src, out, calib), log=None)
     assert not out.exists() and _leftovers(tmp_path) == []
     full_disk.budget = budget
@@ -217,7 +218,8 @@ def test_overlay_failing_mid_run_leaves_no_one_frame_output(tmp_path, src, calib
                                                            monkeypatch):  # fmt: skip
     monkeypatch.setattr(process_mod.cv2, "imwrite", lambda path, img: False)
     out = tmp_path / "out.mcap"
-    with pytest.raises(ProcessError, match="cannot write the overlay image .*first.png; "
-                                           "nothing was written"):
+    with pytest.raises(
+        ProcessError, match="cannot write the overlay image .*first.png; nothing was written"
+    ):
         run_process(_opts(src, out, calib, overlay=str(tmp_path / "first.png")), log=None)
     assert not out.exists() and _leftovers(tmp_path) == []

@@ -51,16 +51,24 @@ SETTINGS = {"ring": "circle", "threshold": 20, "n": 9}
 def _kps(n: int, seed: int = 0) -> SimpleNamespace:
     rng = np.random.default_rng(seed)
     b = rng.normal(size=(n, 3))
-    return SimpleNamespace(xy=rng.uniform(0, 640, (n, 2)).astype(np.float32),
-                           bearings=(b / np.linalg.norm(b, axis=1, keepdims=True)).astype(np.float32),
-                           scores=rng.uniform(1, 90, n).astype(np.float32), truncated=n > 3,
-                           image_size_hw=(480, 640))  # fmt: skip
+    return SimpleNamespace(
+        xy=rng.uniform(0, 640, (n, 2)).astype(np.float32),
+        bearings=(b / np.linalg.norm(b, axis=1, keepdims=True)).astype(np.float32),
+        scores=rng.uniform(1, 90, n).astype(np.float32),
+        truncated=n > 3,
+        image_size_hw=(480, 640),
+    )
 
 
 def _message(n: int = 7, seed: int = 0):
-    return keypoints_message(_kps(n, seed), frame_id="cam_optical", sequence=2**40 + n,
-                             stamp_ns=STAMP, settings=SETTINGS,
-                             timing={"detect_s": 0.25, "total_s": 0.5})  # fmt: skip
+    return keypoints_message(
+        _kps(n, seed),
+        frame_id="cam_optical",
+        sequence=2**40 + n,
+        stamp_ns=STAMP,
+        settings=SETTINGS,
+        timing={"detect_s": 0.25, "total_s": 0.5},
+    )
 
 
 @pytest.fixture(scope="module")
@@ -74,8 +82,9 @@ def store():
 
 
 def _mcap_decoder(type_name: str):
-    schema = Schema(id=1, name=type_name, encoding="ros2msg",
-                    data=ros2msg_schema(type_name).encode())  # fmt: skip
+    schema = Schema(
+        id=1, name=type_name, encoding="ros2msg", data=ros2msg_schema(type_name).encode()
+    )
     return DecoderFactory().decoder_for("cdr", schema)
 
 
@@ -83,10 +92,23 @@ def _assert_same(got, want) -> None:
     np.testing.assert_array_equal(got.xy, want.xy)
     np.testing.assert_array_equal(got.bearings, want.bearings)
     np.testing.assert_array_equal(got.scores, want.scores)
-    assert (got.truncated, got.image_size_hw, got.frame_id, got.sequence, got.stamp_ns,
-            got.settings, got.timing) == (want.truncated, want.image_size_hw, want.frame_id,
-                                          want.sequence, want.stamp_ns, want.settings,
-                                          want.timing)  # fmt: skip
+    assert (
+        got.truncated,
+        got.image_size_hw,
+        got.frame_id,
+        got.sequence,
+        got.stamp_ns,
+        got.settings,
+        got.timing,
+    ) == (
+        want.truncated,
+        want.image_size_hw,
+        want.frame_id,
+        want.sequence,
+        want.stamp_ns,
+        want.settings,
+        want.timing,
+    )
 
 
 @pytest.mark.parametrize("n", [0, 1, 7, 500])
@@ -111,8 +133,14 @@ def test_keypoints_cdr_reads_as_rosbags_and_mcap_read_it(store, n: int) -> None:
 def test_keypoints_proto_reads_as_the_generated_class_reads_it() -> None:
     msg = _message(9)
     pb = KeypointsProto.FromString(encode_keypoints_proto(msg))
-    assert (pb.timestamp.ToNanoseconds(), pb.frame_id, pb.height, pb.width, pb.sequence,
-            pb.truncated) == (STAMP, "cam_optical", 480, 640, msg.sequence, True)  # fmt: skip
+    assert (
+        pb.timestamp.ToNanoseconds(),
+        pb.frame_id,
+        pb.height,
+        pb.width,
+        pb.sequence,
+        pb.truncated,
+    ) == (STAMP, "cam_optical", 480, 640, msg.sequence, True)
     np.testing.assert_array_equal(np.array(pb.positions, np.float32), msg.xy.ravel())
     np.testing.assert_array_equal(np.array(pb.bearings, np.float32), msg.bearings.ravel())
     np.testing.assert_array_equal(np.array(pb.scores, np.float32), msg.scores)
@@ -123,8 +151,9 @@ def test_keypoints_proto_reads_as_the_generated_class_reads_it() -> None:
 
 def test_every_encoding_of_one_detection_decodes_to_the_same_value() -> None:
     kps = _kps(11, seed=3)
-    sfkp = decode_keypoints(encode_keypoints(kps, frame_id="f", sequence=5, stamp_ns=STAMP,
-                                             settings=SETTINGS))  # fmt: skip
+    sfkp = decode_keypoints(
+        encode_keypoints(kps, frame_id="f", sequence=5, stamp_ns=STAMP, settings=SETTINGS)
+    )
     msg = keypoints_message(kps, frame_id="f", sequence=5, stamp_ns=STAMP, settings=SETTINGS)
     _assert_same(decode_keypoints_cdr(encode_keypoints_cdr(msg)), sfkp)
     _assert_same(decode_keypoints_proto(encode_keypoints_proto(msg)), sfkp)
@@ -134,18 +163,23 @@ def test_every_encoding_of_one_detection_decodes_to_the_same_value() -> None:
 def test_annotations_cdr_read_by_rosbags_and_mcap(store, n: int) -> None:
     xy = _kps(n).xy
     data = encode_annotations_cdr(xy, STAMP)
-    for ros in (store.deserialize_cdr(data, ANNOTATIONS_TYPE),
-                _mcap_decoder(ANNOTATIONS_TYPE)(data)):  # fmt: skip
+    for ros in (
+        store.deserialize_cdr(data, ANNOTATIONS_TYPE),
+        _mcap_decoder(ANNOTATIONS_TYPE)(data),
+    ):
         assert (len(ros.circles), len(ros.points), len(ros.texts)) == (0, 1, 0)
         pts = ros.points[0]
         assert (pts.timestamp.sec, pts.timestamp.nanosec) == divmod(STAMP, 10**9)
         assert pts.type == 1 and pts.thickness == 4.0
-        np.testing.assert_allclose([(p.x, p.y) for p in pts.points] or np.zeros((0, 2)),
-                                   xy.astype(np.float64) + 0.5)  # fmt: skip
+        np.testing.assert_allclose(
+            [(p.x, p.y) for p in pts.points] or np.zeros((0, 2)), xy.astype(np.float64) + 0.5
+        )
         oc = pts.outline_color
         assert (oc.r, oc.g, oc.b, oc.a) == (0.1, 1.0, 0.2, 1.0)
-    assert bytes(store.serialize_cdr(store.deserialize_cdr(data, ANNOTATIONS_TYPE),
-                                     ANNOTATIONS_TYPE)) == data  # fmt: skip
+    assert (
+        bytes(store.serialize_cdr(store.deserialize_cdr(data, ANNOTATIONS_TYPE), ANNOTATIONS_TYPE))
+        == data
+    )
 
 
 def test_annotations_proto_match_the_cdr_ones() -> None:
@@ -160,10 +194,19 @@ def test_images_cdr_both_ways(store) -> None:
     img = RosImage(STAMP, "cam", 2, 3, "rgb8", False, 6, pixels)
     ros = store.deserialize_cdr(encode_image_cdr(img), IMAGE_TYPE)
     assert (ros.height, ros.width, ros.encoding, ros.step, ros.data.tobytes()) == (
-        2, 3, "rgb8", 6, pixels)  # fmt: skip
+        2,
+        3,
+        "rgb8",
+        6,
+        pixels,
+    )
     back = decode_image_cdr(store.serialize_cdr(ros, IMAGE_TYPE))
     assert (back.stamp_ns, back.frame_id, back.encoding, bytes(back.data)) == (
-        STAMP, "cam", "rgb8", pixels)  # fmt: skip
+        STAMP,
+        "cam",
+        "rgb8",
+        pixels,
+    )
     comp = RosCompressedImage(STAMP, "cam", "jpeg", b"\xff\xd8jpeg")
     ros = store.deserialize_cdr(encode_compressed_image_cdr(comp), COMPRESSED_IMAGE_TYPE)
     assert (ros.format, ros.data.tobytes()) == ("jpeg", b"\xff\xd8jpeg")
@@ -182,12 +225,15 @@ def test_cdr_alignment_counts_from_the_end_of_the_header() -> None:
     assert (r.uint8(), r.float64(), r.string()) == (1, 2.0, "")
 
 
-@pytest.mark.parametrize(("data", "match"), [
-    (b"\x00\x01", "shorter than its header"),
-    (b"\x00\x00\x00\x00" + bytes(16), "not CDR little-endian"),
-    (b"\x00\x01\x00\x00\x05\x00\x00\x00ab", "string needs 5 bytes"),
-    (b"\x00\x01\x00\x00\x02\x00\x00\x00ab", "not NUL-terminated"),
-])  # fmt: skip
+@pytest.mark.parametrize(
+    ("data", "match"),
+    [
+        (b"\x00\x01", "shorter than its header"),
+        (b"\x00\x00\x00\x00" + bytes(16), "not CDR little-endian"),
+        (b"\x00\x01\x00\x00\x05\x00\x00\x00ab", "string needs 5 bytes"),
+        (b"\x00\x01\x00\x00\x02\x00\x00\x00ab", "not NUL-terminated"),
+    ],
+)
 def test_cdr_reader_refuses_bad_bytes(data: bytes, match: str) -> None:
     with pytest.raises(CdrError, match=match):
         CdrReader(data).string()

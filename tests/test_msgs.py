@@ -65,8 +65,9 @@ def _rosbags_store():
     return store
 
 
-@pytest.mark.parametrize("type_name", [KEYPOINTS_TYPE, ANNOTATIONS_TYPE,
-                                       "sensor_msgs/msg/CompressedImage"])  # fmt: skip
+@pytest.mark.parametrize(
+    "type_name", [KEYPOINTS_TYPE, ANNOTATIONS_TYPE, "sensor_msgs/msg/CompressedImage"]
+)
 def test_type_hash_matches_rosbags(type_name: str) -> None:
     assert type_hash(type_name) == _rosbags_store().hash_rihs01(type_name)
 
@@ -74,22 +75,31 @@ def test_type_hash_matches_rosbags(type_name: str) -> None:
 def test_type_description_lists_references_sorted_without_defaults() -> None:
     desc = type_description(KEYPOINTS_TYPE)
     assert [t["type_name"] for t in desc["referenced_type_descriptions"]] == [
-        "builtin_interfaces/msg/Time", "std_msgs/msg/Header"]  # fmt: skip
+        "builtin_interfaces/msg/Time",
+        "std_msgs/msg/Header",
+    ]
     fields = {f["name"]: f["type"] for f in desc["type_description"]["fields"]}
-    assert fields["positions"] == {"type_id": 154, "capacity": 0, "string_capacity": 0,
-                                   "nested_type_name": ""}  # float32 unbounded sequence  # fmt: skip
+    assert fields["positions"] == {
+        "type_id": 154,
+        "capacity": 0,
+        "string_capacity": 0,
+        "nested_type_name": "",
+    }  # float32 unbounded sequence
     assert fields["header"]["type_id"] == 1
     assert fields["header"]["nested_type_name"] == "std_msgs/msg/Header"
     assert fields["truncated"]["type_id"] == 15
 
 
-@pytest.mark.parametrize(("token", "want"), [
-    ("float64[9]", ("float64", "array", 9, 0)),
-    ("int32[<=5]", ("int32", "bounded", 5, 0)),
-    ("string<=8", ("string", "", 0, 8)),
-    ("string<=8[]", ("string", "sequence", 0, 8)),
-    ("Point2[]", ("foxglove_msgs/msg/Point2", "sequence", 0, 0)),
-])  # fmt: skip
+@pytest.mark.parametrize(
+    ("token", "want"),
+    [
+        ("float64[9]", ("float64", "array", 9, 0)),
+        ("int32[<=5]", ("int32", "bounded", 5, 0)),
+        ("string<=8", ("string", "", 0, 8)),
+        ("string<=8[]", ("string", "sequence", 0, 8)),
+        ("Point2[]", ("foxglove_msgs/msg/Point2", "sequence", 0, 0)),
+    ],
+)
 def test_field_types(token: str, want: tuple) -> None:
     t = parse_field_type(token, "foxglove_msgs")
     assert (t.base, t.kind, t.size, t.string_bound) == want
@@ -97,21 +107,30 @@ def test_field_types(token: str, want: tuple) -> None:
 
 def test_bounded_kinds_give_their_type_ids() -> None:
     d = parse_msg("a/msg/B", "float64[9] m\nint32[<=5] b\nstring<=8 s\nwstring w\nbyte o\nchar c\n")
-    got = [(_field_type(f.type)["type_id"], _field_type(f.type)["capacity"],
-            _field_type(f.type)["string_capacity"]) for f in d.fields]  # fmt: skip
+    got = [
+        (
+            _field_type(f.type)["type_id"],
+            _field_type(f.type)["capacity"],
+            _field_type(f.type)["string_capacity"],
+        )
+        for f in d.fields
+    ]
     # float64 array 11+48, int32 bounded seq 6+96, bounded string 21, wstring 18,
     # byte = octet 16, char = uint8 3 (rosidl's .msg -> .idl mapping)
     assert got == [(59, 9, 0), (102, 5, 0), (21, 0, 8), (18, 0, 0), (16, 0, 0), (3, 0, 0)]
 
 
-@pytest.mark.parametrize(("text", "match"), [
-    ("float32", "cannot parse"),
-    ("float32 Bad", "cannot parse"),
-    ("uint8<=3 x", "only strings take a bound"),
-    ("uint8[<=] x", "without a bound"),
-    ("uint8[x] y", "bad field type"),
-    ("a/b/c/d x", "bad type name"),
-])  # fmt: skip
+@pytest.mark.parametrize(
+    ("text", "match"),
+    [
+        ("float32", "cannot parse"),
+        ("float32 Bad", "cannot parse"),
+        ("uint8<=3 x", "only strings take a bound"),
+        ("uint8[<=] x", "without a bound"),
+        ("uint8[x] y", "bad field type"),
+        ("a/b/c/d x", "bad type name"),
+    ],
+)
 def test_bad_definitions_are_refused(text: str, match: str) -> None:
     with pytest.raises(MsgDefinitionError, match=match):
         parse_msg("p/msg/T", text)
@@ -127,8 +146,9 @@ def test_ros2msg_schema_concatenates_dependencies() -> None:
     blocks = text.split(SEPARATOR + "\n")
     assert blocks[0] == load(ANNOTATIONS_TYPE).text
     names = [b.splitlines()[0] for b in blocks[1:]]
-    assert sorted(names) == sorted(f"MSG: {d.replace('/msg/', '/')}"
-                                   for d in dependencies(ANNOTATIONS_TYPE))  # fmt: skip
+    assert sorted(names) == sorted(
+        f"MSG: {d.replace('/msg/', '/')}" for d in dependencies(ANNOTATIONS_TYPE)
+    )
     assert "MSG: foxglove_msgs/Point2" in names and "MSG: builtin_interfaces/Time" in names
     assert dds_type_name(KEYPOINTS_TYPE) == "spherefast_msgs::msg::dds_::Keypoints_"
 
@@ -157,6 +177,11 @@ def test_generated_module_is_current() -> None:
     import subprocess
     import sys
 
-    done = subprocess.run([sys.executable, "tools/generate_proto.py", "--check"], cwd=REPO,
-                          capture_output=True, text=True, timeout=120)  # fmt: skip
+    done = subprocess.run(
+        [sys.executable, "tools/generate_proto.py", "--check"],
+        cwd=REPO,
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
     assert done.returncode == 0, done.stderr

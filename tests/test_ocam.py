@@ -111,15 +111,17 @@ def test_toolbox_corners_reproject_with_matlab_conventions(shared_datasets):
     )
     calib = next(v for k, v in data["calibrations"].items() if k.startswith("CalibData_ALL2"))
     m = calib["ocam_model_matlab"]
-    cam = OCamModel.from_matlab(m["ss"], m["xc"], m["yc"], m["c"], m["d"], m["e"],
-                                int(m["width"]), int(m["height"]))  # fmt: skip
+    cam = OCamModel.from_matlab(
+        m["ss"], m["xc"], m["yc"], m["c"], m["d"], m["e"], int(m["width"]), int(m["height"])
+    )
     xt = np.ravel(calib["board_points_Xt"])
     pts = np.stack([xt, np.ravel(calib["board_points_Yt"]), np.ones(xt.size)])
     for im in calib["images"][:6]:
         X = np.asarray(im["RRfin_r1_r2_t"], dtype=np.float64) @ pts  # toolbox frame
         px, ok = cam.project(np.stack([X[1], X[0], -X[2]], axis=1))  # -> OpenCV frame
-        gt = np.stack([np.ravel(im["corners_col_1based"]) - 1,
-                       np.ravel(im["corners_row_1based"]) - 1], axis=1)  # fmt: skip
+        gt = np.stack(
+            [np.ravel(im["corners_col_1based"]) - 1, np.ravel(im["corners_row_1based"]) - 1], axis=1
+        )
         assert ok.all()
         # our world2cam reproduces the toolbox's own mean reprojection error of the image
         err = np.linalg.norm(px - gt, axis=1).mean()

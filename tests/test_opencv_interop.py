@@ -76,9 +76,12 @@ def test_to_cv2_takes_one_size_per_keypoint():
 
 @pytest.mark.parametrize(
     ("size", "match"),
-    [([7.0, 7.0], r"\[N\] = \[3\] numbers .* got shape \(2,\)"), (0.0, "positive pixels, got 0"),
-     ([7.0, np.nan, 7.0], "positive pixels, got nan")],
-)  # fmt: skip
+    [
+        ([7.0, 7.0], r"\[N\] = \[3\] numbers .* got shape \(2,\)"),
+        (0.0, "positive pixels, got 0"),
+        ([7.0, np.nan, 7.0], "positive pixels, got nan"),
+    ],
+)
 def test_to_cv2_rejects_bad_sizes(size, match):
     with pytest.raises(ParameterError, match=match):
         _keypoints(3).to_cv2(size)

@@ -36,8 +36,16 @@ def test_the_outline_surrounds_every_glyph_on_a_bright_image(width):
     # the text's glyphs are where a plain 1-px rendering of the same string puts them
     alone = np.zeros(out.shape[:2], np.uint8)
     scale = max(0.5, width / 900.0)
-    cv2.putText(alone, "OpenCV FAST: 2846", (8, int(24 * scale) + 4),
-                cv2.FONT_HERSHEY_SIMPLEX, scale, 255, 1, cv2.LINE_AA)  # fmt: skip
+    cv2.putText(
+        alone,
+        "OpenCV FAST: 2846",
+        (8, int(24 * scale) + 4),
+        cv2.FONT_HERSHEY_SIMPLEX,
+        scale,
+        255,
+        1,
+        cv2.LINE_AA,
+    )
     cols = np.flatnonzero(text.any(axis=0))
     ref = np.flatnonzero((alone > 128).any(axis=0))
     assert abs(int(cols.max()) - int(ref.max())) <= 1

@@ -49,30 +49,46 @@ def _ros2_input(path: Path, n: int = 3) -> Path:
         text = w.register_msgdef("std_msgs/msg/String", "string data\n")
         for i, img in enumerate(imgs):
             t = T0 + i * PERIOD
-            w.write_message("/cam/image_raw", raw, array_to_ros_image(img, stamp_ns=t + 7,
-                            frame_id="cam"), log_time=t, publish_time=t - SKEW,
-                            sequence=100 + i)  # fmt: skip
-            w.write_message("/cam2/image_raw/compressed", comp, array_to_ros_compressed(
-                img, stamp_ns=t + 9, frame_id="cam2", fmt="png"), log_time=t + 1,
-                publish_time=t + 1 - SKEW, sequence=200 + i)  # fmt: skip
-            w.write_message("/note", text, {"data": f"frame {i}"}, log_time=t + 2,
-                            publish_time=t + 2, sequence=i)  # fmt: skip
+            w.write_message(
+                "/cam/image_raw",
+                raw,
+                array_to_ros_image(img, stamp_ns=t + 7, frame_id="cam"),
+                log_time=t,
+                publish_time=t - SKEW,
+                sequence=100 + i,
+            )
+            w.write_message(
+                "/cam2/image_raw/compressed",
+                comp,
+                array_to_ros_compressed(img, stamp_ns=t + 9, frame_id="cam2", fmt="png"),
+                log_time=t + 1,
+                publish_time=t + 1 - SKEW,
+                sequence=200 + i,
+            )
+            w.write_message(
+                "/note",
+                text,
+                {"data": f"frame {i}"},
+                log_time=t + 2,
+                publish_time=t + 2,
+                sequence=i,
+            )
         w.finish()
     return path
 
 
 def _process(src: Path, out: Path, tmp_path: Path, **kw) -> None:
     calib = write_calib(tmp_path / "calib.txt")
-    opts = ProcessOptions(input=str(src), output=str(out), calib={None: str(calib)},
-                          device="cpu", **kw)  # fmt: skip
+    opts = ProcessOptions(
+        input=str(src), output=str(out), calib={None: str(calib)}, device="cpu", **kw
+    )
     assert run_process(opts, log=None).exit_code == EXIT_OK
 
 
 def _decode_all(path: Path) -> list:
     """Every message through mcap's ROS 2 and protobuf decoder factories."""
     with open(path, "rb") as fh:
-        reader = make_reader(fh, decoder_factories=[Ros2DecoderFactory(),
-                                                    ProtobufDecoderFactory()])  # fmt: skip
+        reader = make_reader(fh, decoder_factories=[Ros2DecoderFactory(), ProtobufDecoderFactory()])
         return list(reader.iter_decoded_messages())
 
 
@@ -110,7 +126,8 @@ def test_ros2_input_gives_a_ros2_bag_that_rosbags_reads(tmp_path: Path) -> None:
         assert (msg.header.frame_id, msg.height, msg.width) == ("cam", 48, 64)
     anns = [m for topic, _, m in decoded if topic == "/cam2/image_raw/compressed/annotations"]
     assert [a.points[0].timestamp.nanosec for a in anns] == [
-        (T0 + i * PERIOD + 9) % 10**9 for i in range(3)]  # fmt: skip
+        (T0 + i * PERIOD + 9) % 10**9 for i in range(3)
+    ]
     # every message also decodes through mcap's own decoder factories
     generic = _decode_all(out)
     assert len(generic) == len(decoded)
@@ -139,8 +156,10 @@ def test_foxglove_input_gives_protobuf_channels(tmp_path: Path) -> None:
         reader = make_reader(fh)
         assert reader.get_header().profile == ""
         summary = reader.get_summary()
-    channels = {ch.topic: (ch.message_encoding, summary.schemas[ch.schema_id].name)
-                for ch in summary.channels.values()}  # fmt: skip
+    channels = {
+        ch.topic: (ch.message_encoding, summary.schemas[ch.schema_id].name)
+        for ch in summary.channels.values()
+    }
     assert channels == {
         "/cam/image": ("protobuf", "foxglove.RawImage"),
         "/cam/image/keypoints": ("protobuf", "spherefast.v1.Keypoints"),
@@ -168,8 +187,9 @@ def test_ros2_bag_leaves_out_copied_channels_that_are_not_cdr(tmp_path: Path) ->
     ros = Schema(id=2, name="std_msgs/msg/String", encoding="ros2msg", data=b"string data\n")
     note = Channel(id=2, topic="/note", message_encoding="cdr", schema_id=2, metadata={})
     empty = b"\x00\x01\x00\x00\x01\x00\x00\x00\x00"  # CDR of String(data="")
-    assert rec.copy(ros, note, Message(channel_id=2, log_time=6, data=empty, publish_time=6,
-                                       sequence=0))  # fmt: skip
+    assert rec.copy(
+        ros, note, Message(channel_id=2, log_time=6, data=empty, publish_time=6, sequence=0)
+    )
     rec.close()
     assert rec.skipped_copies == {"/log": 1}
     with AnyReader([tmp_path / "o.mcap"]) as bag:
@@ -192,9 +212,15 @@ def _rosbags_bag(path: Path, n: int) -> Path:
         conn = bag.add_connection("/cam/image_raw", "sensor_msgs/msg/Image", typestore=store)
         for i, img in enumerate(frames(n)):
             t = T0 + i * PERIOD
-            msg = image(header=header(stamp=stamp(sec=t // 10**9, nanosec=t % 10**9),
-                                      frame_id="cam"), height=48, width=64, encoding="mono8",
-                        is_bigendian=0, step=64, data=img.ravel())  # fmt: skip
+            msg = image(
+                header=header(stamp=stamp(sec=t // 10**9, nanosec=t % 10**9), frame_id="cam"),
+                height=48,
+                width=64,
+                encoding="mono8",
+                is_bigendian=0,
+                step=64,
+                data=img.ravel(),
+            )
             bag.write(conn, t, store.serialize_cdr(msg, "sensor_msgs/msg/Image"))
     return path
 
@@ -245,14 +271,23 @@ def test_damaged_file_of_a_bag_is_named_and_the_next_is_read(tmp_path: Path) -> 
     assert reader.report.error is not None and reader.report.error.startswith("x_0.mcap")
 
 
-@pytest.mark.parametrize(("storage", "files", "match"), [
-    ("sqlite3", ["b_0.db3"], "is a sqlite3 bag; convert it"),
-    ("mcap", [], "lists no files"),
-])  # fmt: skip
-def test_bags_that_cannot_be_read_are_refused(tmp_path: Path, storage: str, files: list,
-                                              match: str) -> None:  # fmt: skip
-    meta = {"rosbag2_bagfile_information": {"version": 5, "storage_identifier": storage,
-                                            "relative_file_paths": files}}  # fmt: skip
+@pytest.mark.parametrize(
+    ("storage", "files", "match"),
+    [
+        ("sqlite3", ["b_0.db3"], "is a sqlite3 bag; convert it"),
+        ("mcap", [], "lists no files"),
+    ],
+)
+def test_bags_that_cannot_be_read_are_refused(
+    tmp_path: Path, storage: str, files: list, match: str
+) -> None:
+    meta = {
+        "rosbag2_bagfile_information": {
+            "version": 5,
+            "storage_identifier": storage,
+            "relative_file_paths": files,
+        }
+    }
     with open(tmp_path / "metadata.yaml", "w") as fh:
         YAML(typ="safe").dump(meta, fh)
     with pytest.raises(McapInputError, match=match):

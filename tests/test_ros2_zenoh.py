@@ -45,10 +45,14 @@ from spherefast_warp import SphereFast
 # From rmw_zenoh docs/design.md (demo_nodes_cpp examples).
 STRING = "RIHS01_df668c740482bbd48fb39d76a70dfd4bd59db1288021743503259e948f6b1a18"
 DOC_LISTENER_NODE = "@ros2_lv/2/aac3178e146ba6f1fc6e6a4085e77f21/0/0/NN/%/%/listener"
-DOC_LISTENER_SUB = ("@ros2_lv/2/aac3178e146ba6f1fc6e6a4085e77f21/0/10/MS/%/%/listener/%chatter/"
-                    f"std_msgs::msg::dds_::String_/{STRING}/::,10:,:,:,,")  # fmt: skip
-DOC_TALKER_PUB = ("@ros2_lv/2/8b20917502ee955ac4476e0266340d5c/0/10/MP/%/%/talker/%chatter/"
-                  f"std_msgs::msg::dds_::String_/{STRING}/::,7:,:,:,,")  # fmt: skip
+DOC_LISTENER_SUB = (
+    "@ros2_lv/2/aac3178e146ba6f1fc6e6a4085e77f21/0/10/MS/%/%/listener/%chatter/"
+    f"std_msgs::msg::dds_::String_/{STRING}/::,10:,:,:,,"
+)
+DOC_TALKER_PUB = (
+    "@ros2_lv/2/8b20917502ee955ac4476e0266340d5c/0/10/MP/%/%/talker/%chatter/"
+    f"std_msgs::msg::dds_::String_/{STRING}/::,7:,:,:,,"
+)
 TIMEOUT = 10.0
 
 
@@ -85,37 +89,73 @@ def network():
 
 def test_key_expressions_are_the_design_documents() -> None:
     assert topic_key(0, "/chatter", "std_msgs/msg/String", STRING) == (
-        f"0/chatter/std_msgs::msg::dds_::String_/{STRING}")  # fmt: skip
+        f"0/chatter/std_msgs::msg::dds_::String_/{STRING}"
+    )
     assert topic_key(0, "/robot1/chatter", "std_msgs/msg/String", STRING) == (
-        f"0/robot1/chatter/std_msgs::msg::dds_::String_/{STRING}")  # fmt: skip
+        f"0/robot1/chatter/std_msgs::msg::dds_::String_/{STRING}"
+    )
     assert parse_topic_key(f"2/robot1/chatter/std_msgs::msg::dds_::String_/{STRING}") == (
-        2, "/robot1/chatter", "std_msgs/msg/String", STRING)  # fmt: skip
+        2,
+        "/robot1/chatter",
+        "std_msgs/msg/String",
+        STRING,
+    )
     zid_l, zid_t = "aac3178e146ba6f1fc6e6a4085e77f21", "8b20917502ee955ac4476e0266340d5c"
     assert liveliness_key(2, zid_l, 0, 0, "NN", "listener") == DOC_LISTENER_NODE
-    assert liveliness_key(2, zid_l, 0, 10, "MS", "listener", topic="/chatter",
-                          type_name="std_msgs/msg/String", hash_=STRING,
-                          qos=QoS(depth=10)) == DOC_LISTENER_SUB  # fmt: skip
-    assert liveliness_key(2, zid_t, 0, 10, "MP", "talker", topic="/chatter",
-                          type_name="std_msgs/msg/String", hash_=STRING,
-                          qos=QoS(depth=7)) == DOC_TALKER_PUB  # fmt: skip
+    assert (
+        liveliness_key(
+            2,
+            zid_l,
+            0,
+            10,
+            "MS",
+            "listener",
+            topic="/chatter",
+            type_name="std_msgs/msg/String",
+            hash_=STRING,
+            qos=QoS(depth=10),
+        )
+        == DOC_LISTENER_SUB
+    )
+    assert (
+        liveliness_key(
+            2,
+            zid_t,
+            0,
+            10,
+            "MP",
+            "talker",
+            topic="/chatter",
+            type_name="std_msgs/msg/String",
+            hash_=STRING,
+            qos=QoS(depth=7),
+        )
+        == DOC_TALKER_PUB
+    )
 
 
-@pytest.mark.parametrize(("qos", "want"), [
-    (QoS(depth=42), "::,:,:,:,,"),  # every value rmw_zenoh's default
-    (QoS(reliable=False, transient_local=True, keep_all=True, depth=5), "2:1:2,5:,:,:,,"),
-])  # fmt: skip
+@pytest.mark.parametrize(
+    ("qos", "want"),
+    [
+        (QoS(depth=42), "::,:,:,:,,"),  # every value rmw_zenoh's default
+        (QoS(reliable=False, transient_local=True, keep_all=True, depth=5), "2:1:2,5:,:,:,,"),
+    ],
+)
 def test_qos_leaves_rmw_zenoh_defaults_empty(qos: QoS, want: str) -> None:
     assert qos.keyexpr() == want
 
 
-@pytest.mark.parametrize(("call", "match"), [
-    (lambda: topic_key(0, "front/image", "sensor_msgs/msg/Image"), "not a fully qualified"),
-    (lambda: topic_key(0, "/front/", "sensor_msgs/msg/Image"), "not a fully qualified"),
-    (lambda: parse_topic_key("spherefast/front/image"), "not an rmw_zenoh topic key"),
-    (lambda: liveliness_key(0, "z", 0, 0, "NN", "bad-name"), "not a valid ROS 2 name"),
-    (lambda: liveliness_key(0, "z", 0, 1, "MP", "n"), "needs a topic and a type"),
-    (lambda: Attachment.decode(b"\x01\x02"), "not rmw_zenoh's"),
-])  # fmt: skip
+@pytest.mark.parametrize(
+    ("call", "match"),
+    [
+        (lambda: topic_key(0, "front/image", "sensor_msgs/msg/Image"), "not a fully qualified"),
+        (lambda: topic_key(0, "/front/", "sensor_msgs/msg/Image"), "not a fully qualified"),
+        (lambda: parse_topic_key("spherefast/front/image"), "not an rmw_zenoh topic key"),
+        (lambda: liveliness_key(0, "z", 0, 0, "NN", "bad-name"), "not a valid ROS 2 name"),
+        (lambda: liveliness_key(0, "z", 0, 1, "MP", "n"), "needs a topic and a type"),
+        (lambda: Attachment.decode(b"\x01\x02"), "not rmw_zenoh's"),
+    ],
+)
 def test_bad_names_and_keys_are_refused(call, match: str) -> None:
     with pytest.raises(Ros2ZenohError, match=match):
         call()
@@ -126,8 +166,9 @@ def test_attachment_is_zenoh_ext_serialisation_of_seq_time_gid() -> None:
     want = ze.z_serialize((ze.Int64(5), ze.Int64(1_700_000_000_000_000_001), gid)).to_bytes()
     assert Attachment(5, 1_700_000_000_000_000_001, gid).encode() == want
     assert Attachment.decode(want) == Attachment(5, 1_700_000_000_000_000_001, gid)
-    older = ze.z_serialize(("sequence_number", ze.Int64(9), "source_timestamp", ze.Int64(8),
-                            "source_gid", gid)).to_bytes()  # fmt: skip
+    older = ze.z_serialize(
+        ("sequence_number", ze.Int64(9), "source_timestamp", ze.Int64(8), "source_gid", gid)
+    ).to_bytes()
     assert Attachment.decode(older) == Attachment(9, 8, gid)
 
 
@@ -135,10 +176,17 @@ def _ros_image(store, img: np.ndarray, stamp_ns: int) -> bytes:
     """sensor_msgs/msg/Image CDR from rosbags (not from our encoder)."""
     t = store.types
     msg = t["sensor_msgs/msg/Image"](
-        header=t["std_msgs/msg/Header"](stamp=t["builtin_interfaces/msg/Time"](
-            sec=stamp_ns // 10**9, nanosec=stamp_ns % 10**9), frame_id="front_optical"),
-        height=img.shape[0], width=img.shape[1], encoding="mono8", is_bigendian=0,
-        step=img.shape[1], data=img.ravel())  # fmt: skip
+        header=t["std_msgs/msg/Header"](
+            stamp=t["builtin_interfaces/msg/Time"](sec=stamp_ns // 10**9, nanosec=stamp_ns % 10**9),
+            frame_id="front_optical",
+        ),
+        height=img.shape[0],
+        width=img.shape[1],
+        encoding="mono8",
+        is_bigendian=0,
+        step=img.shape[1],
+        data=img.ravel(),
+    )
     return bytes(store.serialize_cdr(msg, "sensor_msgs/msg/Image"))
 
 
@@ -187,21 +235,29 @@ def test_subscriber_decodes_an_rmw_zenoh_image(network, store) -> None:
         sample = samples.get(timeout=TIMEOUT)
     np.testing.assert_array_equal(image.image, img)
     assert (image.topic, image.stamp_ns, image.frame_id, image.encoding) == (
-        "/front/image_raw", 1_700_000_000_000_000_042, "front_optical", "mono8")  # fmt: skip
+        "/front/image_raw",
+        1_700_000_000_000_000_042,
+        "front_optical",
+        "mono8",
+    )
     assert image.attachment is not None
     assert (image.attachment.sequence, image.attachment.gid) == (7, ros.gid)
     frame = decode_frame(frame_from_sample(sample))  # the service's own frame payload
     np.testing.assert_array_equal(frame.image, img)
     assert (frame.sequence, frame.stamp_ns, frame.frame_id) == (
-        7, 1_700_000_000_000_000_042, "front_optical")  # fmt: skip
+        7,
+        1_700_000_000_000_000_042,
+        "front_optical",
+    )
 
 
 def test_publisher_reaches_an_rmw_zenoh_subscriber_and_the_graph(network, store) -> None:
     ros_session = network()
     ros = _RosNode(ros_session, store)
     got: queue.Queue[zenoh.Sample] = queue.Queue()
-    sub = ros_session.declare_subscriber(ros.key("/front/image_raw/keypoints", KEYPOINTS_TYPE),
-                                         got.put)  # fmt: skip
+    sub = ros_session.declare_subscriber(
+        ros.key("/front/image_raw/keypoints", KEYPOINTS_TYPE), got.put
+    )
     tokens: queue.Queue[zenoh.Sample] = queue.Queue()
     watch = ros_session.liveliness().declare_subscriber("@ros2_lv/0/**", tokens.put)
     kps = SphereFast(small_model(), device="cpu").detect(frames(1)[0])
@@ -214,18 +270,19 @@ def test_publisher_reaches_an_rmw_zenoh_subscriber_and_the_graph(network, store)
     ros_msg = store.deserialize_cdr(sample.payload.to_bytes(), KEYPOINTS_TYPE)
     np.testing.assert_array_equal(ros_msg.positions.reshape(-1, 2), kps.xy)
     np.testing.assert_array_equal(ros_msg.scores, kps.scores)
-    assert (ros_msg.header.frame_id, ros_msg.height, ros_msg.width) == ("front_optical",
-                                                                        *SIZE_HW)  # fmt: skip
+    assert (ros_msg.header.frame_id, ros_msg.height, ros_msg.width) == ("front_optical", *SIZE_HW)
     seq, stamp, gid = ze.z_deserialize(tuple[ze.Int64, ze.Int64, bytes], sample.attachment)
     assert (seq, stamp, gid) == (1, 456, pub.gid)
     assert sample.encoding == zenoh.Encoding.APPLICATION_CDR
     # The ROS graph: rmw_zenoh's graph cache reads these tokens (liveliness subscriber).
     zid = str(node.session.zid())
     want_node = f"@ros2_lv/0/{zid}/{node.node_id}/{node.node_id}/NN/%/%/spherefast"
-    want_pub = (f"@ros2_lv/0/{zid}/{node.node_id}/"
-                r"\d+/MP/%/%/spherefast/%front%image_raw%keypoints/"
-                f"spherefast_msgs::msg::dds_::Keypoints_/{store.hash_rihs01(KEYPOINTS_TYPE)}/"
-                "::,10:,:,:,,")  # fmt: skip
+    want_pub = (
+        f"@ros2_lv/0/{zid}/{node.node_id}/"
+        r"\d+/MP/%/%/spherefast/%front%image_raw%keypoints/"
+        f"spherefast_msgs::msg::dds_::Keypoints_/{store.hash_rihs01(KEYPOINTS_TYPE)}/"
+        "::,10:,:,:,,"
+    )
     seen: set[str] = set()
     while not (want_node in seen and any(re.fullmatch(want_pub, k) for k in seen)):
         s = tokens.get(timeout=TIMEOUT)
@@ -248,8 +305,10 @@ def test_rmw_zenoh_publisher_gets_keypoints_and_annotations(network, store) -> N
     ros_session = network()
     ros = _RosNode(ros_session, store)
     results: dict[str, queue.Queue] = {t: queue.Queue() for t in (KEYPOINTS_TYPE, ANNOTATIONS_TYPE)}
-    subs = [ros_session.declare_subscriber(ros.key(f"/front/image_raw/{leaf}", t), results[t].put)
-            for leaf, t in (("keypoints", KEYPOINTS_TYPE), ("annotations", ANNOTATIONS_TYPE))]  # fmt: skip
+    subs = [
+        ros_session.declare_subscriber(ros.key(f"/front/image_raw/{leaf}", t), results[t].put)
+        for leaf, t in (("keypoints", KEYPOINTS_TYPE), ("annotations", ANNOTATIONS_TYPE))
+    ]
     det = SphereFast(small_model(), device="cpu")
     images: queue.Queue[Ros2Image] = queue.Queue()
     imgs = frames(3)
@@ -264,18 +323,24 @@ def test_rmw_zenoh_publisher_gets_keypoints_and_annotations(network, store) -> N
             ros.put(pub, _ros_image(store, img, 1000 + i), seq=i + 1)
             got = images.get(timeout=TIMEOUT)  # the service side: detect and publish
             kps = det.detect(got.image)
-            msg = keypoints_message(kps, frame_id=got.frame_id, stamp_ns=got.stamp_ns,
-                                    sequence=got.attachment.sequence if got.attachment else 0)  # fmt: skip
+            msg = keypoints_message(
+                kps,
+                frame_id=got.frame_id,
+                stamp_ns=got.stamp_ns,
+                sequence=got.attachment.sequence if got.attachment else 0,
+            )
             out_kp.publish(encode_keypoints_cdr(msg))
             out_ann.publish(encode_annotations_cdr(kps.xy, got.stamp_ns))
         for i, img in enumerate(imgs):
             ref = det.detect(img)
-            kp = store.deserialize_cdr(results[KEYPOINTS_TYPE].get(timeout=TIMEOUT).payload
-                                       .to_bytes(), KEYPOINTS_TYPE)  # fmt: skip
+            kp = store.deserialize_cdr(
+                results[KEYPOINTS_TYPE].get(timeout=TIMEOUT).payload.to_bytes(), KEYPOINTS_TYPE
+            )
             np.testing.assert_array_equal(kp.positions.reshape(-1, 2), ref.xy)
             assert (kp.header.stamp.nanosec, kp.sequence) == (1000 + i, i + 1)
-            ann = store.deserialize_cdr(results[ANNOTATIONS_TYPE].get(timeout=TIMEOUT).payload
-                                        .to_bytes(), ANNOTATIONS_TYPE)  # fmt: skip
+            ann = store.deserialize_cdr(
+                results[ANNOTATIONS_TYPE].get(timeout=TIMEOUT).payload.to_bytes(), ANNOTATIONS_TYPE
+            )
             np.testing.assert_allclose([(p.x, p.y) for p in ann.points[0].points], ref.xy + 0.5)
     for s in subs:
         s.undeclare()

@@ -91,8 +91,10 @@ def test_batched_results_are_the_unbatched_ones(detector):
         det = Gated(detector)
         pipe = CameraPipeline("lens", det, QueueSink(), request_queue=16, batch_max=batch_max)
         try:
-            jobs = [Job("request", frame(im, i), token=i, params={"threshold": "25"})
-                    for i, im in enumerate(images)]  # fmt: skip
+            jobs = [
+                Job("request", frame(im, i), token=i, params={"threshold": "25"})
+                for i, im in enumerate(images)
+            ]
             got[batch_max] = run(pipe, det, jobs)
             stats = pipe.stats()
         finally:
@@ -147,8 +149,10 @@ def test_order_overrides_and_errors_stay_per_request():
     pipe = CameraPipeline("lens", det, sink, request_queue=16)
     values = [1, 2, 13, 4, 5, 6]
     params = [{}, {"threshold": "30"}, {}, {}, {"threshold": "30"}, {}]
-    jobs = [Job("request", frame(np.full(LENS.size_hw, v, np.uint8), i), token=i, params=p)
-            for i, (v, p) in enumerate(zip(values, params))]  # fmt: skip
+    jobs = [
+        Job("request", frame(np.full(LENS.size_hw, v, np.uint8), i), token=i, params=p)
+        for i, (v, p) in enumerate(zip(values, params))
+    ]
     try:
         got = run(pipe, det, jobs)
     finally:
@@ -188,7 +192,12 @@ def test_a_lone_request_is_detected_without_waiting_for_a_batch(monkeypatch):
     RecordingCondition.ready = staticmethod(lambda: len(pipe._ready))
     try:
         for i in range(3):  # one at a time: each waits alone
-            assert pipe.submit_request(Job("request", frame(np.full(LENS.size_hw, 1, np.uint8), i), token=i)) is None  # fmt: skip
+            assert (
+                pipe.submit_request(
+                    Job("request", frame(np.full(LENS.size_hw, 1, np.uint8), i), token=i)
+                )
+                is None
+            )
             assert sink.out.get(timeout=30)[:2] == (i, "ok")
     finally:
         pipe.close()

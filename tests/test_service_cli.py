@@ -13,7 +13,7 @@ import pytest
 from mcap.reader import make_reader
 from service_testing import SIZE_HW, client, endpoint, free_port, noise_image, write_calibrations
 
-from spherefast_service.codec import decode_keypoints
+from spherefast_service.codec.messages import decode_keypoints_proto
 
 
 def serve_command() -> list[str]:
@@ -88,7 +88,7 @@ def test_serve_records_and_exits_cleanly_on_signal(tmp_path, sig):
         topics = [
             (
                 ch.topic,
-                decode_keypoints(m.data).sequence if ch.topic.endswith("keypoints") else None,
+                decode_keypoints_proto(m.data).sequence if ch.topic.endswith("keypoints") else None,
             )
             for _, ch, m in reader.iter_messages()
         ]

@@ -63,7 +63,7 @@ class Client:
         replies = list(
             self.session.get(
                 key("front", "detect"), payload=payload, timeout=30, source_info=source
-            )  # fmt: skip
+            )
         )
         if not replies:
             return "silence", None

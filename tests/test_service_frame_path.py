@@ -47,8 +47,14 @@ def copying_decode(payload: bytes, max_pixels: int = 1 << 26) -> tuple:
     except DecodeError as exc:
         raise CodecError(ErrorCode.BAD_FRAME, f"does not parse: {exc}") from exc
     if schema == RAW_SCHEMA:
-        image = decode_raw_image(msg.data, width=msg.width, height=msg.height,
-                                 encoding=msg.encoding, step=msg.step, max_pixels=max_pixels)  # fmt: skip
+        image = decode_raw_image(
+            msg.data,
+            width=msg.width,
+            height=msg.height,
+            encoding=msg.encoding,
+            step=msg.step,
+            max_pixels=max_pixels,
+        )
         encoding = msg.encoding
     else:
         image, encoding = _decode_compressed(msg.format, memoryview(msg.data), max_pixels)
@@ -133,8 +139,14 @@ def copying_encode(image: np.ndarray, **meta) -> bytes:
     """encode_raw_frame before: tobytes, the field, the serialised message, the envelope."""
     enc = meta.pop("encoding")
     data = np.ascontiguousarray(image, dtype="<" + image.dtype.str[1:])
-    msg = RawImage(frame_id=meta["frame_id"], width=image.shape[1], height=image.shape[0],
-                   encoding=enc, step=data.strides[0], data=data.tobytes())  # fmt: skip
+    msg = RawImage(
+        frame_id=meta["frame_id"],
+        width=image.shape[1],
+        height=image.shape[0],
+        encoding=enc,
+        step=data.strides[0],
+        data=data.tobytes(),
+    )
     msg.timestamp.FromNanoseconds(meta["stamp_ns"])
     return wrap_frame_message(RAW_SCHEMA, msg.SerializeToString(), sequence=meta["sequence"])
 
@@ -156,8 +168,9 @@ def test_the_encoder_writes_the_runtimes_bytes_with_one_copy(encoding, meta):
 def test_a_large_frame_has_a_multi_byte_length_and_round_trips():
     image = RNG.integers(0, 256, (2048, 2048), dtype=np.uint8)
     payload = encode_raw_frame(image, frame_id="big", sequence=1, stamp_ns=2)
-    assert payload == copying_encode(image, encoding="mono8", frame_id="big", sequence=1,
-                                     stamp_ns=2)  # fmt: skip
+    assert payload == copying_encode(
+        image, encoding="mono8", frame_id="big", sequence=1, stamp_ns=2
+    )
     np.testing.assert_array_equal(decode_frame(payload).image, image)
 
 
@@ -191,8 +204,9 @@ def test_a_view_of_bytes_is_viewed_not_copied():
 
 
 def test_an_mcap_record_decodes_without_the_envelope_and_without_a_copy():
-    record = RawImage(frame_id="cam", width=W, height=H, encoding="mono8", step=W,
-                      data=GRAY.tobytes()).SerializeToString()  # fmt: skip
+    record = RawImage(
+        frame_id="cam", width=W, height=H, encoding="mono8", step=W, data=GRAY.tobytes()
+    ).SerializeToString()
     frame = decode_image_message(RAW_SCHEMA, record, sequence=4)
     np.testing.assert_array_equal(frame.image, GRAY)
     assert (frame.frame_id, frame.sequence) == ("cam", 4)

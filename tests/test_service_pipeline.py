@@ -116,8 +116,13 @@ def test_clients_are_served_round_robin():
     for client, item in [("g", 1), ("g", 2), ("g", 3), ("a", 4), ("b", 5), ("a", 6)]:
         assert q.admit(client, item)
     assert [q.pop() for _ in range(6)] == [
-        ("g", 1), ("a", 4), ("b", 5), ("g", 2), ("a", 6), ("g", 3)
-    ]  # fmt: skip
+        ("g", 1),
+        ("a", 4),
+        ("b", 5),
+        ("g", 2),
+        ("a", 6),
+        ("g", 3),
+    ]
     assert (len(q), q.in_flight, q.clients) == (0, 6, 3)  # popped is still in flight
     for client in "gggaab":
         q.release(client)

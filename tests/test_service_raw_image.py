@@ -118,8 +118,9 @@ def _rows(buffer: np.ndarray, big_endian: bool, pad: int) -> tuple[bytes, int]:
 def test_decode_every_encoding(encoding, big_endian, pad):
     buffer, want, tol = CASES[encoding]
     data, step = _rows(buffer, big_endian, pad)
-    got = decode_raw_image(data, width=W, height=H, encoding=encoding, step=step,
-                           is_bigendian=big_endian)  # fmt: skip
+    got = decode_raw_image(
+        data, width=W, height=H, encoding=encoding, step=step, is_bigendian=big_endian
+    )
     _check(got, want, tol, encoding)
 
 
@@ -134,14 +135,22 @@ def test_a_ros2_bag_of_every_encoding_written_by_rosbags(tmp_path: Path):
     Header, Time = ts.types["std_msgs/msg/Header"], ts.types["builtin_interfaces/msg/Time"]
     names = sorted(CASES)
     with BagWriter(tmp_path / "bag", version=8, storage_plugin=StoragePlugin.MCAP) as bag:
-        conns = {e: bag.add_connection(f"/cam_{i}/image_raw", Image.__msgtype__, typestore=ts)
-                 for i, e in enumerate(names)}  # fmt: skip
+        conns = {
+            e: bag.add_connection(f"/cam_{i}/image_raw", Image.__msgtype__, typestore=ts)
+            for i, e in enumerate(names)
+        }
         for i, encoding in enumerate(names):
             big = i % 2 == 1  # half of them big-endian, every third padded
             data, step = _rows(CASES[encoding][0], big, 5 if i % 3 == 0 else 0)
-            msg = Image(header=Header(stamp=Time(sec=1, nanosec=i), frame_id="cam"),
-                        height=H, width=W, encoding=encoding, is_bigendian=int(big), step=step,
-                        data=np.frombuffer(data, np.uint8))  # fmt: skip
+            msg = Image(
+                header=Header(stamp=Time(sec=1, nanosec=i), frame_id="cam"),
+                height=H,
+                width=W,
+                encoding=encoding,
+                is_bigendian=int(big),
+                step=step,
+                data=np.frombuffer(data, np.uint8),
+            )
             bag.write(conns[encoding], 1_000 + i, ts.serialize_cdr(msg, Image.__msgtype__))
     (path,) = (tmp_path / "bag").glob("*.mcap")
     msgs = [m for m in McapImageReader(path) if isinstance(m, ImageMessage)]
@@ -173,8 +182,9 @@ def test_replay_forwards_a_bgra8_foxglove_image_the_service_now_decodes(tmp_path
     path = tmp_path / "fg.mcap"
     with open(path, "wb") as fh:
         writer = ProtobufWriter(fh)
-        msg = RawImage(frame_id="cam", width=W, height=H, encoding="bgra8", step=W * 4,
-                       data=bgra.tobytes())  # fmt: skip
+        msg = RawImage(
+            frame_id="cam", width=W, height=H, encoding="bgra8", step=W * 4, data=bgra.tobytes()
+        )
         writer.write_message("/cam/image", msg, log_time=1, publish_time=1)
         writer.finish()
     (image_msg,) = [m for m in McapImageReader(path) if isinstance(m, ImageMessage)]
@@ -201,18 +211,34 @@ def test_encode_raw_frame_sends_any_layout_of_the_table():
 @pytest.mark.parametrize(
     ("fields", "reason", "code", "match"),
     [
-        ({"encoding": "nv21"}, "unknown-encoding", ErrorCode.UNSUPPORTED_ENCODING,
-         "raw encoding 'nv21' is not one of mono8, "),
+        (
+            {"encoding": "nv21"},
+            "unknown-encoding",
+            ErrorCode.UNSUPPORTED_ENCODING,
+            "raw encoding 'nv21' is not one of mono8, ",
+        ),
         ({"width": 0}, "bad-size", ErrorCode.BAD_FRAME, "image size 0x24 is empty"),
-        ({"width": 31, "encoding": "uyvy", "step": 62}, "bad-size", ErrorCode.BAD_FRAME,
-         "uyvy needs an even width, got 31"),
-        ({"step": 31}, "bad-size", ErrorCode.BAD_FRAME,
-         "step 31 is less than a mono8 row of 32 px"),
-        ({"data": bytes(W * H - 1)}, "bad-size", ErrorCode.BAD_FRAME,
-         "data is 767 bytes but mono8 32x24 with step 32 needs 768"),
+        (
+            {"width": 31, "encoding": "uyvy", "step": 62},
+            "bad-size",
+            ErrorCode.BAD_FRAME,
+            "uyvy needs an even width, got 31",
+        ),
+        (
+            {"step": 31},
+            "bad-size",
+            ErrorCode.BAD_FRAME,
+            "step 31 is less than a mono8 row of 32 px",
+        ),
+        (
+            {"data": bytes(W * H - 1)},
+            "bad-size",
+            ErrorCode.BAD_FRAME,
+            "data is 767 bytes but mono8 32x24 with step 32 needs 768",
+        ),
         ({"max_pixels": 100}, "too-large", ErrorCode.TOO_LARGE, "32x24, more than 100 pixels"),
     ],
-)  # fmt: skip
+)
 def test_errors_are_one_typed_error_with_a_reason_and_a_wire_code(fields, reason, code, match):
     args = {"data": GRAY.tobytes(), "width": W, "height": H, "encoding": "mono8", **fields}
     with pytest.raises(ImageDecodeError, match=match) as info:

@@ -24,7 +24,7 @@ from service_testing import (
 )
 
 from spherefast_service.client import DetectorClient, UnknownCameraError
-from spherefast_service.codec import decode_keypoints
+from spherefast_service.codec.messages import decode_keypoints_proto
 from spherefast_service.config import load_config
 from spherefast_warp import SphereFast
 from spherefast_warp.camera import load as load_camera
@@ -72,7 +72,7 @@ def test_published_frames_come_back_as_keypoints(calibs, reference, tmp_path):
             by_topic.setdefault(channel.topic, []).append(message)
     assert len(by_topic["front/keypoints"]) == processed
     assert len(by_topic["front/annotations"]) == processed
-    seqs = [decode_keypoints(m.data).sequence for m in by_topic["front/keypoints"]]
+    seqs = [decode_keypoints_proto(m.data).sequence for m in by_topic["front/keypoints"]]
     assert seqs[-5:] == [101, 102, 103, 104, 999]
 
 

@@ -18,8 +18,8 @@ import pytest
 from spherefast_warp import EquidistantModel, ImageShapeError, ParameterError
 from spherefast_warp.image_circle import fit_image_circle
 from spherefast_warp.masks import load_mask
+from spherefast_warp.region_tracker import ValidRegionTracker
 from spherefast_warp.valid_region import (
-    ValidRegionTracker,
     border_distance,
     calibration_region,
     shrink,
@@ -45,8 +45,19 @@ def texture(rng: np.random.Generator, size_hw=(H, W), n: int = 90) -> np.ndarray
     return img
 
 
-def fisheye_frame(rng, centre, radius, *, size_hw=(H, W), halo=30.0, halo_px=10.0,
-                  vignetting=0.35, noise=2.0, blind=None, mirror_ring=None):  # fmt: skip
+def fisheye_frame(
+    rng,
+    centre,
+    radius,
+    *,
+    size_hw=(H, W),
+    halo=30.0,
+    halo_px=10.0,
+    vignetting=0.35,
+    noise=2.0,
+    blind=None,
+    mirror_ring=None,
+):
     """A rendered circular-fisheye (or, with ``blind`` and ``mirror_ring``, catadioptric)
     frame; ``blind`` is (radius, bump) of the dark centre, ``mirror_ring`` the outer
     radius of the black ring around the mirror, beyond which the room is seen again."""
@@ -150,8 +161,9 @@ def test_catadioptric_annulus_with_its_blind_spot():
 def test_noise_and_scene_without_a_border_fall_back_to_the_calibration():
     rng = np.random.default_rng(5)
     lens = EquidistantModel.from_fov(190.0, (H, W), margin_px=-80.0)  # circle beyond the frame
-    shots = [np.clip(texture(rng) + rng.normal(0, 2, (H, W)), 0, 255).astype(np.uint8)
-             for _ in range(3)]  # fmt: skip
+    shots = [
+        np.clip(texture(rng) + rng.normal(0, 2, (H, W)), 0, 255).astype(np.uint8) for _ in range(3)
+    ]
     region = valid_region(lens, shots)
     assert region.source == "calibration"
     assert "using the calibration alone" in region.note
@@ -177,8 +189,9 @@ def test_a_calibration_of_another_camera_is_detected():
 
 def test_the_mask_keeps_the_ring_reach_and_margin_from_the_border():
     centre, radius = (160.0, 120.0), 100.0
-    region = valid_region(lens_for(centre, radius), frames(7, 2, centre, radius),
-                          ring_radius_px=3.0, margin_px=2.0)  # fmt: skip
+    region = valid_region(
+        lens_for(centre, radius), frames(7, 2, centre, radius), ring_radius_px=3.0, margin_px=2.0
+    )
     assert region.shrink_px == 5.0
     dist = border_distance(region.area)
     assert dist[region.mask].min() > 5.0

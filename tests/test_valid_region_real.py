@@ -39,8 +39,11 @@ def _load(root, name):
         pytest.skip(f"{folder} not present")
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", CalibrationWarning)
-        model = (load_toolbox_set(folder.name, root).model if calib == "toolbox"
-                 else load(folder / calib))  # fmt: skip
+        model = (
+            load_toolbox_set(folder.name, root).model
+            if calib == "toolbox"
+            else load(folder / calib)
+        )
     files = sorted(folder.glob(pattern))
     return model, [cv2.imread(str(f), cv2.IMREAD_GRAYSCALE) for f in files]
 
@@ -77,8 +80,10 @@ def test_the_mask_ends_where_the_image_does(shared_datasets, name, first_only):
     assert np.median(outside) <= 0.33 * np.median(inside)
     assert np.median(inside) - np.median(outside) > 20
     if c.centre_xy is not None:
-        off = math.hypot(c.centre_xy[0] - model.principal_point_xy[0],
-                         c.centre_xy[1] - model.principal_point_xy[1])  # fmt: skip
+        off = math.hypot(
+            c.centre_xy[0] - model.principal_point_xy[0],
+            c.centre_xy[1] - model.principal_point_xy[1],
+        )
         assert off < 0.05 * c.radius_px + 4.0
 
 

@@ -58,22 +58,40 @@ def _check_keypoints(got, want: dict) -> None:
     np.testing.assert_array_equal(got.xy, _f32(want["positions"]))
     np.testing.assert_array_equal(got.bearings, _f32(want["bearings"]))
     np.testing.assert_array_equal(got.scores, _f32(want["scores"]))
-    assert (got.stamp_ns, got.frame_id, got.image_size_hw, got.sequence, got.truncated,
-            got.settings) == (want["stamp_ns"], want["frame_id"], (want["height"],
-                              want["width"]), want["sequence"], want["truncated"],
-                              want["settings"])  # fmt: skip
+    assert (
+        got.stamp_ns,
+        got.frame_id,
+        got.image_size_hw,
+        got.sequence,
+        got.truncated,
+        got.settings,
+    ) == (
+        want["stamp_ns"],
+        want["frame_id"],
+        (want["height"], want["width"]),
+        want["sequence"],
+        want["truncated"],
+        want["settings"],
+    )
 
 
 @pytest.mark.parametrize("name", sorted(INDEX))
 def test_vector_matches_its_index_entry(name: str) -> None:
     data = _bytes(name)
-    assert (len(data), hashlib.sha256(data).hexdigest()) == (INDEX[name]["size"],
-                                                             INDEX[name]["sha256"])  # fmt: skip
+    assert (len(data), hashlib.sha256(data).hexdigest()) == (
+        INDEX[name]["size"],
+        INDEX[name]["sha256"],
+    )
 
 
 def test_encoders_still_write_the_committed_bytes() -> None:
-    done = subprocess.run([sys.executable, "tools/make_wire_vectors.py", "--check"], cwd=REPO,
-                          capture_output=True, text=True, timeout=120)  # fmt: skip
+    done = subprocess.run(
+        [sys.executable, "tools/make_wire_vectors.py", "--check"],
+        cwd=REPO,
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
     assert done.returncode == 0, done.stderr
 
 
@@ -128,14 +146,18 @@ def test_image_cdr_and_frame(store) -> None:
     assert (ours.stamp_ns, bytes(ours.data)) == (want["stamp_ns"], pixels.tobytes())
     frame = decode_frame(_bytes("frame_mono8.sffr"))
     np.testing.assert_array_equal(frame.image, pixels)
-    assert (frame.stamp_ns, frame.frame_id, frame.sequence) == (want["stamp_ns"],
-                                                                want["frame_id"], 42)  # fmt: skip
+    assert (frame.stamp_ns, frame.frame_id, frame.sequence) == (
+        want["stamp_ns"],
+        want["frame_id"],
+        42,
+    )
 
 
 def test_attachment() -> None:
     want = INDEX["attachment.bin"]["values"]
-    seq, stamp, gid = ze.z_deserialize(tuple[ze.Int64, ze.Int64, bytes],
-                                       zenoh.ZBytes(_bytes("attachment.bin")))  # fmt: skip
+    seq, stamp, gid = ze.z_deserialize(
+        tuple[ze.Int64, ze.Int64, bytes], zenoh.ZBytes(_bytes("attachment.bin"))
+    )
     assert (seq, stamp, gid.hex()) == (want["sequence"], want["timestamp_ns"], want["gid"])
     a = Attachment.decode(_bytes("attachment.bin"))
     assert (a.sequence, a.timestamp_ns, a.gid.hex()) == (seq, stamp, want["gid"])

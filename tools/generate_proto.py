@@ -37,8 +37,14 @@ def generate(folder: Path) -> dict[str, str]:
     from grpc_tools import protoc  # the packaged protoc; a development dependency
 
     include = resources.files("grpc_tools") / "_proto"  # google/protobuf/*.proto
-    args = ["protoc", f"-I{PROTO_ROOT}", f"-I{include}", f"--python_out={folder}",
-            f"--pyi_out={folder}", PROTO]  # fmt: skip
+    args = [
+        "protoc",
+        f"-I{PROTO_ROOT}",
+        f"-I{include}",
+        f"--python_out={folder}",
+        f"--pyi_out={folder}",
+        PROTO,
+    ]
     if protoc.main(args) != 0:
         raise SystemExit(f"protoc failed on {PROTO}")
     out = {}
@@ -46,8 +52,9 @@ def generate(folder: Path) -> dict[str, str]:
         made = folder / Path(PROTO).parent / f"{STEM}{suffix}"
         target = folder / f"{STEM}{suffix}"
         target.write_text(HEADER.format(proto=PROTO) + made.read_text())
-        subprocess.run([sys.executable, "-m", "ruff", "format", "--quiet", str(target)],
-                       check=True, cwd=REPO)  # fmt: skip
+        subprocess.run(
+            [sys.executable, "-m", "ruff", "format", "--quiet", str(target)], check=True, cwd=REPO
+        )
         out[target.name] = target.read_text()
     return out
 
@@ -58,8 +65,11 @@ def main(argv: list[str] | None = None) -> int:
     args = p.parse_args(argv)
     with tempfile.TemporaryDirectory() as tmp:
         files = generate(Path(tmp))
-    stale = [name for name, text in files.items()
-             if not (OUT / name).exists() or (OUT / name).read_text() != text]  # fmt: skip
+    stale = [
+        name
+        for name, text in files.items()
+        if not (OUT / name).exists() or (OUT / name).read_text() != text
+    ]
     if args.check:
         for name in stale:
             print(f"{OUT / name} is out of date: run tools/generate_proto.py", file=sys.stderr)

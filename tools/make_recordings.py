@@ -104,16 +104,18 @@ def trajectory(i: int, n: int, yaw0: float) -> tuple[np.ndarray, np.ndarray]:
 
 def _render_one(args: tuple[Lens, Scene, np.ndarray, np.ndarray]) -> np.ndarray:
     lens, scene, rot, t = args
-    img = render(lens.model, scene, rotation=rot, translation=t, supersample=2,
-                 blur_sigma=0.5).image  # fmt: skip
+    img = render(
+        lens.model, scene, rotation=rot, translation=t, supersample=2, blur_sigma=0.5
+    ).image
     cy, cx = lens.model.center_rc
     yy, xx = np.mgrid[0 : SIZE_HW[0], 0 : SIZE_HW[1]]
     img[np.hypot(yy - cy, xx - cx) > lens.circle_px] = 0
     return img
 
 
-def render_frames(lens: Lens, scene: Scene, n: int, yaw0: float, pool: ProcessPoolExecutor
-                  ) -> list[np.ndarray]:  # fmt: skip
+def render_frames(
+    lens: Lens, scene: Scene, n: int, yaw0: float, pool: ProcessPoolExecutor
+) -> list[np.ndarray]:
     jobs = [(lens, scene, *trajectory(i, n, yaw0)) for i in range(n)]
     return list(pool.map(_render_one, jobs))
 
@@ -123,18 +125,28 @@ def write_ros2(path: str, front: list[np.ndarray], rear: list[np.ndarray]) -> No
     with open(path, "wb") as fh:
         writer = Ros2Writer(fh)
         raw = writer.register_msgdef("sensor_msgs/msg/Image", ROS_IMAGE_MSGDEF)
-        jpg = writer.register_msgdef("sensor_msgs/msg/CompressedImage",
-                                     ROS_COMPRESSED_IMAGE_MSGDEF)  # fmt: skip
+        jpg = writer.register_msgdef("sensor_msgs/msg/CompressedImage", ROS_COMPRESSED_IMAGE_MSGDEF)
         for i, (f_img, r_img) in enumerate(zip(front, rear, strict=True)):
             stamp = START_NS + i * PERIOD_NS
-            writer.write_message("/front/image_raw", raw,
-                                 array_to_ros_image(f_img, stamp_ns=stamp, frame_id="front"),
-                                 log_time=stamp, publish_time=stamp, sequence=i)  # fmt: skip
-            msg = array_to_ros_compressed(r_img, stamp_ns=stamp + 1_000_000, frame_id="rear",
-                                          quality=JPEG_QUALITY)  # fmt: skip
-            writer.write_message("/rear/image_raw/compressed", jpg, msg,
-                                 log_time=stamp + 1_000_000, publish_time=stamp + 1_000_000,
-                                 sequence=i)  # fmt: skip
+            writer.write_message(
+                "/front/image_raw",
+                raw,
+                array_to_ros_image(f_img, stamp_ns=stamp, frame_id="front"),
+                log_time=stamp,
+                publish_time=stamp,
+                sequence=i,
+            )
+            msg = array_to_ros_compressed(
+                r_img, stamp_ns=stamp + 1_000_000, frame_id="rear", quality=JPEG_QUALITY
+            )
+            writer.write_message(
+                "/rear/image_raw/compressed",
+                jpg,
+                msg,
+                log_time=stamp + 1_000_000,
+                publish_time=stamp + 1_000_000,
+                sequence=i,
+            )
         writer.finish()
 
 
@@ -147,8 +159,9 @@ def write_foxglove(path: str, frames: list[np.ndarray]) -> None:
             assert ok
             msg = CompressedImage(frame_id="camera", format="jpeg", data=buf.tobytes())
             msg.timestamp.FromNanoseconds(stamp)
-            writer.write_message("/camera/image/compressed", msg, log_time=stamp,
-                                 publish_time=stamp, sequence=i)  # fmt: skip
+            writer.write_message(
+                "/camera/image/compressed", msg, log_time=stamp, publish_time=stamp, sequence=i
+            )
 
 
 def circle_mask(lens: Lens, margin_px: float = 4.0) -> np.ndarray:

@@ -66,60 +66,132 @@ GID = bytes(range(0xA0, 0xB0))
 
 
 def _values() -> dict[str, Any]:
-    return {"stamp_ns": STAMP_NS, "frame_id": FRAME_ID, "height": HEIGHT, "width": WIDTH,
-            "sequence": SEQUENCE, "truncated": False, "positions": XY, "bearings": BEARINGS,
-            "scores": SCORES, "settings": SETTINGS,
-            "timing": {k: float(np.float32(v)) for k, v in TIMING.items()}}  # fmt: skip
+    return {
+        "stamp_ns": STAMP_NS,
+        "frame_id": FRAME_ID,
+        "height": HEIGHT,
+        "width": WIDTH,
+        "sequence": SEQUENCE,
+        "truncated": False,
+        "positions": XY,
+        "bearings": BEARINGS,
+        "scores": SCORES,
+        "settings": SETTINGS,
+        "timing": {k: float(np.float32(v)) for k, v in TIMING.items()},
+    }
 
 
 def vectors() -> dict[str, tuple[bytes, dict[str, Any]]]:
     """``{file name: (bytes, description)}`` of every vector."""
-    kps = SimpleNamespace(xy=np.array(XY, np.float32), bearings=np.array(BEARINGS, np.float32),
-                          scores=np.array(SCORES, np.float32), truncated=False,
-                          image_size_hw=(HEIGHT, WIDTH))  # fmt: skip
-    msg = keypoints_message(kps, frame_id=FRAME_ID, sequence=SEQUENCE, stamp_ns=STAMP_NS,
-                            settings=SETTINGS, timing=TIMING)  # fmt: skip
+    kps = SimpleNamespace(
+        xy=np.array(XY, np.float32),
+        bearings=np.array(BEARINGS, np.float32),
+        scores=np.array(SCORES, np.float32),
+        truncated=False,
+        image_size_hw=(HEIGHT, WIDTH),
+    )
+    msg = keypoints_message(
+        kps,
+        frame_id=FRAME_ID,
+        sequence=SEQUENCE,
+        stamp_ns=STAMP_NS,
+        settings=SETTINGS,
+        timing=TIMING,
+    )
     values = _values()
-    annotation = {"timestamp_ns": STAMP_NS, "type": 1, "thickness": 4.0,
-                  "points": (np.array(XY) + 0.5).tolist(),
-                  "outline_color": [0.1, 1.0, 0.2, 1.0]}  # fmt: skip
-    raw = RawImage(frame_id=FRAME_ID, width=WIDTH, height=HEIGHT, encoding="mono8",
-                   step=WIDTH, data=IMAGE.tobytes())  # fmt: skip
+    annotation = {
+        "timestamp_ns": STAMP_NS,
+        "type": 1,
+        "thickness": 4.0,
+        "points": (np.array(XY) + 0.5).tolist(),
+        "outline_color": [0.1, 1.0, 0.2, 1.0],
+    }
+    raw = RawImage(
+        frame_id=FRAME_ID,
+        width=WIDTH,
+        height=HEIGHT,
+        encoding="mono8",
+        step=WIDTH,
+        data=IMAGE.tobytes(),
+    )
     raw.timestamp.FromNanoseconds(STAMP_NS)
-    image = {"stamp_ns": STAMP_NS, "frame_id": FRAME_ID, "height": HEIGHT, "width": WIDTH,
-             "encoding": "mono8", "is_bigendian": False, "step": WIDTH,
-             "data": IMAGE.ravel().tolist()}  # fmt: skip
+    image = {
+        "stamp_ns": STAMP_NS,
+        "frame_id": FRAME_ID,
+        "height": HEIGHT,
+        "width": WIDTH,
+        "encoding": "mono8",
+        "is_bigendian": False,
+        "step": WIDTH,
+        "data": IMAGE.ravel().tolist(),
+    }
     ros_topic = "/front/image_raw"
 
     def ros(type_name: str, topic: str) -> dict[str, Any]:
-        return {"type": type_name, "encoding": "cdr", "type_hash": type_hash(type_name),
-                "key_expr": topic_key(0, topic, type_name, type_hash(type_name))}  # fmt: skip
+        return {
+            "type": type_name,
+            "encoding": "cdr",
+            "type_hash": type_hash(type_name),
+            "key_expr": topic_key(0, topic, type_name, type_hash(type_name)),
+        }
 
     return {
-        "keypoints.cdr": (encode_keypoints_cdr(msg), {
-            **ros(KEYPOINTS_TYPE, f"{ros_topic}/keypoints"), "values": values}),
-        "keypoints.pb": (encode_keypoints_proto(msg), {
-            "type": KEYPOINTS_PROTO, "encoding": "protobuf", "values": values}),
-        "annotations.cdr": (encode_annotations_cdr(kps.xy, STAMP_NS), {
-            **ros(ANNOTATIONS_TYPE, f"{ros_topic}/annotations"), "values": annotation}),
-        "annotations.pb": (annotations_proto(kps.xy, STAMP_NS).SerializeToString(), {
-            "type": ANNOTATIONS_PROTO, "encoding": "protobuf", "values": annotation}),
-        "image_mono8.cdr": (encode_image_cdr(RosImage(STAMP_NS, FRAME_ID, HEIGHT, WIDTH,
-                                                      "mono8", False, WIDTH, IMAGE.tobytes())), {
-            **ros(IMAGE_TYPE, ros_topic), "values": image}),
-        "attachment.bin": (Attachment(SEQUENCE, STAMP_NS, GID).encode(), {
-            "type": "rmw_zenoh attachment", "encoding": "binary",
-            "values": {"sequence": SEQUENCE, "timestamp_ns": STAMP_NS, "gid": GID.hex()}}),
-        "keypoints.sfkp": (encode_keypoints(kps, frame_id=FRAME_ID, sequence=SEQUENCE,
-                                            stamp_ns=STAMP_NS, settings=SETTINGS,
-                                            timing=TIMING), {
-            "type": "SFKP", "encoding": "spherefast-sfkp", "key_expr": "spherefast/front/keypoints",
-            "values": {**values, "timing_us": [0, 125, 2500, 3000]}}),
-        "frame_mono8.sffr": (wrap_frame_message(RAW_SCHEMA, raw.SerializeToString(),
-                                                sequence=SEQUENCE), {
-            "type": "SFFR + foxglove.RawImage", "encoding": "spherefast-sffr",
-            "key_expr": "spherefast/front/image", "values": image}),
-    }  # fmt: skip
+        "keypoints.cdr": (
+            encode_keypoints_cdr(msg),
+            {**ros(KEYPOINTS_TYPE, f"{ros_topic}/keypoints"), "values": values},
+        ),
+        "keypoints.pb": (
+            encode_keypoints_proto(msg),
+            {"type": KEYPOINTS_PROTO, "encoding": "protobuf", "values": values},
+        ),
+        "annotations.cdr": (
+            encode_annotations_cdr(kps.xy, STAMP_NS),
+            {**ros(ANNOTATIONS_TYPE, f"{ros_topic}/annotations"), "values": annotation},
+        ),
+        "annotations.pb": (
+            annotations_proto(kps.xy, STAMP_NS).SerializeToString(),
+            {"type": ANNOTATIONS_PROTO, "encoding": "protobuf", "values": annotation},
+        ),
+        "image_mono8.cdr": (
+            encode_image_cdr(
+                RosImage(STAMP_NS, FRAME_ID, HEIGHT, WIDTH, "mono8", False, WIDTH, IMAGE.tobytes())
+            ),
+            {**ros(IMAGE_TYPE, ros_topic), "values": image},
+        ),
+        "attachment.bin": (
+            Attachment(SEQUENCE, STAMP_NS, GID).encode(),
+            {
+                "type": "rmw_zenoh attachment",
+                "encoding": "binary",
+                "values": {"sequence": SEQUENCE, "timestamp_ns": STAMP_NS, "gid": GID.hex()},
+            },
+        ),
+        "keypoints.sfkp": (
+            encode_keypoints(
+                kps,
+                frame_id=FRAME_ID,
+                sequence=SEQUENCE,
+                stamp_ns=STAMP_NS,
+                settings=SETTINGS,
+                timing=TIMING,
+            ),
+            {
+                "type": "SFKP",
+                "encoding": "spherefast-sfkp",
+                "key_expr": "spherefast/front/keypoints",
+                "values": {**values, "timing_us": [0, 125, 2500, 3000]},
+            },
+        ),
+        "frame_mono8.sffr": (
+            wrap_frame_message(RAW_SCHEMA, raw.SerializeToString(), sequence=SEQUENCE),
+            {
+                "type": "SFFR + foxglove.RawImage",
+                "encoding": "spherefast-sffr",
+                "key_expr": "spherefast/front/image",
+                "values": image,
+            },
+        ),
+    }
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -128,12 +200,17 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--check", action="store_true", help="only check the committed vectors")
     args = p.parse_args(argv)
     files = {name: data for name, (data, _) in vectors().items()}
-    index = {name: {"sha256": hashlib.sha256(data).hexdigest(), "size": len(data), **desc}
-             for name, (data, desc) in vectors().items()}  # fmt: skip
+    index = {
+        name: {"sha256": hashlib.sha256(data).hexdigest(), "size": len(data), **desc}
+        for name, (data, desc) in vectors().items()
+    }
     files["vectors.json"] = (json.dumps(index, indent=2) + "\n").encode()
     if args.check:
-        stale = [n for n, d in files.items()
-                 if not (args.out / n).exists() or (args.out / n).read_bytes() != d]  # fmt: skip
+        stale = [
+            n
+            for n, d in files.items()
+            if not (args.out / n).exists() or (args.out / n).read_bytes() != d
+        ]
         for name in stale:
             print(f"{args.out / name} differs from what the codecs write now", file=sys.stderr)
         return 1 if stale else 0

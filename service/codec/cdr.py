@@ -143,8 +143,10 @@ class CdrReader:
 
     def _take(self, n: int, what: str) -> memoryview:
         if n < 0 or self._pos + n > len(self._data):
-            raise CdrError(f"{what} needs {n} bytes at offset {self._pos}, "
-                           f"{max(len(self._data) - self._pos, 0)} left")  # fmt: skip
+            raise CdrError(
+                f"{what} needs {n} bytes at offset {self._pos}, "
+                f"{max(len(self._data) - self._pos, 0)} left"
+            )
         out = self._data[self._pos : self._pos + n]
         self._pos += n
         return out

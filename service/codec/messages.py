@@ -44,8 +44,9 @@ _POINTS = 1  # PointsAnnotation.POINTS in both schemas
 
 #: One ``foxglove.PointsAnnotation.points`` entry on the protobuf wire (a 20-byte record:
 #: field 3, length 18, then x and y as field 1 and 2 doubles).
-_POINT_PB = np.dtype([("tag", "u1"), ("size", "u1"), ("x_tag", "u1"), ("x", "<f8"),
-                      ("y_tag", "u1"), ("y", "<f8")])  # fmt: skip
+_POINT_PB = np.dtype(
+    [("tag", "u1"), ("size", "u1"), ("x_tag", "u1"), ("x", "<f8"), ("y_tag", "u1"), ("y", "<f8")]
+)
 
 
 def keypoints_message(
@@ -73,18 +74,26 @@ def keypoints_message(
     bearings = np.asarray(kps.bearings, np.float32).reshape(-1, 3)
     scores = np.asarray(kps.scores, np.float32).reshape(-1)
     if not len(xy) == len(bearings) == len(scores):
-        raise CodecError(ErrorCode.BAD_KEYPOINTS, f"{len(xy)} pixels, {len(bearings)} "
-                         f"bearings and {len(scores)} scores differ")  # fmt: skip
+        raise CodecError(
+            ErrorCode.BAD_KEYPOINTS,
+            f"{len(xy)} pixels, {len(bearings)} bearings and {len(scores)} scores differ",
+        )
     unknown = set(timing or {}) - set(TIMING_FIELDS)
     if unknown:
         raise CodecError(ErrorCode.BAD_KEYPOINTS, f"unknown timing keys {sorted(unknown)}")
     height, width = (int(v) for v in kps.image_size_hw)
     return KeypointsMessage(
-        xy=xy, bearings=bearings, scores=scores, truncated=bool(kps.truncated),
-        image_size_hw=(height, width), frame_id=frame_id, sequence=int(sequence),
-        stamp_ns=int(stamp_ns), settings=dict(settings or {}),
+        xy=xy,
+        bearings=bearings,
+        scores=scores,
+        truncated=bool(kps.truncated),
+        image_size_hw=(height, width),
+        frame_id=frame_id,
+        sequence=int(sequence),
+        stamp_ns=int(stamp_ns),
+        settings=dict(settings or {}),
         timing={k: float((timing or {}).get(k, 0.0)) for k in TIMING_FIELDS},
-    )  # fmt: skip
+    )
 
 
 def _settings_json(settings: Mapping[str, Any]) -> str:
@@ -99,23 +108,40 @@ def _json_default(value: Any) -> Any:
     return str(value)
 
 
-def _message(xy: np.ndarray, bearings: np.ndarray, scores: np.ndarray, truncated: bool,
-             hw: tuple[int, int], frame_id: str, sequence: int, stamp_ns: int, settings: str,
-             timing: list[float]) -> KeypointsMessage:  # fmt: skip
+def _message(
+    xy: np.ndarray,
+    bearings: np.ndarray,
+    scores: np.ndarray,
+    truncated: bool,
+    hw: tuple[int, int],
+    frame_id: str,
+    sequence: int,
+    stamp_ns: int,
+    settings: str,
+    timing: list[float],
+) -> KeypointsMessage:
     n = len(scores)
     if xy.size != 2 * n or bearings.size != 3 * n:
-        raise CodecError(ErrorCode.BAD_KEYPOINTS, f"{xy.size} position values and "
-                         f"{bearings.size} bearing values for {n} scores")  # fmt: skip
+        raise CodecError(
+            ErrorCode.BAD_KEYPOINTS,
+            f"{xy.size} position values and {bearings.size} bearing values for {n} scores",
+        )
     try:
         parsed = json.loads(settings) if settings else {}
     except ValueError as exc:
         raise CodecError(ErrorCode.BAD_KEYPOINTS, f"settings are not JSON: {exc}") from exc
     return KeypointsMessage(
-        xy=xy.reshape(n, 2), bearings=bearings.reshape(n, 3), scores=scores,
-        truncated=truncated, image_size_hw=hw, frame_id=frame_id, sequence=sequence,
-        stamp_ns=stamp_ns, settings=parsed if isinstance(parsed, dict) else {},
+        xy=xy.reshape(n, 2),
+        bearings=bearings.reshape(n, 3),
+        scores=scores,
+        truncated=truncated,
+        image_size_hw=hw,
+        frame_id=frame_id,
+        sequence=sequence,
+        stamp_ns=stamp_ns,
+        settings=parsed if isinstance(parsed, dict) else {},
         timing=dict(zip(TIMING_FIELDS, timing, strict=True)),
-    )  # fmt: skip
+    )
 
 
 # spherefast_msgs/msg/Keypoints (CDR) -------------------------------------------------
@@ -162,8 +188,9 @@ def decode_keypoints_cdr(data: bytes | bytearray | memoryview) -> KeypointsMessa
         timing = [r.float32() for _ in TIMING_FIELDS]
     except CdrError as exc:
         raise CodecError(ErrorCode.BAD_KEYPOINTS, f"spherefast_msgs/msg/Keypoints: {exc}") from exc
-    return _message(xy, bearings, scores, truncated, hw, frame_id, sequence, stamp, settings,
-                    timing)  # fmt: skip
+    return _message(
+        xy, bearings, scores, truncated, hw, frame_id, sequence, stamp, settings, timing
+    )
 
 
 # spherefast.v1.Keypoints (protobuf) --------------------------------------------------
@@ -203,9 +230,14 @@ def encode_keypoints_proto(msg: KeypointsMessage) -> bytes:
         >>> decode_keypoints_proto(encode_keypoints_proto(keypoints_message(kps))).xy
         array([[1., 1.]], dtype=float32)
     """
-    pb = KeypointsProto(frame_id=msg.frame_id, height=msg.image_size_hw[0],
-                        width=msg.image_size_hw[1], sequence=msg.sequence,
-                        truncated=msg.truncated, settings=_settings_json(msg.settings))  # fmt: skip
+    pb = KeypointsProto(
+        frame_id=msg.frame_id,
+        height=msg.image_size_hw[0],
+        width=msg.image_size_hw[1],
+        sequence=msg.sequence,
+        truncated=msg.truncated,
+        settings=_settings_json(msg.settings),
+    )
     pb.timestamp.FromNanoseconds(msg.stamp_ns)
     for name in TIMING_FIELDS:
         setattr(pb, name, msg.timing.get(name, 0.0))
@@ -224,9 +256,18 @@ def decode_keypoints_proto(data: bytes | bytearray | memoryview) -> KeypointsMes
     except DecodeError as exc:
         raise CodecError(ErrorCode.BAD_KEYPOINTS, f"spherefast.v1.Keypoints: {exc}") from exc
     xy, bearings, scores = (np.array(getattr(pb, k), np.float32) for k in _ARRAY_FIELDS)
-    return _message(xy, bearings, scores, pb.truncated, (pb.height, pb.width), pb.frame_id,
-                    pb.sequence, pb.timestamp.ToNanoseconds(), pb.settings,
-                    [getattr(pb, k) for k in TIMING_FIELDS])  # fmt: skip
+    return _message(
+        xy,
+        bearings,
+        scores,
+        pb.truncated,
+        (pb.height, pb.width),
+        pb.frame_id,
+        pb.sequence,
+        pb.timestamp.ToNanoseconds(),
+        pb.settings,
+        [getattr(pb, k) for k in TIMING_FIELDS],
+    )
 
 
 # The overlay -----------------------------------------------------------------------------

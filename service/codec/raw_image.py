@@ -79,8 +79,12 @@ def _table() -> dict[str, RawEncoding]:
         "32fc1": RawEncoding(1, "f4"),
     }
     # OpenCV 4.5+ names its Bayer codes after the top-left 2x2 block, as ROS does.
-    bayer = {"rggb": cv2.COLOR_BayerRGGB2BGR, "bggr": cv2.COLOR_BayerBGGR2BGR,
-             "gbrg": cv2.COLOR_BayerGBRG2BGR, "grbg": cv2.COLOR_BayerGRBG2BGR}  # fmt: skip
+    bayer = {
+        "rggb": cv2.COLOR_BayerRGGB2BGR,
+        "bggr": cv2.COLOR_BayerBGGR2BGR,
+        "gbrg": cv2.COLOR_BayerGBRG2BGR,
+        "grbg": cv2.COLOR_BayerGRBG2BGR,
+    }
     for pattern, code in bayer.items():
         table[f"bayer_{pattern}8"] = RawEncoding(1, "u1", code)
         table[f"bayer_{pattern}16"] = RawEncoding(1, "u2", code)

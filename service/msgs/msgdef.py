@@ -27,12 +27,29 @@ from functools import cache
 from importlib import resources
 
 #: The primitive types of ROS 2 ``.msg`` files.
-PRIMITIVES = frozenset({
-    "bool", "byte", "char", "float32", "float64", "int8", "uint8", "int16", "uint16",
-    "int32", "uint32", "int64", "uint64", "string", "wstring",
-})  # fmt: skip
-_TYPE = re.compile(r"^(?P<base>[A-Za-z][A-Za-z0-9_/]*)(?:<=(?P<sbound>\d+))?"
-                   r"(?:\[(?P<bounded><=)?(?P<size>\d*)\])?$")  # fmt: skip
+PRIMITIVES = frozenset(
+    {
+        "bool",
+        "byte",
+        "char",
+        "float32",
+        "float64",
+        "int8",
+        "uint8",
+        "int16",
+        "uint16",
+        "int32",
+        "uint32",
+        "int64",
+        "uint64",
+        "string",
+        "wstring",
+    }
+)
+_TYPE = re.compile(
+    r"^(?P<base>[A-Za-z][A-Za-z0-9_/]*)(?:<=(?P<sbound>\d+))?"
+    r"(?:\[(?P<bounded><=)?(?P<size>\d*)\])?$"
+)
 _NAME = re.compile(r"^[a-z][a-z0-9_]*$")
 _CONSTANT = re.compile(r"^\s*\S+\s+[A-Z][A-Z0-9_]*\s*=")
 SEPARATOR = "=" * 80
@@ -129,8 +146,13 @@ def parse_field_type(token: str, package: str) -> FieldType:
             raise MsgDefinitionError(f"bounded sequence without a bound in {token!r}")
     else:
         kind = ""
-    return FieldType(full_type_name(base, package) if nested else base, nested, kind,
-                     int(size or 0), int(sbound or 0))  # fmt: skip
+    return FieldType(
+        full_type_name(base, package) if nested else base,
+        nested,
+        kind,
+        int(size or 0),
+        int(sbound or 0),
+    )
 
 
 def parse_msg(type_name: str, text: str) -> MessageDefinition:

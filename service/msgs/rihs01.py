@@ -38,10 +38,22 @@ from .msgdef import FieldType, MessageDefinition, dependencies, full_type_name, 
 RIHS01_PREFIX = "RIHS01_"
 #: .msg primitive -> FieldType id of its IDL type.
 _TYPE_IDS = {
-    "int8": 2, "uint8": 3, "int16": 4, "uint16": 5, "int32": 6, "uint32": 7, "int64": 8,
-    "uint64": 9, "float32": 10, "float64": 11, "char": 3, "bool": 15, "byte": 16,
-    "string": 17, "wstring": 18,
-}  # fmt: skip
+    "int8": 2,
+    "uint8": 3,
+    "int16": 4,
+    "uint16": 5,
+    "int32": 6,
+    "uint32": 7,
+    "int64": 8,
+    "uint64": 9,
+    "float32": 10,
+    "float64": 11,
+    "char": 3,
+    "bool": 15,
+    "byte": 16,
+    "string": 17,
+    "wstring": 18,
+}
 _BOUNDED_STRING_IDS = {"string": 21, "wstring": 22}
 _NESTED_ID = 1
 _KIND_OFFSET = {"": 0, "array": 48, "bounded": 96, "sequence": 144}

@@ -62,11 +62,19 @@ _ALIASES = {
     "model": ("model", "camera_model", "distortion_model", "type"),
 }
 _MODEL_NAMES = {
-    "fisheye": "kb", "equidistant": "kb", "kannala_brandt": "kb", "kb4": "kb",
-    "omnidir": "unified", "omni": "unified", "unified": "unified", "mei": "unified",
-    "pinhole": "pinhole", "plumb_bob": "pinhole", "radtan": "pinhole",
+    "fisheye": "kb",
+    "equidistant": "kb",
+    "kannala_brandt": "kb",
+    "kb4": "kb",
+    "omnidir": "unified",
+    "omni": "unified",
+    "unified": "unified",
+    "mei": "unified",
+    "pinhole": "pinhole",
+    "plumb_bob": "pinhole",
+    "radtan": "pinhole",
     "pinhole_radtan": "pinhole",
-}  # fmt: skip
+}
 
 
 def load(path: str | os.PathLike[str], *, camera: int | str = 0) -> CameraModel:
@@ -122,15 +130,23 @@ def from_params(params: dict[str, Any]) -> CameraModel:
     """
     p = dict(params)
     kind = p.pop("type", None)
-    known = ("ocamcalib", "equidistant", "kannala_brandt", "unified", "double_sphere", "eucm",
-             "pinhole_radtan")  # fmt: skip
+    known = (
+        "ocamcalib",
+        "equidistant",
+        "kannala_brandt",
+        "unified",
+        "double_sphere",
+        "eucm",
+        "pinhole_radtan",
+    )
     if kind not in known:
         raise CalibrationError(f"unknown camera model type {kind!r}; known: {list(known)}")
     try:
         size = tuple(p.pop("size_hw", ()))
         if kind == "ocamcalib":
-            return OCamModel(p["pol"], tuple(p["center_rc"]), tuple(p["affine"]), size,
-                             invpol=p.get("invpol"))  # fmt: skip
+            return OCamModel(
+                p["pol"], tuple(p["center_rc"]), tuple(p["affine"]), size, invpol=p.get("invpol")
+            )
         if kind == "equidistant":
             return EquidistantModel(p["f"], tuple(p["center_xy"]), size, p["fov_deg"])
         k = (p.pop("fx"), p.pop("fy"), p.pop("cx"), p.pop("cy"))

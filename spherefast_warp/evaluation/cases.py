@@ -312,7 +312,8 @@ def real_cases(*, quick: bool, borders: bool = False) -> Iterator[Case]:
         corners = np.concatenate([s.corners_xy for s in samples])
         annulus = _annulus(ts.model, corners) if cls == "catadioptric" else None
         outer = outer_region(ts.model, cls, annulus)
-        for s in samples[:4] if quick else samples:
+        # a rim run scores every real image: they cost a fraction of a second each
+        for s in samples[:4] if quick and not borders else samples:
             yield Case(
                 name=f"real-{set_name}/{s.name}",
                 lens=set_name,
@@ -337,7 +338,7 @@ def real_cases(*, quick: bool, borders: bool = False) -> Iterator[Case]:
         except FileNotFoundError:
             continue
         nothing = np.zeros(model.size_hw, bool)
-        for path in files[:4] if quick else files:
+        for path in files:
             yield Case(
                 name=f"real-{set_name}/{path.name}",
                 lens=set_name,

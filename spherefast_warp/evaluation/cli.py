@@ -114,7 +114,8 @@ def run(a: argparse.Namespace) -> int:
     names = [s.name for s in specs]
     write_csv(agg, out / "results.csv")
     (out / "rows.json").write_text(json.dumps(rows))
-    targets, ok = target_check(agg)
+    # the rim run's candidate default carries the automatic mask
+    targets, ok = target_check(agg, "default+auto" if a.ablation else "default")
     tables = markdown_tables(agg, names)
     figs = plots(agg, names, out) + overlays(examples, out)
     rim = ""
@@ -128,7 +129,8 @@ def run(a: argparse.Namespace) -> int:
     kind = "ablation" if a.ablation else "quick" if a.quick else "full"
     (out / "results.md").write_text(
         f"# spherefast evaluation ({kind}{', quick' if a.quick and a.ablation else ''})\n\n"
-        f"{rim}## Targets: default vs planar FAST\n\n{targets}\n## Tables\n{tables}"
+        f"{rim}## Targets: {'default+auto' if a.ablation else 'default'} vs planar FAST\n\n"
+        f"{targets}\n## Tables\n{tables}"
     )
     print(targets)
     print(

@@ -3,8 +3,9 @@
 A :class:`DetectorSpec` names a configuration (OpenCV's FAST, or one of ours) and the
 detection mask it uses (none, the calibration's valid region, or the automatic one);
 calling :meth:`DetectorSpec.build` for a camera gives a function
-``(image, mask=None) -> Detections`` whose ``reach_px`` attribute is the ring's reach
-(how far the suite shrinks the valid region for it).
+``(image, mask=None) -> Detections`` with the ring table it uses as ``lut`` (OpenCV's:
+``reach_px``, its ring's radius), for the suite to keep each mask the ring's reach from
+the border.
 """
 
 from __future__ import annotations
@@ -20,7 +21,6 @@ from ..camera.base import CameraModel
 from ..config import DetectorConfig, RingSpec
 from ..detector import SphereFast
 from ..ring import PLANAR_OFFSETS, RingLUT, build_lut
-from ..valid_region import ring_reach_px
 
 #: The detection masks a spec can use (see :mod:`spherefast_warp.valid_region`).
 MASKS = ("none", "calibration", "auto")
@@ -133,10 +133,7 @@ class DetectorSpec:
             return Detections(k.xy.astype(np.float64), k.bearings.astype(np.float64), k.scores)
 
         ours.radius_px = det.lut.radius_px  # type: ignore[attr-defined]
-        # the reach varies slowly over the image: every 4th pixel of each 4th row will do
-        grid = np.zeros(model.size_hw, bool)
-        grid[::4, ::4] = True
-        ours.reach_px = ring_reach_px(det.lut, near=grid)  # type: ignore[attr-defined]
+        ours.lut = det.lut  # type: ignore[attr-defined]
         return ours
 
 

@@ -127,6 +127,8 @@ def target_check(agg: list[dict], candidate: str = "default") -> tuple[str, bool
                 ours = idx.get((data, cls, candidate, n, t, "all", "outer"))
                 if base is None or ours is None:
                     continue
+                if not idx[(data, cls, BASELINE, n, t, "all", "all")]["n_true"]:
+                    continue  # image sets without corners: scored for their rim only
                 need = 0.05 if n < 12 else 0.10
                 if base["n_true"]:
                     rb, ro = base["recall3"], ours["recall3"]
@@ -276,9 +278,10 @@ def rim_table(
     head = (
         "| lens class / set | data | images | rim FP/img planar FAST | ours: no mask | "
         "calibration mask | auto mask | within 10 px: planar / no mask / auto | "
-        "R3 all: no mask -> auto | R3 outer: no mask -> auto |"
+        "R3 all: no mask -> auto | R3 outer: no mask -> auto | "
+        "P at equal budget: ours + auto / planar FAST |"
     )
-    lines = [head, "|---" * 10 + "|"]
+    lines = [head, "|---" * 11 + "|"]
     for agg, by in ((agg_class, "lens_class"), (agg_source, "source")):
         idx = _by(agg, by)
         groups_ = sorted({(a["data"], a[by]) for a in agg if by == "lens_class" or
@@ -286,9 +289,10 @@ def rim_table(
         for data, group in groups_:
             if by == "lens_class" and data == "real":
                 continue  # real sets are listed one by one
-            cell = {d: idx.get((data, group, d, n, t, "all", "all"))
-                    for d in (BASELINE, plain, calibration, auto)}  # fmt: skip
-            if any(v is None for v in cell.values()):
+            found = {d: idx.get((data, group, d, n, t, "all", "all"))
+                     for d in (BASELINE, plain, calibration, auto)}  # fmt: skip
+            cell = {d: v for d, v in found.items() if v is not None}
+            if len(cell) < len(found):
                 continue
             out_p = idx.get((data, group, plain, n, t, "all", "outer"))
             out_a = idx.get((data, group, auto, n, t, "all", "outer"))
@@ -300,6 +304,10 @@ def rim_table(
                     f"{_f(p['recall3'])} -> {_f(a['recall3'])} ({a['recall3'] - p['recall3']:+.3f})"
                 )
 
+            e = idx.get((data, group, auto, n, t, "equal", "all"))
+            b = idx.get((data, group, BASELINE, n, t, f"equal:{auto}", "all"))
+            eq = "-" if e is None or b is None or not e["n_det"] else (
+                f"{_f(e['precision'])} / {_f(b['precision'])}")  # fmt: skip
             name = group.removeprefix("real-")
             lines.append(
                 f"| {name} | {data} | {int(cell[plain]['n_images'])} | "
@@ -310,7 +318,7 @@ def rim_table(
                 f"{_f(cell[BASELINE]['rim_wide_per_image'], 1)} / "
                 f"{_f(cell[plain]['rim_wide_per_image'], 1)} / "
                 f"{_f(cell[auto]['rim_wide_per_image'], 1)} | "
-                f"{rec(cell[plain], cell[auto])} | {rec(out_p, out_a)} |"
+                f"{rec(cell[plain], cell[auto])} | {rec(out_p, out_a)} | {eq} |"
             )
     return "\n".join(lines) + "\n"
 

@@ -25,7 +25,13 @@ from typing import Any
 
 import numpy as np
 
-from ..valid_region import ValidRegion, border_distance, calibration_region, valid_region
+from ..valid_region import (
+    ValidRegion,
+    border_distance,
+    calibration_region,
+    ring_reach_px,
+    valid_region,
+)
 from .cases import Case, real_cases, synthetic_cases
 from .detectors import Detections, DetectorSpec
 from .metrics import greedy_match, mask_at, near_border, repeatability, score_detections
@@ -240,7 +246,7 @@ def run_suite(
                         if key not in built:
                             built[key] = spec.build(case.model, n=n, threshold=t, mask=case.mask)
                         fn = built[key]
-                        m = regions.mask(spec.mask, getattr(fn, "reach_px", 0.0))
+                        m = regions.mask(spec.mask, fn)
                         dets[spec.name] = fn(case.image, m)
                         dets2[spec.name] = fn(case.image2, m) if case.image2 is not None else None
                         dets3[spec.name] = (
@@ -292,10 +298,13 @@ class _Regions:
         self.regions: dict[str, ValidRegion] = {}
         self.masks: dict[tuple[str, float], np.ndarray] = {}
 
-    def mask(self, kind: str, reach_px: float) -> np.ndarray | None:
+    def mask(self, kind: str, detector: Any) -> np.ndarray | None:
+        """The ``kind`` mask (see :data:`.detectors.MASKS`) kept ``detector``'s ring reach
+        from the border."""
         if kind == "none":
             return None
-        key = (kind, round(float(reach_px), 3))
+        lut = getattr(detector, "lut", None)
+        key = (kind, id(lut) if lut is not None else float(detector.reach_px))
         if key not in self.masks:
             if kind not in self.regions:
                 model = self.case.model
@@ -304,7 +313,13 @@ class _Regions:
                 area = self.calib[id(model)][1]
                 frames = self.case.image if kind == "auto" else None
                 self.regions[kind] = valid_region(model, frames, calibration=area)
-            self.masks[key] = self.regions[kind].for_ring(reach_px).mask
+            region = self.regions[kind]
+            reach = (
+                detector.reach_px
+                if lut is None
+                else ring_reach_px(lut, near=region.border_distance() <= 16.0)
+            )
+            self.masks[key] = region.for_ring(reach).mask
         return self.masks[key]
 
 

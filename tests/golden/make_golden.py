@@ -45,13 +45,19 @@ CONFIGS = [
 def scenes() -> dict[str, tuple[object, np.ndarray]]:
     eq = EquidistantModel.from_fov(190.0, size_hw=(480, 640))
     kb = KannalaBrandtModel(
-        size_hw=(400, 400), fx=118.0, fy=117.0, cx=201.3, cy=198.6,
+        size_hw=(400, 400),
+        fx=118.0,
+        fy=117.0,
+        cx=201.3,
+        cy=198.6,
         k=(0.02, -0.01, 0.003, -0.0005),
-    )  # fmt: skip
-    room = render(eq, checkerboard_room(seed=1), supersample=4, blur_sigma=0.6,
-                  noise_sigma=1.0, seed=1)  # fmt: skip
-    poly = render(kb, polygon_planes(seed=3), supersample=3, blur_sigma=0.6,
-                  noise_sigma=1.0, seed=3)  # fmt: skip
+    )
+    room = render(
+        eq, checkerboard_room(seed=1), supersample=4, blur_sigma=0.6, noise_sigma=1.0, seed=1
+    )
+    poly = render(
+        kb, polygon_planes(seed=3), supersample=3, blur_sigma=0.6, noise_sigma=1.0, seed=3
+    )
     ocam = load(HERE.parents[1] / "recordings" / "fisheye_ros2_calib.txt")
     rng = np.random.default_rng(5)
     noise = cv2.GaussianBlur(rng.uniform(0, 255, ocam.size_hw).astype(np.float32), (0, 0), 1.5)
