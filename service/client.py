@@ -208,6 +208,10 @@ class DetectorClient:
         self._liveliness = self._session.liveliness().declare_subscriber(
             liveliness_key("*"), self._on_token, history=True
         )
+        # Every request names this session as its client (source info: the service's
+        # unit of fair share, docs/wire-format.md#clients); a querier gives the entity id.
+        self._identity = self._session.declare_querier(key("*", "detect"))
+        self._requests = itertools.count()
 
     def __enter__(self) -> DetectorClient:
         return self
@@ -275,7 +279,11 @@ class DetectorClient:
                                     f"tries over {timeout:g} s)")  # fmt: skip
                 said = f"; the last reply was {last}" if last is not None else ""
                 raise DetectTimeoutError(f"no service answered {what} within {timeout:g} s{said}")
-            replies = list(self._session.get(selector, timeout=remaining, **get))
+            with self._seq_lock:
+                source = zenoh.SourceInfo(self._identity.id, next(self._requests))
+            replies = list(
+                self._session.get(selector, timeout=remaining, source_info=source, **get)
+            )
             for reply in replies:
                 if reply.ok is not None:
                     return reply.ok.payload.to_bytes()

@@ -179,8 +179,8 @@ class DetectionService:
         try:
             detectors = {c.id: self._build_detector(c) for c in self.config.cameras}
             for cam in self.config.cameras:
-                size_hw = tuple(int(v) for v in detectors[cam.id].model.size_hw)
-                self.frame_limits[cam.id] = self.config.max_frame_bytes or frame_limit(size_hw)
+                h, w = (int(v) for v in detectors[cam.id].model.size_hw)
+                self.frame_limits[cam.id] = self.config.max_frame_bytes or frame_limit((h, w))
                 self._mask_digests[cam.id] = _digest(cam.mask)
             if self._recorder is None and self.config.record is not None:
                 from .recorder import KeypointRecorder
@@ -248,6 +248,7 @@ class DetectionService:
         """Follow who announces which camera; announce this instance, its cameras and
         their ``info`` (which the clash check of a later instance reads)."""
         s = self._session
+        assert s is not None  # opened by start()
         live = s.liveliness()
         self._declared.append(
             live.declare_subscriber(camera_liveliness_key("*", "*"), self._on_token, history=True)
@@ -266,6 +267,7 @@ class DetectionService:
 
     def _declare(self) -> None:
         s = self._session
+        assert s is not None  # opened by start()
         for cam_id in self.pipelines:
             self._publishers[cam_id] = s.declare_publisher(key(cam_id, "keypoints"))
             self._declared += [
@@ -283,6 +285,7 @@ class DetectionService:
         Raises:
             CameraClashError: naming the camera, the other instance and the differences.
         """
+        assert self._session is not None  # opened by start()
         for cam_id in self.pipelines:
             mine = self._replica_identity(cam_id)
             replies = self._session.get(
@@ -367,7 +370,7 @@ class DetectionService:
             raise RecorderError(
                 f"the recording {self.config.record or ''} is incomplete: "
                 f"{getattr(why, 'strerror', None) or why}; {self._unrecorded} answered frame(s) "
-                "were not recorded; the file holds the frames up to its last flush and is "
+                "were not recorded; the file keeps what was written before the failure and is "
                 "finalised there"
             ) from why
 

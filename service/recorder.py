@@ -129,7 +129,8 @@ class _StickyErrors:
     raises it again at once, so nothing lands after the torn record; :attr:`error`."""
 
     def __init__(self, fh: IO[bytes]) -> None:
-        self._fh, self.error = fh, None
+        self._fh = fh
+        self.error: OSError | None = None
 
     def write(self, data: bytes) -> int:
         return self._guard(self._fh.write, data)

@@ -18,6 +18,7 @@ References:
 from __future__ import annotations
 
 import functools
+import logging
 import math
 import os
 import threading
@@ -55,10 +56,14 @@ from .masks import check_mask
 from .prefilter import RingPrefilter, Scratch, ring_floor_bounds
 from .ring import RingLUT, build_lut
 
+log = logging.getLogger("spherefast")
+
 #: The default ring (see :data:`spherefast_warp.config.AUTO_RINGS`).
 DEFAULT_RING = OPTIONS["ring"].default
 #: Grid cell of the merge's neighbour search, pixels.
 MERGE_CELL_PX = 4
+#: Marks a workspace whose detection could not be captured as a CUDA graph.
+_UNCAPTURED = object()
 #: Threads of each post-processing launch on CUDA (each walks the candidates by stride).
 CUDA_POST_THREADS = 16384
 
@@ -728,24 +733,36 @@ class SphereFast:
         frame and the params, every kernel, and the download of the survivor count."""
         graph = ws.graphs.get(stage)
         if graph is None:
-            graph = ws.graphs[stage] = self._capture(ws, stage, copies=True)
+            try:
+                graph = self._capture(ws, stage, copies=True)
+            except Exception as exc:  # noqa: BLE001 - any capture failure: run uncaptured
+                # A driver or Warp version that cannot capture part of the sequence (e.g.
+                # the scans) still detects correctly, launch by launch, only slower.
+                log.warning("CUDA graph capture failed (%s); detecting without graphs", exc)
+                ws.stream = wp.Stream(self.device)  # never reuse a stream left mid-capture
+                graph = _UNCAPTURED
+            ws.graphs[stage] = graph
         return graph
 
     def _capture(self, ws: _Workspace, stage: int, *, copies: bool) -> Any:
         """Capture one detection on ``ws.stream`` (``copies=False``: the kernels alone,
         reading the frame and params already on the device; for benchmarks)."""
-        st = ws.stream
-        with wp.ScopedDevice(self.device), wp.ScopedStream(st):
-            with wp.ScopedCapture(device=self.device, stream=st) as cap:
-                if copies:
-                    wp.copy(ws.image, ws.host_image, stream=st)
-                    wp.copy(ws.params, ws.host_params, stream=st)
-                ws.counters.zero_()
-                self._launch_band(ws, ws.image, ws.frame_mask, self._stages[stage], 0, stream=st)
-                self._launch_post(ws, CUDA_POST_THREADS, stream=st)
-                if copies:
-                    wp.copy(ws.host_total, ws.total, stream=st)
+        with wp.ScopedDevice(self.device), wp.ScopedStream(ws.stream):
+            with wp.ScopedCapture(device=self.device, stream=ws.stream) as cap:
+                self._enqueue(ws, stage, copies=copies)
         return cap.graph
+
+    def _enqueue(self, ws: _Workspace, stage: int, *, copies: bool) -> None:
+        """One detection's copies and launches on ``ws.stream``, in order."""
+        st = ws.stream
+        if copies:
+            wp.copy(ws.image, ws.host_image, stream=st)
+            wp.copy(ws.params, ws.host_params, stream=st)
+        ws.counters.zero_()
+        self._launch_band(ws, ws.image, ws.frame_mask, self._stages[stage], 0, stream=st)
+        self._launch_post(ws, CUDA_POST_THREADS, stream=st)
+        if copies:
+            wp.copy(ws.host_total, ws.total, stream=st)
 
     def _submit_cuda(
         self,
@@ -762,7 +779,11 @@ class SphereFast:
         self._write_params(ws.host_params, cfg, stage, fmask is not None)
         if fmask is not None:
             wp.copy(ws.frame_mask, wp.array(fmask, dtype=wp.uint8, device="cpu"), stream=ws.stream)
-        wp.capture_launch(graph, stream=ws.stream)
+        if graph is _UNCAPTURED:
+            with wp.ScopedDevice(self.device), wp.ScopedStream(ws.stream):
+                self._enqueue(ws, stage, copies=True)
+        else:
+            wp.capture_launch(graph, stream=ws.stream)
 
     def _finish_cuda(self, ws: _Workspace, cfg: DetectorConfig) -> Keypoints:
         wp.synchronize_stream(ws.stream)

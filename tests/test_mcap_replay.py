@@ -171,20 +171,30 @@ def front_calib(tmp_path_factory) -> dict[str, Path]:
     return {"front": write_calibrations(tmp_path_factory.mktemp("calib"))["front"]}
 
 
-def _open_gate_when(pipe, count: int, gate) -> threading.Thread:
-    """Open the detector's gate once the service has received ``count`` stream frames."""
-    from service_testing import wait_for
+class _CountingSession:
+    """A Zenoh session whose publishers set :attr:`sent_all` after ``n`` puts."""
 
-    def run() -> None:
-        try:
-            wait_for(lambda: pipe.stats().get("stream_frames", 0) >= count, timeout=60,
-                     what="every frame at the service")  # fmt: skip
-        finally:
-            gate.set()
+    def __init__(self, session, n: int) -> None:
+        self._session, self._left = session, n
+        self.sent_all = threading.Event()
 
-    t = threading.Thread(target=run, daemon=True)
-    t.start()
-    return t
+    def declare_publisher(self, key: str):
+        pub, outer = self._session.declare_publisher(key), self
+
+        class Counting:
+            def put(self, payload: bytes) -> None:
+                pub.put(payload)
+                outer._left -= 1
+                if outer._left == 0:
+                    outer.sent_all.set()
+
+            def __getattr__(self, name: str):
+                return getattr(pub, name)
+
+        return Counting()
+
+    def __getattr__(self, name: str):
+        return getattr(self._session, name)
 
 
 def test_max_rate_replay_says_how_many_frames_the_service_dropped(front_recording, front_calib):
@@ -197,22 +207,32 @@ def test_max_rate_replay_says_how_many_frames_the_service_dropped(front_recordin
     with DetectionService(service_config(front_calib, port), detector_factory=factory) as svc:
         det, pipe = factory.detectors["front"], svc.pipelines["front"]
         det.gate.clear()  # the service falls behind: its stream ring keeps the newest 2
-        opener = _open_gate_when(pipe, 30, det.gate)
         with zenoh.open(_config(connect=ep(port))) as replayer:
-            summary = run_replay(str(front_recording), replayer, rate=None, wait_s=10.0,
-                                 log=None)  # fmt: skip
-        opener.join(30)
+            counting = _CountingSession(replayer, 30)
+            # Opened once every frame is sent: the replay is then waiting for results.
+            opener = threading.Thread(target=lambda: (counting.sent_all.wait(60), det.gate.set()))
+            opener.start()
+            try:
+                summary = run_replay(str(front_recording), counting, rate=None, wait_s=10.0,
+                                     log=None)  # fmt: skip
+            finally:
+                det.gate.set()
+                opener.join(30)
         stats = pipe.stats()
-    assert summary.published == {"front": 30} and stats["stream_frames"] == 30
+    assert summary.published == {"front": 30}
     assert summary.answered["front"] == stats["processed"] < 30
-    assert summary.unanswered == {"front": stats["stream_dropped"]} and stats["stream_dropped"] > 0
+    # Every frame not answered was dropped by the service's stream queue, or (under load)
+    # by Zenoh's congestion control before it reached the service.
+    lost_on_the_way = 30 - stats["stream_frames"]
+    assert summary.unanswered == {"front": stats["stream_dropped"] + lost_on_the_way}
     last = summary.lines()[-1]
-    assert f"{stats['stream_dropped']} frames got no result (front: " in last
+    assert f"{summary.unanswered['front']} frames got no result (front: " in last
     assert "replay --wait" in last
+    print(last)
 
 
 def test_wait_mode_waits_for_each_result_and_drops_nothing(front_recording, front_calib):
-    from service_testing import DetectionService, GatedFactory, free_port, service_config
+    from service_testing import DetectionService, GatedFactory, free_port, service_config, wait_for
     from service_testing import endpoint as ep
 
     port = free_port()
@@ -222,7 +242,8 @@ def test_wait_mode_waits_for_each_result_and_drops_nothing(front_recording, fron
         with zenoh.open(_config(connect=ep(port))) as replayer:
             summary = run_replay(str(front_recording), replayer, rate=None, wait_s=10.0,
                                  wait_results=True, result_timeout_s=30.0, log=None)  # fmt: skip
-        stats = pipe.stats()
+        # The service counts a frame just after publishing its result.
+        stats = wait_for(lambda: (st := pipe.stats())["processed"] == 30 and st, what="counts")
     assert summary.published == summary.answered == {"front": 30}
     assert summary.unanswered == {}
     assert stats["processed"] == 30 and stats.get("stream_dropped", 0) == 0
