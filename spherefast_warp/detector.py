@@ -23,7 +23,6 @@ import math
 import os
 import threading
 from concurrent.futures import ThreadPoolExecutor
-from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
@@ -36,8 +35,6 @@ from .errors import ParameterError
 from .images import to_gray_u8
 from .kernels import (
     ROW,
-    SCORE_BINS,
-    FrameParams,
     RingTable,
     bearing_func,
     bin_fill,
@@ -53,8 +50,9 @@ from .kernels.corner_list import clear_scores, corner_nms_kernel
 from .kernels.fast import candidate_score_kernel
 from .keypoints import Keypoints
 from .masks import check_mask
-from .prefilter import RingPrefilter, Scratch, ring_floor_bounds
+from .prefilter import RingPrefilter, ring_floor_bounds
 from .ring import RingLUT, build_lut
+from .workspace import CpuCandidates, RingStage, Workspace
 
 log = logging.getLogger("spherefast")
 
@@ -66,120 +64,6 @@ MERGE_CELL_PX = 4
 _UNCAPTURED = object()
 #: Threads of each post-processing launch on CUDA (each walks the candidates by stride).
 CUDA_POST_THREADS = 16384
-
-
-@dataclass(frozen=True)
-class _Stage:
-    """One ring table on the device, with its kernels (two for ``ring="auto"``)."""
-
-    spec: RingSpec
-    lut: RingLUT
-    ring: RingTable
-    mask: wp.array
-    score: wp.Kernel
-    nms: wp.Kernel
-
-
-class _Workspace:
-    """Per-thread device buffers, so concurrent ``detect`` calls never share state.
-
-    Everything a detection touches is allocated here once: candidates for every pixel
-    (so nothing can overflow, whatever the per-call options), the merge grid, the score
-    bins, the output rows and the frame params. On CUDA also pinned staging buffers, a
-    stream and one captured graph per ring stage.
-    """
-
-    def __init__(self, det: SphereFast) -> None:
-        h, w = det.model.size_hw
-        dev = det.device
-        cap = h * w
-        self.cuda = dev != "cpu"
-        self.scores = wp.zeros((h, w), dtype=wp.int32, device=dev)
-        self.arcs = wp.zeros((h, w), dtype=wp.int32, device=dev)
-        self.cand_pix = wp.empty(cap, dtype=wp.vec3i, device=dev)
-        self.cand_xy = wp.empty(cap, dtype=wp.vec2, device=dev)
-        self.merged_xy = wp.empty(cap, dtype=wp.vec2, device=dev)
-        self.cand_cell = wp.empty(cap, dtype=wp.int32, device=dev)
-        self.cand_round = wp.empty(cap, dtype=wp.vec2i, device=dev)
-        self.keep = wp.empty(cap, dtype=wp.int32, device=dev)
-        self.cell_items = wp.empty(cap, dtype=wp.int32, device=dev)
-        self.cell_pix = wp.empty(cap, dtype=wp.vec3i, device=dev)
-        self.cell_xy = wp.empty(cap, dtype=wp.vec2, device=dev)
-        self.cell_round = wp.empty(cap, dtype=wp.vec2i, device=dev)
-        self.bin_items = wp.empty(cap, dtype=wp.int32, device=dev)
-        nb, cells = len(det._bands), det._grid[0] * det._grid[1]
-        base = [w * r0 for r0, _ in det._bands]
-        self.base: wp.array = wp.array(base, dtype=wp.int32, device=dev)
-        # every counter in one array, zeroed by one memset per frame; the rest are views
-        self.counters = wp.zeros(nb + 1 + 2 * cells + 2 * SCORE_BINS, dtype=wp.int32, device=dev)
-        edges = np.cumsum([0, nb, 1, cells, cells, SCORE_BINS, SCORE_BINS]).tolist()
-        views = [self.counters[a:b] for a, b in zip(edges[:-1], edges[1:])]
-        self.count, self.total, self.cells, self.cell_cursor, self.bins, self.bin_cursor = views
-        self.cell_start = wp.zeros(cells, dtype=wp.int32, device=dev)
-        self.bin_start = wp.zeros(SCORE_BINS, dtype=wp.int32, device=dev)
-        self.params = wp.zeros(1, dtype=FrameParams, device=dev)
-        self.no_mask = wp.zeros((1, 1), dtype=wp.uint8, device=dev)
-        self.graphs: dict[int, Any] = {}
-        self.post: list[Any] | None = None  # recorded CPU post-processing launches
-        self.rows_cap = 0
-        if self.cuda:
-            pin = {"device": "cpu", "pinned": True}
-            self.stream = wp.Stream(dev)
-            self.image = wp.zeros((h, w), dtype=wp.uint8, device=dev)
-            self.frame_mask = wp.zeros((h, w), dtype=wp.uint8, device=dev)
-            self.host_image: Any = wp.zeros((h, w), dtype=wp.uint8, **pin)
-            self.host_params: Any = wp.zeros(1, dtype=FrameParams, **pin)
-            self.host_total: Any = wp.zeros(1, dtype=wp.int32, **pin)
-        self.ensure_rows(det, det.config.max_keypoints)
-
-    def ensure_rows(self, det: SphereFast, max_keypoints: int) -> None:
-        """Output rows for ``max_keypoints`` (at most one per pixel); growing them drops
-        the captured graphs, which hold the old buffers."""
-        h, w = det.model.size_hw
-        need = min(h * w, max(int(max_keypoints), 4096))
-        if need <= self.rows_cap:
-            return
-        self.rows_cap = need
-        self.rows = wp.zeros((need, ROW), dtype=wp.float32, device=det.device)
-        if self.cuda:
-            self.host_rows: Any = wp.zeros((need, ROW), dtype=wp.float32, device="cpu", pinned=True)
-        self.graphs.clear()
-        self.post = None
-
-
-class _CpuCandidates:
-    """CPU buffers of the pre-filtered path, one set per workspace (see
-    :meth:`SphereFast._launch_candidates`).
-
-    The score image is all zero between frames: a frame writes corners only and clears
-    them again from the corner lists. Each band has its own candidates (16 bits a pixel,
-    its rows and halo), rows padded to whole 8-byte words (the score kernel reads them as
-    ``uint64``).
-    """
-
-    def __init__(self, det: SphereFast) -> None:
-        h, w = det.model.size_hw
-        self.scores = wp.zeros((h, w), dtype=wp.int32, device="cpu")
-        self.flat_scores = self.scores.flatten()
-        rows = [(max(r0 - 1, 0), min(r1 + 1, h)) for r0, r1 in det._bands]
-        # per band (its halo rows too): a neighbour band rewrites those rows meanwhile
-        self.cand = [np.zeros((s1 - s0, -(-w // 4) * 4), dtype=np.uint16) for s0, s1 in rows]
-        self.words: list[wp.array] = [
-            wp.array(c.view(np.uint64), dtype=wp.uint64, device="cpu", copy=False)
-            for c in self.cand
-        ]
-        self.corners = [
-            wp.empty((r1 - r0) * w, dtype=wp.vec2i, device="cpu") for r0, r1 in det._bands
-        ]
-        self.found = wp.zeros(len(det._bands), dtype=wp.int32, device="cpu")
-        self._scratch: dict[tuple[int, int], Scratch] = {}
-
-    def scratch(self, stage: int, band: int, pre: RingPrefilter, row0: int, row1: int) -> Scratch:
-        """The pre-filter's buffers of one ring stage and band."""
-        hit = self._scratch.get((stage, band))
-        if hit is None:
-            hit = self._scratch[(stage, band)] = pre.scratch(row0, row1)
-        return hit
 
 
 class SphereFast:
@@ -247,7 +131,7 @@ class SphereFast:
         self._bands = [(int(a), int(b)) for a, b in zip(edges[:-1], edges[1:]) if b > a]
         self._pool = ThreadPoolExecutor(len(self._bands)) if len(self._bands) > 1 else None
         self._grid = ((w - 1) // MERGE_CELL_PX + 1, (h - 1) // MERGE_CELL_PX + 1)
-        self._stages: list[_Stage] = []
+        self._stages: list[RingStage] = []
         for spec in config.ring_specs():
             table = (
                 lut
@@ -271,7 +155,7 @@ class SphereFast:
         self._frame_cache: dict[tuple, tuple[DetectorConfig, int]] = {}
         self._default = self._frame(())
 
-    def _upload(self, spec: RingSpec, lut: RingLUT) -> _Stage:
+    def _upload(self, spec: RingSpec, lut: RingLUT) -> RingStage:
         dev = self.device
         ring = RingTable()
         ring.lut = wp.array(lut.packed, dtype=wp.int32, device=dev)
@@ -284,7 +168,7 @@ class SphereFast:
         ensure_loaded(score, dev)
         ensure_loaded(nms, dev)
         mask: wp.array = wp.array(lut.mask, dtype=wp.uint8, device=dev)
-        return _Stage(spec, lut, ring, mask, score, nms)
+        return RingStage(spec, lut, ring, mask, score, nms)
 
     # -- the public surface --------------------------------------------------------------
 
@@ -365,7 +249,23 @@ class SphereFast:
             return [self.detect(f, **overrides) for f in frames]
         pool = getattr(self._local, "batch_ws", None)
         if pool is None:
-            pool = self._local.batch_ws = [self._workspace(), _Workspace(self), _Workspace(self)]
+            pool = self._local.batch_ws = [
+                self._workspace(),
+                Workspace(
+                    self.model.size_hw,
+                    self.device,
+                    self._bands,
+                    self._grid,
+                    self.config.max_keypoints,
+                ),
+                Workspace(
+                    self.model.size_hw,
+                    self.device,
+                    self._bands,
+                    self._grid,
+                    self.config.max_keypoints,
+                ),
+            ]
         out: list[Keypoints] = []
         pending: list[bool] = [False] * len(pool)
         count = 0
@@ -424,10 +324,17 @@ class SphereFast:
 
     # -- launches ------------------------------------------------------------------------
 
-    def _workspace(self) -> _Workspace:
+    def _new_workspace(self) -> Workspace:
+        return Workspace(
+            self.model.size_hw, self.device, self._bands, self._grid, self.config.max_keypoints
+        )
+
+    def _workspace(self) -> Workspace:
         ws = getattr(self._local, "ws", None)
         if ws is None:
-            ws = self._local.ws = _Workspace(self)
+            ws = self._local.ws = Workspace(
+                self.model.size_hw, self.device, self._bands, self._grid, self.config.max_keypoints
+            )
         return ws
 
     #: CPU detections run the host pre-filter (:mod:`~spherefast_warp.prefilter`) and score
@@ -451,8 +358,8 @@ class SphereFast:
 
     def _launch_candidates(
         self,
-        ws: _Workspace,
-        sp: _CpuCandidates,
+        ws: Workspace,
+        sp: CpuCandidates,
         gray: np.ndarray,
         fmask: np.ndarray | None,
         cfg: DetectorConfig,
@@ -511,10 +418,10 @@ class SphereFast:
 
     def _launch_band(
         self,
-        ws: _Workspace,
+        ws: Workspace,
         img: wp.array,
         fmask: wp.array,
-        stage: _Stage,
+        stage: RingStage,
         b: int,
         stream: Any = None,
     ) -> None:
@@ -555,7 +462,7 @@ class SphereFast:
             ],
         )
 
-    def _launch_post(self, ws: _Workspace, threads: int, stream: Any = None) -> None:
+    def _launch_post(self, ws: Workspace, threads: int, stream: Any = None) -> None:
         """Merge, order, truncate and write the output rows (any number of candidates:
         each of ``threads`` threads walks them by stride).
 
@@ -571,7 +478,7 @@ class SphereFast:
         for step in self._post_steps(ws, threads, stream, record=False):
             step()
 
-    def _post_steps(self, ws: _Workspace, threads: int, stream: Any, *, record: bool) -> list:
+    def _post_steps(self, ws: Workspace, threads: int, stream: Any, *, record: bool) -> list:
         """The post-processing as a list of callables (launches and scans), in order."""
         steps: list[Any] = []
 
@@ -680,7 +587,7 @@ class SphereFast:
 
     def _run_cpu(
         self,
-        ws: _Workspace,
+        ws: Workspace,
         gray: np.ndarray,
         fmask: np.ndarray | None,
         cfg: DetectorConfig,
@@ -689,13 +596,13 @@ class SphereFast:
         """One CPU detection: row bands in parallel on the thread pool (pre-filter and the
         sparse kernels, or the per-pixel kernels without ``_cpu_prefilter``), then the
         post-processing kernels over exactly the candidates found."""
-        ws.ensure_rows(self, cfg.max_keypoints)
+        ws.ensure_rows(cfg.max_keypoints)
         self._write_params(ws.params, cfg, stage, fmask is not None)
         ws.counters.zero_()
         bands = range(len(self._bands))
-        sp: _CpuCandidates | None = None
+        sp: CpuCandidates | None = None
         if self._cpu_prefilter:
-            sp = ws.__dict__.get("cpu_candidates") or _CpuCandidates(self)
+            sp = ws.__dict__.get("cpu_candidates") or CpuCandidates(self.model.size_hw, self._bands)
             ws.cpu_candidates = sp  # type: ignore[attr-defined]
             self._cpu_stage(stage)
             sp.found.zero_()
@@ -728,7 +635,7 @@ class SphereFast:
         total = int(ws.total.numpy()[0])
         return self._keypoints(ws.rows.numpy(), total, cfg)
 
-    def _graph(self, ws: _Workspace, stage: int) -> Any:
+    def _graph(self, ws: Workspace, stage: int) -> Any:
         """The captured CUDA graph of one detection with ring ``stage``: upload of the
         frame and the params, every kernel, and the download of the survivor count."""
         graph = ws.graphs.get(stage)
@@ -744,7 +651,7 @@ class SphereFast:
             ws.graphs[stage] = graph
         return graph
 
-    def _capture(self, ws: _Workspace, stage: int, *, copies: bool) -> Any:
+    def _capture(self, ws: Workspace, stage: int, *, copies: bool) -> Any:
         """Capture one detection on ``ws.stream`` (``copies=False``: the kernels alone,
         reading the frame and params already on the device; for benchmarks)."""
         with wp.ScopedDevice(self.device), wp.ScopedStream(ws.stream):
@@ -752,7 +659,7 @@ class SphereFast:
                 self._enqueue(ws, stage, copies=copies)
         return cap.graph
 
-    def _enqueue(self, ws: _Workspace, stage: int, *, copies: bool) -> None:
+    def _enqueue(self, ws: Workspace, stage: int, *, copies: bool) -> None:
         """One detection's copies and launches on ``ws.stream``, in order."""
         st = ws.stream
         if copies:
@@ -766,13 +673,13 @@ class SphereFast:
 
     def _submit_cuda(
         self,
-        ws: _Workspace,
+        ws: Workspace,
         gray: np.ndarray,
         fmask: np.ndarray | None,
         cfg: DetectorConfig,
         stage: int,
     ) -> None:
-        ws.ensure_rows(self, cfg.max_keypoints)
+        ws.ensure_rows(cfg.max_keypoints)
         graph = self._graph(ws, stage)
         wp.synchronize_stream(ws.stream)  # the staging buffers may still be uploading
         np.copyto(ws.host_image.numpy(), gray)
@@ -785,7 +692,7 @@ class SphereFast:
         else:
             wp.capture_launch(graph, stream=ws.stream)
 
-    def _finish_cuda(self, ws: _Workspace, cfg: DetectorConfig) -> Keypoints:
+    def _finish_cuda(self, ws: Workspace, cfg: DetectorConfig) -> Keypoints:
         wp.synchronize_stream(ws.stream)
         total = int(ws.host_total.numpy()[0])
         kept = min(total, cfg.max_keypoints)

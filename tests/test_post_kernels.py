@@ -44,7 +44,7 @@ def _run_post(
     """Feed crafted candidates straight to the post-processing kernels of ``det``."""
     ws = det._workspace()
     cfg = det.config.resolved().replace(max_keypoints=max_keypoints)
-    ws.ensure_rows(det, max_keypoints)
+    ws.ensure_rows(max_keypoints)
     det._write_params(ws.params, cfg, 0, False)
     ws.counters.zero_()
     n = len(pix)

@@ -139,6 +139,25 @@ def test_zenoh_defaults_and_pass_through(tmp_path):
     assert json.loads(conf.get_json("scouting/multicast/enabled")) is False
 
 
+def test_zenoh_defaults_yield_to_what_the_user_sets(tmp_path):
+    """The service's link limit (issue 17 item 7) applies unless the file or an option
+    sets that key."""
+    key, ours = "transport/link/rx/max_message_size", {"transport/link/rx/max_message_size": 5}
+    assert json.loads(ZenohSettings().to_zenoh(defaults=ours).get_json(key)) == 5
+    opt = ZenohSettings(options=((key, 7),)).to_zenoh(defaults=ours)
+    assert json.loads(opt.get_json(key)) == 7
+    (tmp_path / "z.json5").write_text("{ transport: { link: { rx: { max_message_size: 9 } } } }")
+    from_file = ZenohSettings(config_file=tmp_path / "z.json5").to_zenoh(defaults=ours)
+    assert json.loads(from_file.get_json(key)) == 9
+
+
+def test_max_frame_bytes(tmp_path, calibs):
+    text = f'max_frame_bytes = 1000\n[[cameras]]\nid = "front"\ncalibration = "{calibs["front"]}"\n'
+    assert load_config(write_toml(tmp_path, text)).max_frame_bytes == 1000
+    with pytest.raises(ConfigError, match="max_frame_bytes must be at least 1"):
+        load_config(write_toml(tmp_path, text.replace("1000", "0")))
+
+
 def test_zenoh_rejects_bad_values():
     with pytest.raises(ConfigError, match="invalid Zenoh configuration"):
         ZenohSettings(options=(("scouting/multicast/enabled", "maybe"),)).to_zenoh()
