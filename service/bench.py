@@ -164,7 +164,7 @@ class _Processes:
 
     def wait(self, kind: str, count: int, timeout: float) -> list[Any]:
         deadline = time.monotonic() + timeout
-        got = []
+        got: list[Any] = []
         while len(got) < count:
             left = deadline - time.monotonic()
             try:
@@ -209,6 +209,7 @@ def _start_service(cameras: dict[str, Path], port: int, router: int, device: str
     if device:
         cmd += ["--device", device]
     proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, text=True)
+    assert proc.stdout is not None
     line = proc.stdout.readline()
     if line.strip() != "ready":
         proc.kill()
@@ -386,7 +387,7 @@ def run(args: argparse.Namespace) -> int:
                         np.array_equal(getattr(got, f), getattr(ref, f))
                         for f in ("xy", "bearings", "scores")
                     )
-                    result = {
+                    result: dict[str, Any] = {
                         "size": f"{hw[1]}x{hw[0]}",
                         "in_process": local[hw],
                         "identical_to_in_process": same,

@@ -350,7 +350,8 @@ class CameraPipeline:
                     return None
                 self._ready_cv.wait()
             batch = [self._ready.popleft()]
-            key, others = batch[0].batch_key(), []
+            key = batch[0].batch_key()
+            others: list[Job] = []
             while self._ready and len(batch) < self.batch_max:
                 job = self._ready.popleft()
                 (batch if job.batch_key() == key else others).append(job)
@@ -374,7 +375,7 @@ class CameraPipeline:
             return False
         start = time.perf_counter()
         try:
-            results = detect_batch([job.frame.image for job in batch], **batch[0].overrides)
+            results = detect_batch([_image(job) for job in batch], **batch[0].overrides)
             if len(results) != len(batch):
                 raise RuntimeError(f"{len(results)} results for {len(batch)} frames")
         except Exception as exc:
@@ -392,7 +393,7 @@ class CameraPipeline:
     def _detect_one(self, job: Job) -> None:
         start = time.perf_counter()
         try:
-            job.kps = self.detector.detect(job.frame.image, **job.overrides)
+            job.kps = self.detector.detect(_image(job), **job.overrides)
         except ParameterError as exc:
             self._fail(job, ErrorCode.BAD_REQUEST, str(exc))
             return
@@ -460,3 +461,9 @@ class CameraPipeline:
         for t in self._threads:
             t.join(max(0.0, deadline - time.monotonic()))
         return not any(t.is_alive() for t in self._threads)
+
+
+def _image(job: Job) -> Any:
+    """The decoded image of a job past the prepare stage."""
+    assert job.frame is not None, "a job reaches detection only after decoding"
+    return job.frame.image

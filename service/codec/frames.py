@@ -46,7 +46,7 @@ _SCHEMA_TO_KIND = {v: k for k, v in _KIND_TO_SCHEMA.items()}
 
 #: Field numbers of the pixels in the Foxglove schemas (RawImage.data, CompressedImage.data).
 _DATA_FIELD = {RAW_SCHEMA: 6, COMPRESSED_SCHEMA: 2}
-_MESSAGE_TYPE = {RAW_SCHEMA: RawImage, COMPRESSED_SCHEMA: CompressedImage}
+_MESSAGE_TYPE: dict[str, Any] = {RAW_SCHEMA: RawImage, COMPRESSED_SCHEMA: CompressedImage}
 
 _COMPRESSED_FORMATS = {"png": "png", "jpeg": "jpeg", "jpg": "jpeg"}
 _JPEG_SOF = {0xC0, 0xC1, 0xC2, 0xC3, 0xC5, 0xC6, 0xC7, 0xC9, 0xCA, 0xCB, 0xCD, 0xCE, 0xCF}
@@ -161,9 +161,11 @@ def encode_raw_frame(
     # (timestamp 1, width 2 .. step 5, data 6, frame_id 7), defaults omitted.
     if not 0 <= sequence < 1 << 64:
         raise CodecError(ErrorCode.BAD_FRAME, f"sequence {sequence} does not fit in u64")
-    head = RawImage(width=image.shape[1], height=image.shape[0], encoding=enc, step=data.strides[0])
+    head = RawImage(
+        width=image.shape[1], height=image.shape[0], encoding=str(enc), step=data.strides[0]
+    )
     head.timestamp.FromNanoseconds(int(stamp_ns))
-    pixels = memoryview(data.reshape(-1).view(np.uint8))
+    pixels = memoryview(data.reshape(-1).view(np.uint8))  # type: ignore[arg-type]
     data_field = _varint_bytes(_DATA_FIELD[RAW_SCHEMA] << 3 | 2) + _varint_bytes(len(pixels))
     kind = _SCHEMA_TO_KIND[RAW_SCHEMA]
     envelope = _FRAME_HEADER.pack(FRAME_MAGIC, FRAME_VERSION, kind, 0, sequence)
@@ -248,8 +250,11 @@ def decode_frame(
 
 def _immutable(buf: bytes | bytearray | memoryview) -> bytes | memoryview:
     """``buf`` if its memory can never change (``bytes`` or a view of it), else a copy."""
-    owner = buf.obj if isinstance(buf, memoryview) else buf
-    return buf if isinstance(owner, bytes) else bytes(buf)
+    if isinstance(buf, bytes):
+        return buf
+    if isinstance(buf, memoryview) and isinstance(buf.obj, bytes):
+        return buf
+    return bytes(buf)
 
 
 def decode_image_message(
