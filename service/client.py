@@ -16,6 +16,7 @@ import random
 import threading
 import time
 from collections.abc import Callable, Iterable
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -189,7 +190,7 @@ class DetectorClient:
         settings = ZenohSettings(
             mode=mode,
             connect=endpoints or None,
-            config_file=zenoh_config,
+            config_file=None if zenoh_config is None else Path(zenoh_config),
             multicast_scouting=multicast_scouting,
         )
         # Retry a lost or refused connection every half second (Zenoh's default backs off
@@ -335,14 +336,11 @@ class DetectorClient:
         if isinstance(image, (bytes, bytearray)):
             return bytes(image), -1
         seq = self._next_sequence() if sequence is None else int(sequence)
-        meta = {
-            "frame_id": frame_id,
-            "sequence": seq,
-            "stamp_ns": time.time_ns() if stamp_ns is None else int(stamp_ns),
-        }
+        stamp = time.time_ns() if stamp_ns is None else int(stamp_ns)
         if fmt == "raw":
-            return encode_raw_frame(image, **meta), seq
-        return encode_compressed_frame(image, fmt, **meta), seq
+            return encode_raw_frame(image, frame_id=frame_id, sequence=seq, stamp_ns=stamp), seq
+        return encode_compressed_frame(image, fmt, frame_id=frame_id, sequence=seq,
+                                       stamp_ns=stamp), seq  # fmt: skip
 
     def detect(
         self,

@@ -35,7 +35,7 @@ import struct
 import zlib
 from collections.abc import Callable, Iterable, Iterator
 from dataclasses import dataclass, field
-from typing import Any
+from typing import IO, Any, cast
 
 import lz4.frame
 import numpy as np
@@ -219,7 +219,7 @@ def read_summary(path: str | os.PathLike[str]) -> Summary | None:
     try:
         with open(path, "rb") as fh:
             size = os.fstat(fh.fileno()).st_size
-            return make_reader(_ClampedReads(fh, size)).get_summary()
+            return make_reader(cast(IO[bytes], _ClampedReads(fh, size))).get_summary()
     except (*_CORRUPT, OSError):
         return None
 
@@ -290,7 +290,7 @@ class McapImageReader:
         with open(self.path, "rb") as fh:
             # No record can be longer than the file: a corrupt length stops reading at
             # once instead of attempting a huge allocation.
-            stream = StreamReader(_ClampedReads(fh, self._size), emit_chunks=True,
+            stream = StreamReader(cast(IO[bytes], _ClampedReads(fh, self._size)), emit_chunks=True,
                                   record_size_limit=self._size)  # fmt: skip
             records = stream.records
             while True:

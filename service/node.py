@@ -41,9 +41,9 @@ import os
 import queue
 import threading
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterable
 from pathlib import Path
-from typing import Any
+from typing import Any, cast
 
 import numpy as np
 import zenoh
@@ -403,7 +403,9 @@ class DetectionService:
                                  f"frame payload is {len(payload)} bytes, more than the "
                                  f"{limit} camera {cam_id!r} accepts")  # fmt: skip
                 return
-            job = Job("request", payload, query, dict(query.parameters), client=_client_of(query))
+            # zenoh-python's stub types Parameters.__iter__ as returning a list; it iterates pairs.
+            params = dict(cast("Iterable[tuple[str, str]]", query.parameters))
+            job = Job("request", payload, query, params, client=_client_of(query))
             refused = pipe.submit_request(job)
             if refused is not None:
                 self._to_control(query, refused, job.refusal or f"refused: {refused.value}")

@@ -375,7 +375,7 @@ def run_process(
                 q_out.put(("copy", msg.schema, msg.channel, msg.record))
             kps = _detect_one(msg, detector_factory, summary, frame_index, q_out,
                               decode_s, queued_at)  # fmt: skip
-            if kps is not None and opts.overlay and summary.frames == 1:
+            if kps is not None and opts.overlay and summary.frames == 1 and msg.image is not None:
                 _write_overlay(opts.overlay, msg.image, kps)
             bar.update(summary.frames)
     except KeyboardInterrupt:

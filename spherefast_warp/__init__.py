@@ -15,7 +15,9 @@ from .errors import (
 )
 from .feature2d import SphereFastFeature2D
 from .keypoints import Keypoints
+from .region_tracker import ValidRegionTracker
 from .ring import RingLUT, build_lut
+from .valid_region import ValidRegion, valid_region
 
 __all__ = [
     "DEFAULT_RING",
@@ -24,6 +26,9 @@ __all__ = [
     "RingLUT",
     "SphereFast",
     "SphereFastFeature2D",
+    "ValidRegion",
+    "ValidRegionTracker",
+    "valid_region",
     "build_lut",
     "CalibrationError",
     "CalibrationWarning",

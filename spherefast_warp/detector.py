@@ -51,7 +51,9 @@ from .kernels.fast import candidate_score_kernel
 from .keypoints import Keypoints
 from .masks import check_mask
 from .prefilter import RingPrefilter, ring_floor_bounds
+from .region_tracker import ValidRegionTracker
 from .ring import RingLUT, build_lut
+from .valid_region import ValidRegion, ring_reach_px
 from .workspace import CpuCandidates, RingStage, Workspace
 
 log = logging.getLogger("spherefast")
@@ -75,7 +77,11 @@ class SphereFast:
             None: the defaults). Keyword ``overrides`` replace single options
             (``SphereFast(model, threshold=30, ring="planar")``).
         mask: optional ``[H, W]`` mask, non-zero where detection is allowed (built into
-            the ring table; a per-call mask is an argument of :meth:`detect`).
+            the ring table; a per-call mask is an argument of :meth:`detect`), or
+            ``"auto"``: the camera's valid region, from the calibration and fitted to the
+            frames as they come (image circle, catadioptric blind spot, shrunk by the
+            ring's reach; :class:`~spherefast_warp.region_tracker.ValidRegionTracker`),
+            kept current over the stream; :attr:`valid_region` describes it.
         device: Warp device ("cpu", "cuda:0", ...); None picks CUDA when present.
         threads: CPU row bands run in parallel on this many threads (None: all cores).
         lut: a prebuilt ring table (its ring and rc then replace the config's).
@@ -103,7 +109,7 @@ class SphereFast:
         model: CameraModel,
         config: DetectorConfig | None = None,
         *,
-        mask: np.ndarray | None = None,
+        mask: np.ndarray | str | None = None,
         device: str | None = None,
         threads: int | None = None,
         lut: RingLUT | None = None,
@@ -131,6 +137,11 @@ class SphereFast:
         self._bands = [(int(a), int(b)) for a, b in zip(edges[:-1], edges[1:]) if b > a]
         self._pool = ThreadPoolExecutor(len(self._bands)) if len(self._bands) > 1 else None
         self._grid = ((w - 1) // MERGE_CELL_PX + 1, (h - 1) // MERGE_CELL_PX + 1)
+        auto = isinstance(mask, str)
+        if auto and mask != "auto":
+            raise ParameterError(f'mask must be an [H, W] array, None or "auto", got {mask!r}')
+        if auto:
+            mask = None
         self._stages: list[RingStage] = []
         for spec in config.ring_specs():
             table = (
@@ -147,6 +158,11 @@ class SphereFast:
                     "inside the image"
                 )
             self._stages.append(self._upload(spec, table))
+        self._tracker: ValidRegionTracker | None = None
+        if auto:
+            reach = np.maximum.reduce([ring_reach_px(s.lut) for s in self._stages])
+            self._tracker = ValidRegionTracker(model, ring_radius_px=reach)
+        self._region_lock = threading.Lock()
         self._bearing = _device_bearing(model, self.device)
         self._output = output_kernel(self._bearing[0])
         for kernel in (cell_count, cell_fill, merge, bin_fill, self._output):
@@ -222,7 +238,7 @@ class SphereFast:
         """
         cfg, stage = self._frame(tuple(sorted(overrides.items())))
         gray = to_gray_u8(image, self.model.size_hw)
-        fmask = None if mask is None else self._check_mask(mask)
+        fmask = self._frame_mask(gray, mask)
         ws = self._workspace()
         if ws.cuda:
             self._submit_cuda(ws, gray, fmask, cfg, stage)
@@ -274,7 +290,7 @@ class SphereFast:
             if pending[slot]:
                 out.append(self._finish_cuda(pool[slot], cfg))
             gray = to_gray_u8(frame, self.model.size_hw)
-            self._submit_cuda(pool[slot], gray, None, cfg, stage)
+            self._submit_cuda(pool[slot], gray, self._frame_mask(gray, None), cfg, stage)
             pending[slot] = True
             count = i + 1
         for j in range(len(out), count):
@@ -318,6 +334,21 @@ class SphereFast:
         p["threshold"], p["n"], p["nonmax"] = cfg.threshold, cfg.n, int(cfg.nonmax)
         p["max_keypoints"], p["merge_r2"], p["merge_reach"] = cfg.max_keypoints, r2, reach
         p["use_frame_mask"], p["apex_shift"] = int(fmask), cfg.apex_shift
+
+    @property
+    def valid_region(self) -> ValidRegion | None:
+        """The automatic valid region (``mask="auto"``), as fitted so far; else None."""
+        return None if self._tracker is None else self._tracker.region
+
+    def _frame_mask(self, gray: np.ndarray, mask: Any) -> np.ndarray | None:
+        """This frame's mask: the call's, and the automatic region's (updated with it)."""
+        user = None if mask is None else self._check_mask(mask)
+        if self._tracker is None:
+            return user
+        with self._region_lock:
+            self._tracker.update(gray)
+            region = self._tracker.region.mask
+        return region.astype(np.uint8) if user is None else (user & region).astype(np.uint8)
 
     def _check_mask(self, mask: Any) -> np.ndarray:
         return check_mask(mask, self.model.size_hw).astype(np.uint8)
