@@ -52,9 +52,8 @@ from mcap.stream_reader import CRCValidationError, StreamReader
 from mcap.summary import Summary
 from mcap_ros2.decoder import DecoderFactory as Ros2DecoderFactory
 
-from .codec import ImageDecodeError, decode_raw_image
+from .codec import ImageDecodeError, decode_compressed_image, decode_raw_image
 from .ros_images import (
-    compressed_to_array,
     foxglove_json_to_array,
     ros_compressed_to_array,
     ros_image_to_array,
@@ -526,7 +525,7 @@ def _ros2_fg_raw(cdr: Callable[[bytes], Any]) -> Callable[[bytes], Decoded]:
 def _ros2_fg_compressed(cdr: Callable[[bytes], Any]) -> Callable[[bytes], Decoded]:
     def decode(data: bytes) -> Decoded:
         m = cdr(data)
-        img = compressed_to_array(m.data, m.format)
+        img = decode_compressed_image(m.data, m.format)[0]
         return img, _fgros_stamp(m), m.frame_id, (m.format, bytes(m.data))
 
     return decode
@@ -545,7 +544,12 @@ def _pb_raw(data: bytes) -> Decoded:
 
 def _pb_compressed(data: bytes) -> Decoded:
     m = PbCompressedImage.FromString(data)
-    return compressed_to_array(m.data, m.format), _pb_stamp(m), m.frame_id, (m.format, m.data)
+    return (
+        decode_compressed_image(m.data, m.format)[0],
+        _pb_stamp(m),
+        m.frame_id,
+        (m.format, m.data),
+    )
 
 
 def _json_decoder(schema_name: str) -> Callable[[bytes], Decoded]:

@@ -56,11 +56,17 @@ import zenoh
 from foxglove_schemas_protobuf.CompressedImage_pb2 import CompressedImage as PbCompressedImage
 from foxglove_schemas_protobuf.RawImage_pb2 import RawImage as PbRawImage
 
-from .codec import COMPRESSED_SCHEMA, RAW_SCHEMA, CodecError, ErrorCode, decode_raw_image
+from .codec import (
+    COMPRESSED_SCHEMA,
+    RAW_SCHEMA,
+    CodecError,
+    ErrorCode,
+    decode_compressed_image,
+    decode_raw_image,
+)
 from .codec.frames import wrap_frame_message
 from .codec.messages import decode_compressed_image_cdr, decode_image_cdr
 from .msgs import COMPRESSED_IMAGE_TYPE, IMAGE_TYPE, dds_type_name, type_hash
-from .ros_images import compressed_to_array
 
 LIVELINESS_PREFIX = "@ros2_lv"
 GID_SIZE = 16
@@ -335,7 +341,7 @@ def image_from_sample(sample: zenoh.Sample) -> Ros2Image:
         return Ros2Image(topic, image, m.stamp_ns, m.frame_id, m.encoding, _attachment(sample))
     if type_name == COMPRESSED_IMAGE_TYPE:
         c = decode_compressed_image_cdr(payload)
-        image = compressed_to_array(c.data, c.format)
+        image = decode_compressed_image(c.data, c.format)[0]
         return Ros2Image(topic, image, c.stamp_ns, c.frame_id, c.format, _attachment(sample))
     raise Ros2ZenohError(f"{type_name} on {topic} is not an image type")
 

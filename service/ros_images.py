@@ -25,13 +25,7 @@ from typing import Any
 import cv2
 import numpy as np
 
-from .codec import (
-    DEFAULT_MAX_PIXELS,
-    CodecError,
-    ImageDecodeError,
-    compressed_size_wh,
-    decode_raw_image,
-)
+from .codec import ImageDecodeError, decode_compressed_image, decode_raw_image
 
 #: ROS 2 message definitions as rosbag2 writes them into MCAP schemas (ros2msg).
 _HEADER_DEFS = (
@@ -49,69 +43,6 @@ ROS_IMAGE_MSGDEF = (
     "uint8 is_bigendian\nuint32 step\nuint8[] data\n" + _HEADER_DEFS
 )
 ROS_COMPRESSED_IMAGE_MSGDEF = "std_msgs/Header header\nstring format\nuint8[] data\n" + _HEADER_DEFS
-
-_COMPRESSED = ("jpeg", "jpg", "png", "webp")
-
-
-def _check_compressed_header(head: bytes, data: Any, fmt: str) -> None:
-    """Refuse a PNG or JPEG whose header OpenCV would allocate too much for.
-
-    OpenCV allocates what the header claims (pixels, PNG chunk lengths) before decoding:
-    a few bytes can claim gigapixels.
-    """
-    kind = "png" if head.startswith(b"\x89PNG") else "jpeg" if head[:2] == b"\xff\xd8" else None
-    if kind is None:
-        return
-    try:
-        width, height = compressed_size_wh(bytes(data), kind)
-    except CodecError as exc:
-        raise ImageDecodeError("undecodable", f"{fmt or kind}: {exc.message}") from exc
-    if width * height > DEFAULT_MAX_PIXELS:
-        raise ImageDecodeError(
-            "undecodable", f"{kind} claims {width}x{height}, more than {DEFAULT_MAX_PIXELS} pixels"
-        )
-
-
-def compressed_to_array(data: bytes | bytearray | memoryview, fmt: str) -> np.ndarray:
-    """Decode a compressed image (ROS ``CompressedImage`` / Foxglove ``CompressedImage``).
-
-    Args:
-        data: the encoded file bytes.
-        fmt: the message's format string: ``"jpeg"``, ``"png"``, ``"webp"``, or ROS's
-            ``"bgr8; jpeg compressed bgr8"`` style; empty means "sniff the bytes".
-
-    Returns:
-        ``uint8`` ``[H, W]`` or ``[H, W, 3]`` BGR.
-
-    Raises:
-        ImageDecodeError: ``unknown-format`` (e.g. ``compressedDepth``, ``h264``) or
-            ``undecodable`` (bytes that OpenCV cannot decode).
-
-    Example:
-        >>> ok, png = cv2.imencode(".png", np.full((2, 3), 7, np.uint8))
-        >>> compressed_to_array(png.tobytes(), "png").shape
-        (2, 3)
-    """
-    low = fmt.strip().lower()
-    if "compresseddepth" in low or (low and not any(k in low for k in _COMPRESSED)):
-        raise ImageDecodeError("unknown-format", f"unsupported compressed format {fmt!r}")
-    arr = np.frombuffer(data, dtype=np.uint8)
-    _check_compressed_header(bytes(data[:8]), data, fmt)
-    img = cv2.imdecode(arr, cv2.IMREAD_UNCHANGED) if arr.size else None
-    if img is None:
-        raise ImageDecodeError(
-            "undecodable", f"cannot decode {len(arr)} bytes as {fmt or 'an image'}"
-        )
-    if img.dtype == np.uint16:
-        img = (img >> 8).astype(np.uint8)
-    elif img.dtype != np.uint8:
-        raise ImageDecodeError("unknown-format", f"decoded image has dtype {img.dtype}")
-    if img.ndim == 3 and img.shape[2] == 1:
-        img = img[:, :, 0]
-    elif img.ndim == 3 and img.shape[2] == 4:
-        img = cv2.cvtColor(img, cv2.COLOR_BGRA2BGR)
-    return img
-
 
 # Decoded message objects -> arrays -----------------------------------------------------
 
@@ -141,9 +72,9 @@ def ros_compressed_to_array(msg: Any) -> np.ndarray:
     """A decoded ``sensor_msgs/msg/CompressedImage`` as an array.
 
     Raises:
-        ImageDecodeError: see :func:`compressed_to_array`.
+        ImageDecodeError: see :func:`~spherefast_service.codec.decode_compressed_image`.
     """
-    return compressed_to_array(msg.data, msg.format)
+    return decode_compressed_image(msg.data, msg.format)[0]
 
 
 def foxglove_json_to_array(
@@ -161,7 +92,8 @@ def foxglove_json_to_array(
 
     Raises:
         ImageDecodeError: ``bad-message`` for missing/ill-typed fields, or the errors of
-            :func:`~spherefast_service.codec.decode_raw_image` / :func:`compressed_to_array`.
+            :func:`~spherefast_service.codec.decode_raw_image` /
+            :func:`~spherefast_service.codec.decode_compressed_image`.
     """
     try:
         data = base64.b64decode(obj.get("data", ""), validate=True)
@@ -179,7 +111,7 @@ def foxglove_json_to_array(
             )
         else:
             compressed = (str(obj.get("format", "")), data)
-            image = compressed_to_array(data, compressed[0])
+            image = decode_compressed_image(data, compressed[0])[0]
     except ImageDecodeError:
         raise
     except (KeyError, TypeError, ValueError, AttributeError) as exc:

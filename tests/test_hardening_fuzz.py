@@ -43,6 +43,8 @@ from spherefast_service.codec import (
     COMPRESSED_SCHEMA,
     RAW_SCHEMA,
     CodecError,
+    ImageDecodeError,
+    decode_compressed_image,
     decode_error,
     decode_frame,
     decode_keypoints,
@@ -53,7 +55,6 @@ from spherefast_service.codec import (
 )
 from spherefast_service.config import ConfigError, load_config
 from spherefast_service.mcap_input import ImageMessage, McapImageReader, McapInputError, RawMessage
-from spherefast_service.ros_images import ImageDecodeError, compressed_to_array
 from spherefast_warp.camera import CameraModel
 from spherefast_warp.camera import load as load_camera
 from spherefast_warp.errors import CalibrationError
@@ -668,7 +669,7 @@ def test_png_chunk_claiming_2_gib_is_refused_before_opencv_sees_it():
     with pytest.raises(CodecError, match="PNG chunk b'IEND' at byte 33 claims 2147483648 bytes"):
         bounded("frames", decode_frame, wrap_frame_message(COMPRESSED_SCHEMA, msg))
     with pytest.raises(ImageDecodeError, match="claims 2147483648 bytes") as info:
-        compressed_to_array(bomb, "png")
+        decode_compressed_image(bomb, "png")[0]
     assert info.value.reason == "undecodable"
-    with pytest.raises(ImageDecodeError, match="claims 65000x60000, more than"):
-        compressed_to_array(jpeg_claiming(65000, 60000), "")
+    with pytest.raises(ImageDecodeError, match="65000x60000, more than"):
+        decode_compressed_image(jpeg_claiming(65000, 60000), "")[0]

@@ -21,7 +21,7 @@ from test_mcap_fixtures import (
     write_ros2,
 )
 
-from spherefast_service.codec import ImageDecodeError, decode_raw_image
+from spherefast_service.codec import ImageDecodeError, decode_compressed_image, decode_raw_image
 from spherefast_service.mcap_input import (
     ImageMessage,
     McapImageReader,
@@ -29,7 +29,7 @@ from spherefast_service.mcap_input import (
     RawMessage,
     summary_image_topics,
 )
-from spherefast_service.ros_images import compressed_to_array, foxglove_json_to_array
+from spherefast_service.ros_images import foxglove_json_to_array
 
 # Pixel conversions ---------------------------------------------------------------------
 
@@ -73,12 +73,14 @@ def test_unknown_encoding_and_short_data_are_typed_errors() -> None:
 def test_compressed_png_jpeg_and_16_bit() -> None:
     img = frames(1)[0]
     ok, png = cv2.imencode(".png", img)
-    np.testing.assert_array_equal(compressed_to_array(png.tobytes(), "mono8; png compressed"), img)
+    np.testing.assert_array_equal(
+        decode_compressed_image(png.tobytes(), "mono8; png compressed")[0], img
+    )
     ok, png16 = cv2.imencode(".png", img.astype(np.uint16) * 256)
-    np.testing.assert_array_equal(compressed_to_array(png16.tobytes(), "png"), img)
+    np.testing.assert_array_equal(decode_compressed_image(png16.tobytes(), "png")[0], img)
     color = cv2.cvtColor(img, cv2.COLOR_GRAY2BGR)
     ok, jpg = cv2.imencode(".jpg", color, [cv2.IMWRITE_JPEG_QUALITY, 98])
-    got = compressed_to_array(jpg.tobytes(), "bgr8; jpeg compressed bgr8")
+    got = decode_compressed_image(jpg.tobytes(), "bgr8; jpeg compressed bgr8")[0]
     assert got.shape == (*SIZE_HW, 3)
     assert np.abs(got.astype(int) - color).mean() < 2.0
 
@@ -91,7 +93,7 @@ def test_compressed_png_jpeg_and_16_bit() -> None:
 ])  # fmt: skip
 def test_bad_compressed_images_have_reasons(data: bytes, fmt: str, reason: str) -> None:
     with pytest.raises(ImageDecodeError) as exc:
-        compressed_to_array(data, fmt)
+        decode_compressed_image(data, fmt)[0]
     assert exc.value.reason == reason
 
 

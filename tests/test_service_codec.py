@@ -192,9 +192,21 @@ def test_unsupported_raw_encoding():
 
 
 def test_unsupported_compressed_format():
-    with pytest.raises(CodecError, match="'webp' is not png or jpeg") as info:
-        decode_frame(compressed_payload(b"RIFF", "webp"))
+    with pytest.raises(CodecError, match="unsupported compressed format 'h264'") as info:
+        decode_frame(compressed_payload(b"\x00\x00\x00\x01", "h264"))
     assert info.value.code is ErrorCode.UNSUPPORTED_ENCODING
+
+
+@pytest.mark.parametrize(("ext", "fmt"), [(".webp", "webp"), (".jpg", "bgr8; jpeg compressed bgr8"),
+                                          (".png", "")])  # fmt: skip
+def test_the_wire_takes_every_compressed_format_a_recording_may_hold(ext, fmt):
+    """One compressed decoder: what `process` reads offline, the service reads too."""
+    img = np.dstack([GRAY, GRAY // 2, 255 - GRAY])
+    data = cv2.imencode(ext, img, [cv2.IMWRITE_WEBP_QUALITY, 101] if ext == ".webp" else [])[1]
+    frame = decode_frame(compressed_payload(data.tobytes(), fmt))
+    assert frame.image.shape == img.shape
+    if ext != ".jpg":  # lossless
+        np.testing.assert_array_equal(frame.image, img)
 
 
 @pytest.mark.parametrize(

@@ -23,6 +23,7 @@ from spherefast_service.codec import (
     RAW_SCHEMA,
     CodecError,
     ErrorCode,
+    decode_compressed_image,
     decode_frame,
     decode_raw_image,
     encode_compressed_frame,
@@ -30,7 +31,7 @@ from spherefast_service.codec import (
     split_frame,
     wrap_frame_message,
 )
-from spherefast_service.codec.frames import _decode_compressed, decode_image_message
+from spherefast_service.codec.frames import decode_image_message
 from spherefast_service.codec.protobuf_view import split_bytes_field
 
 RNG = np.random.default_rng(13)
@@ -57,7 +58,9 @@ def copying_decode(payload: bytes, max_pixels: int = 1 << 26) -> tuple:
         )
         encoding = msg.encoding
     else:
-        image, encoding = _decode_compressed(msg.format, memoryview(msg.data), max_pixels)
+        image, encoding = decode_compressed_image(
+            memoryview(msg.data), msg.format, max_pixels=max_pixels
+        )
     meta = (msg.frame_id, sequence, msg.timestamp.ToNanoseconds(), schema, encoding)
     return image.tobytes(), image.dtype, image.shape, meta, message
 

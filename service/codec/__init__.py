@@ -17,12 +17,12 @@ decode: :class:`ImageDecodeError`, which also carries a skip ``reason``). Raw pi
 every encoding go through the one decoder, :func:`decode_raw_image`.
 """
 
+from .compressed_image import compressed_format, compressed_size_wh, decode_compressed_image
 from .errors import CodecError, ErrorCode, ImageDecodeError, decode_error, encode_error
 from .frames import (
     COMPRESSED_SCHEMA,
     RAW_SCHEMA,
     Frame,
-    compressed_size_wh,
     decode_frame,
     decode_image_message,
     encode_compressed_frame,
@@ -51,7 +51,9 @@ __all__ = [
     "Frame",
     "ImageDecodeError",
     "KeypointsMessage",
+    "compressed_format",
     "compressed_size_wh",
+    "decode_compressed_image",
     "decode_error",
     "decode_frame",
     "decode_image_message",

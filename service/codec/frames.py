@@ -26,6 +26,7 @@ from foxglove_schemas_protobuf.CompressedImage_pb2 import CompressedImage
 from foxglove_schemas_protobuf.RawImage_pb2 import RawImage
 from google.protobuf.message import DecodeError
 
+from .compressed_image import decode_compressed_image
 from .errors import CodecError, ErrorCode, ImageDecodeError
 from .protobuf_view import split_bytes_field
 from .raw_image import (
@@ -49,7 +50,6 @@ _DATA_FIELD = {RAW_SCHEMA: 6, COMPRESSED_SCHEMA: 2}
 _MESSAGE_TYPE: dict[str, Any] = {RAW_SCHEMA: RawImage, COMPRESSED_SCHEMA: CompressedImage}
 
 _COMPRESSED_FORMATS = {"png": "png", "jpeg": "jpeg", "jpg": "jpeg"}
-_JPEG_SOF = {0xC0, 0xC1, 0xC2, 0xC3, 0xC5, 0xC6, 0xC7, 0xC9, 0xCA, 0xCB, 0xCD, 0xCE, 0xCF}
 
 
 @dataclass(frozen=True, eq=False)
@@ -301,7 +301,7 @@ def decode_image_message(
         )
         encoding = msg.encoding
     else:
-        image, encoding = _decode_compressed(msg.format, data, max_pixels)
+        image, encoding = decode_compressed_image(data, msg.format, max_pixels=max_pixels)
     return Frame(
         image=image,
         frame_id=msg.frame_id,
@@ -333,78 +333,3 @@ def _check_pixels(width: int, height: int, max_pixels: int) -> None:
         raise CodecError(
             ErrorCode.TOO_LARGE, f"image is {width}x{height}, more than {max_pixels} pixels"
         )
-
-
-def compressed_size_wh(data: bytes | memoryview, fmt: str) -> tuple[int, int]:
-    """Width and height from a PNG or JPEG header, without decoding the pixels.
-
-    Raises:
-        CodecError: ``bad_frame`` if the header is missing, truncated or of the other format.
-    """
-    if fmt == "png":
-        if data[:8] != b"\x89PNG\r\n\x1a\n" or data[12:16] != b"IHDR" or len(data) < 24:
-            raise CodecError(ErrorCode.BAD_FRAME, "format is png but the data has no PNG header")
-        _check_png_chunks(data)
-        return struct.unpack(">II", data[16:24])
-    if data[:2] != b"\xff\xd8":
-        raise CodecError(ErrorCode.BAD_FRAME, "format is jpeg but the data has no JPEG header")
-    i = 2
-    while i + 4 <= len(data):
-        if data[i] != 0xFF:
-            raise CodecError(ErrorCode.BAD_FRAME, f"JPEG marker expected at byte {i}")
-        marker = data[i + 1]
-        if marker == 0xFF:  # fill byte
-            i += 1
-            continue
-        if marker in _JPEG_SOF and i + 9 <= len(data):
-            height, width = struct.unpack(">HH", data[i + 5 : i + 9])
-            return width, height
-        if marker == 0xDA:
-            break
-        if 0xD0 <= marker <= 0xD8 or marker == 0x01:
-            i += 2
-            continue
-        i += 2 + struct.unpack(">H", data[i + 2 : i + 4])[0]
-    raise CodecError(ErrorCode.BAD_FRAME, "JPEG data has no frame header (SOF) before its scan")
-
-
-def _check_png_chunks(data: bytes | memoryview) -> None:
-    """Refuse a PNG whose chunk lengths run past its end.
-
-    OpenCV allocates a chunk's claimed length before reading it: a 128-byte PNG with a
-    chunk claiming 2^31 bytes made ``cv2.imdecode`` allocate 2 GiB (found by fuzzing).
-    """
-    i = 8
-    while i + 8 <= len(data):
-        length, kind = struct.unpack_from(">I4s", data, i)
-        if length > len(data) - i - 12:
-            raise CodecError(
-                ErrorCode.BAD_FRAME,
-                f"PNG chunk {kind!r} at byte {i} claims {length} bytes, "
-                f"{max(0, len(data) - i - 12)} follow",
-            )
-        if kind == b"IEND":
-            return
-        i += 12 + length
-
-
-def _decode_compressed(name: str, data: memoryview, max_pixels: int) -> tuple[np.ndarray, str]:
-    fmt = _COMPRESSED_FORMATS.get(name.lower())
-    if fmt is None:
-        raise CodecError(
-            ErrorCode.UNSUPPORTED_ENCODING, f"compressed format {name!r} is not png or jpeg"
-        )
-    width, height = compressed_size_wh(data, fmt)
-    _check_pixels(width, height, max_pixels)
-    image = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_UNCHANGED)
-    if image is None or image.shape[:2] != (height, width):
-        raise CodecError(ErrorCode.BAD_FRAME, f"{fmt} data of {width}x{height} does not decode")
-    if image.dtype == np.uint16:
-        image = (image >> 8).astype(np.uint8)
-    if image.dtype != np.uint8:
-        raise CodecError(ErrorCode.UNSUPPORTED_ENCODING, f"{fmt} pixels are {image.dtype}")
-    if image.ndim == 3 and image.shape[2] == 4:
-        image = cv2.cvtColor(image, cv2.COLOR_BGRA2BGR)
-    elif image.ndim == 3 and image.shape[2] == 1:
-        image = image[..., 0]
-    return np.ascontiguousarray(image), fmt
