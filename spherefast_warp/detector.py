@@ -140,15 +140,14 @@ class SphereFast:
         auto = isinstance(mask, str)
         if auto and mask != "auto":
             raise ParameterError(f'mask must be an [H, W] array, None or "auto", got {mask!r}')
-        if auto:
-            mask = None
+        table_mask = None if isinstance(mask, str) else mask
         self._stages: list[RingStage] = []
         for spec in config.ring_specs():
             table = (
                 lut
                 if lut is not None
                 else build_lut(
-                    model, ring=spec.ring, rc=spec.rc, k=spec.k, mask=mask, layout=spec.layout
+                    model, ring=spec.ring, rc=spec.rc, k=spec.k, mask=table_mask, layout=spec.layout
                 )
             )
             if not table.mask.any():

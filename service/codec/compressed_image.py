@@ -24,7 +24,7 @@ _FORMAT_WORDS = (("png", "png"), ("jpeg", "jpeg"), ("jpg", "jpeg"), ("webp", "we
 _JPEG_SOF = {0xC0, 0xC1, 0xC2, 0xC3, 0xC5, 0xC6, 0xC7, 0xC9, 0xCA, 0xCB, 0xCD, 0xCE, 0xCF}
 
 
-def compressed_format(fmt: str, data: bytes | memoryview) -> str:
+def compressed_format(fmt: str, data: bytes | bytearray | memoryview) -> str:
     """``"png"``, ``"jpeg"`` or ``"webp"`` from a message's format string (sniffed from
     the bytes when the string is empty).
 
@@ -91,7 +91,7 @@ def decode_compressed_image(
     return np.ascontiguousarray(image), kind
 
 
-def compressed_size_wh(data: bytes | memoryview, fmt: str) -> tuple[int, int]:
+def compressed_size_wh(data: bytes | bytearray | memoryview, fmt: str) -> tuple[int, int]:
     """Width and height from a PNG, JPEG or WebP header, without decoding the pixels.
 
     Raises:
@@ -126,7 +126,7 @@ def compressed_size_wh(data: bytes | memoryview, fmt: str) -> tuple[int, int]:
     raise CodecError(ErrorCode.BAD_FRAME, "JPEG data has no frame header (SOF) before its scan")
 
 
-def _check_png_chunks(data: bytes | memoryview) -> None:
+def _check_png_chunks(data: bytes | bytearray | memoryview) -> None:
     """Refuse a PNG whose chunk lengths run past its end.
 
     OpenCV allocates a chunk's claimed length before reading it: a 128-byte PNG with a
@@ -146,7 +146,7 @@ def _check_png_chunks(data: bytes | memoryview) -> None:
         i += 12 + length
 
 
-def _webp_size_wh(data: bytes | memoryview) -> tuple[int, int]:
+def _webp_size_wh(data: bytes | bytearray | memoryview) -> tuple[int, int]:
     """Width and height from a WebP file's first chunk (VP8, VP8L or VP8X)."""
     head = bytes(data[:30])
     if len(head) < 30 or head[:4] != b"RIFF" or head[8:12] != b"WEBP":
