@@ -140,7 +140,7 @@ def serve_args(
 ) -> list[str]:
     """Arguments of ``serve`` for ``calibs`` on loopback ``port``, then ``extra``."""
     args = ["--log-level", log_level, "serve", "--listen", endpoint(port)]
-    args += ["--multicast-scouting", "off", "--device", device]
+    args += ["--multicast-scouting", "off", "--device", device, "--no-auto-mask"]
     for cam, path in calibs.items():
         args += ["--camera", f"{cam}={path}"]
     return [*args, *extra]

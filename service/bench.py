@@ -203,6 +203,7 @@ def _start_service(cameras: dict[str, Path], port: int, router: int, device: str
         "off",
         "--request-queue",
         "64",
+        "--no-auto-mask",  # the bench compares with in-process SphereFast(model)
     ]
     for cam, calib in cameras.items():
         cmd += ["--camera", f"{cam}={calib}"]

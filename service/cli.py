@@ -88,6 +88,13 @@ def add_serve_arguments(p: argparse.ArgumentParser) -> None:
         p, title="detector (every camera; beats the config file's [detector] and cameras)"
     )
     p.add_argument("--mask", metavar="FILE", help="detection mask image for every camera")
+    p.add_argument(
+        "--auto-mask",
+        action=argparse.BooleanOptionalAction,
+        default=None,
+        help="without a mask file, fit each camera's valid region (image circle, blind "
+        "spot) to its frames [default: on]",
+    )
     s = p.add_argument_group("service")
     s.add_argument("--record", metavar="FILE", help="write keypoints to this MCAP file")
     s.add_argument(
@@ -97,6 +104,16 @@ def add_serve_arguments(p: argparse.ArgumentParser) -> None:
     s.add_argument("--request-queue", type=int, help="waiting requests per camera before busy")
     s.add_argument("--max-pixels", type=int)
     s.add_argument("--instance", help="name of this instance (default: Zenoh session id)")
+    s.add_argument(
+        "--record-profile",
+        choices=("foxglove", "ros2"),
+        help="MCAP channels of --record: Foxglove protobuf or a ROS 2 bag [default: foxglove]",
+    )
+    r = p.add_argument_group("ROS 2 over rmw_zenoh (docs/wire-format.md)")
+    r.add_argument("--ros-topic", metavar="NAME=TOPIC", type=_key_value, action="append",
+                   default=[], help="take camera NAME's frames from a ROS 2 image topic "
+                   "(repeatable); results go to TOPIC/keypoints and TOPIC/annotations")  # fmt: skip
+    r.add_argument("--ros-domain-id", type=int, help="ROS_DOMAIN_ID [default: $ROS_DOMAIN_ID or 0]")
 
 
 def config_from_args(args: argparse.Namespace) -> Any:
@@ -116,6 +133,8 @@ def config_from_args(args: argparse.Namespace) -> Any:
         "request_queue": args.request_queue,
         "max_pixels": args.max_pixels,
         "instance": args.instance,
+        "record_profile": args.record_profile,
+        "ros_domain_id": args.ros_domain_id,
         "zenoh.mode": args.mode,
         "zenoh.listen": args.listen,
         "zenoh.connect": args.connect,
@@ -123,9 +142,11 @@ def config_from_args(args: argparse.Namespace) -> Any:
         "zenoh.multicast_scouting": args.multicast_scouting,
         "zenoh.options": dict(args.zenoh_option) or None,
     }
-    given = {**DetectorConfig.args_given(args), "mask": args.mask}
+    given = {**DetectorConfig.args_given(args), "mask": args.mask, "auto_mask": args.auto_mask}
     overrides.update({f"detector.{name}": value for name, value in given.items()})
-    return load_config(args.config, cameras=args.camera, overrides=overrides)
+    return load_config(
+        args.config, cameras=args.camera, overrides=overrides, ros_topics=args.ros_topic
+    )
 
 
 def run_serve(args: argparse.Namespace) -> int:

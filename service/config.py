@@ -62,9 +62,9 @@ __all__ = [
 ]
 
 #: Keys of a ``[[cameras]]`` table besides the detector options.
-_CAMERA_KEYS = ("id", "calibration", "mask")
+_CAMERA_KEYS = ("id", "calibration", "mask", "auto_mask", "ros_topic")
 #: Keys of ``[detector]`` (and of the ``detector.*`` overrides): the options and a mask.
-_DETECTOR_TABLE_KEYS = (*OPTIONS, "mask")
+_DETECTOR_TABLE_KEYS = (*OPTIONS, "mask", "auto_mask")
 
 
 @dataclass(frozen=True)
@@ -76,12 +76,18 @@ class CameraConfig:
         calibration: a calibration file (:func:`spherefast_warp.camera.load` reads it).
         detector: the camera's detector options, every layer of the configuration applied.
         mask: optional image file, non-zero where detection is allowed.
+        auto_mask: without a mask file, fit the camera's valid region to its frames
+            (``SphereFast(mask="auto")``; default true).
+        ros_topic: a ROS 2 image topic (``/front/image_raw``) to take frames from over
+            rmw_zenoh; results go to ``<ros_topic>/keypoints`` and ``/annotations``.
     """
 
     id: str
     calibration: Path
     detector: DetectorConfig = field(default_factory=DetectorConfig)
     mask: Path | None = None
+    auto_mask: bool = True
+    ros_topic: str | None = None
 
 
 @dataclass(frozen=True)
@@ -111,6 +117,9 @@ class ServiceConfig:
     zenoh: ZenohSettings = field(default_factory=ZenohSettings)
     record: Path | None = None
     record_frames: bool = False
+    record_profile: str = "foxglove"
+    ros_domain_id: int = int(os.environ.get("ROS_DOMAIN_ID", "0") or 0)
+    ros_node_name: str = "spherefast"
     stream_queue: int = 2
     request_queue: int = 16
     max_pixels: int = 1 << 26
@@ -178,11 +187,23 @@ def _camera(
         if source.get("mask") is not None:
             mask = _path(source["mask"], folder, f"{where}: mask")
             break
+    auto_mask = True
+    for source in (flags, table, defaults):
+        if source.get("auto_mask") is not None:
+            auto_mask = _typed(source["auto_mask"], bool, f"{where}: auto_mask")
+            break
+    ros_topic = table.get("ros_topic")
+    if ros_topic is not None:
+        ros_topic = _typed(ros_topic, str, f"{where}: ros_topic")
+        if not ros_topic.startswith("/") or "//" in ros_topic or ros_topic.endswith("/"):
+            raise ConfigError(f"{where}: ros_topic must be a ROS 2 topic like /front/image_raw")
     return CameraConfig(
         id=cam_id,
         calibration=_path(table["calibration"], base, f"{where}: calibration"),
         detector=detector,
         mask=mask,
+        auto_mask=auto_mask,
+        ros_topic=ros_topic,
     )
 
 
@@ -191,6 +212,7 @@ def load_config(
     *,
     cameras: Iterable[tuple[str, str]] = (),
     overrides: Mapping[str, Any] | None = None,
+    ros_topics: Iterable[tuple[str, str]] = (),
 ) -> ServiceConfig:
     """Read ``path`` (TOML), apply command-line values, validate.
 
@@ -201,6 +223,8 @@ def load_config(
         overrides: flag values by dotted key (``"device"``, ``"zenoh.listen"``,
             ``"detector.threshold"``, ``"detector.mask"``, ...); None values are ignored.
             ``detector.*`` values beat every camera's table.
+        ros_topics: ``(id, ROS 2 topic)`` pairs from ``--ros-topic``: beat the camera's
+            ``ros_topic``.
 
     Raises:
         ConfigError: unreadable TOML, an unknown key, a wrong type or value, no camera,
@@ -243,6 +267,11 @@ def load_config(
             found[0]["calibration"] = calib
         else:
             cams.append({"id": cam_id, "calibration": str(Path(calib).resolve())})
+    for cam_id, topic in ros_topics:
+        found = [c for c in cams if c.get("id") == cam_id]
+        if not found:
+            raise ConfigError(f"--ros-topic {cam_id}={topic}: no camera {cam_id!r} is configured")
+        found[0]["ros_topic"] = topic
     return _validate(data, zt, dt, flags, cams, base)
 
 
@@ -298,6 +327,18 @@ def _validate(
         if not CAMERA_ID.match(inst):
             raise ConfigError(f"instance {inst!r} must match {CAMERA_ID.pattern}")
         updates["instance"] = inst
+    if data.get("record_profile") is not None:
+        profile = _typed(data["record_profile"], str, "record_profile")
+        if profile not in ("foxglove", "ros2"):
+            raise ConfigError(f"record_profile must be foxglove or ros2, got {profile!r}")
+        updates["record_profile"] = profile
+    if data.get("ros_domain_id") is not None:
+        domain = _typed(data["ros_domain_id"], int, "ros_domain_id")
+        if not 0 <= domain <= 232:
+            raise ConfigError(f"ros_domain_id must be in 0..232 (ROS 2's range), got {domain}")
+        updates["ros_domain_id"] = domain
+    if data.get("ros_node_name") is not None:
+        updates["ros_node_name"] = _typed(data["ros_node_name"], str, "ros_node_name")
     for key in ("stream_queue", "request_queue", "max_pixels", "max_frame_bytes"):
         if data.get(key) is not None:
             value = _typed(data[key], int, key)

@@ -51,9 +51,10 @@ import zenoh
 from spherefast_warp import __version__
 from spherefast_warp.errors import DeviceError
 
-from .codec import ErrorCode, encode_error
+from .codec import CodecError, ErrorCode, decode_keypoints, encode_error
 from .codec.frames import FRAME_VERSION
 from .codec.keypoints import KEYPOINTS_VERSION
+from .codec.messages import encode_annotations_cdr, encode_keypoints_cdr
 from .config import DEFAULT_LISTEN, CameraConfig, ServiceConfig
 from .keys import (
     camera_id_problem,
@@ -63,6 +64,7 @@ from .keys import (
     parse_camera_liveliness,
 )
 from .pipeline import CameraPipeline, Job
+from .ros2_zenoh import Ros2Node, Ros2ZenohError, frame_from_sample
 from .zenoh_config import MIN_RX_MESSAGE_BYTES, RX_MESSAGE_KEY
 
 log = logging.getLogger("spherefast.service")
@@ -98,7 +100,10 @@ def build_detector(cam: CameraConfig, device: str | None) -> Any:
     from spherefast_warp.masks import load_mask
 
     model = load(cam.calibration)
-    mask = None if cam.mask is None else load_mask(cam.mask, model.size_hw)
+    mask: Any = None if cam.mask is None else load_mask(cam.mask, model.size_hw)
+    if mask is None and cam.auto_mask:
+        mask = "auto"  # the valid region, fitted to the camera's frames (a black warm-up
+        # frame below adds nothing to its per-pixel maximum)
     det = SphereFast(model, cam.detector, mask=mask, device=device)
     # One detection now, so a device that fails on first use (driver, memory, kernel
     # load) fails the start, where the CPU fallback can still apply, not the first request.
@@ -140,6 +145,8 @@ class DetectionService:
         self._declared: list[Any] = []
         self._tokens: list[Any] = []
         self._publishers: dict[str, zenoh.Publisher] = {}
+        self._ros: Ros2Node | None = None
+        self._ros_publishers: dict[str, tuple[Any, Any]] = {}
         self.pipelines: dict[str, CameraPipeline] = {}
         self._control: queue.Queue[Any] = queue.Queue(maxsize=_CONTROL_QUEUE)
         self._record_q: queue.Queue[Any] = queue.Queue(maxsize=256)
@@ -187,7 +194,9 @@ class DetectionService:
 
                 _keep_previous(self.config.record)
                 self._recorder = KeypointRecorder(
-                    self.config.record, record_frames=self.config.record_frames
+                    self.config.record,
+                    record_frames=self.config.record_frames,
+                    profile=self.config.record_profile,
                 )
             rx_limit = max(MIN_RX_MESSAGE_BYTES, 2 * max(self.frame_limits.values()))
             self._session = zenoh.open(
@@ -274,6 +283,44 @@ class DetectionService:
                 s.declare_subscriber(key(cam_id, "image"), self._on_image(cam_id)),
                 s.declare_queryable(key(cam_id, "detect"), self._on_detect(cam_id), complete=True),
             ]
+        self._declare_ros2()
+
+    def _declare_ros2(self) -> None:
+        """Cameras with a ``ros_topic``: subscribe to it and publish results as ROS 2 topics
+        in rmw_zenoh's format (``<topic>/keypoints``, ``<topic>/annotations``)."""
+        from .msgs import ANNOTATIONS_TYPE, COMPRESSED_IMAGE_TYPE, IMAGE_TYPE, KEYPOINTS_TYPE
+
+        cams = [(c.id, c.ros_topic) for c in self.config.cameras if c.ros_topic]
+        if not cams:
+            return
+        assert self._session is not None, "ROS 2 topics are declared on an open session"
+        self._ros = Ros2Node(
+            self._session, self.config.ros_node_name, domain_id=self.config.ros_domain_id
+        )
+        for cam_id, topic in cams:
+            compressed = topic.endswith("/compressed")
+            self._ros.create_subscription(
+                topic,
+                COMPRESSED_IMAGE_TYPE if compressed else IMAGE_TYPE,
+                self._on_ros_image(cam_id),
+            )
+            self._ros_publishers[cam_id] = (
+                self._ros.create_publisher(f"{topic}/keypoints", KEYPOINTS_TYPE),
+                self._ros.create_publisher(f"{topic}/annotations", ANNOTATIONS_TYPE),
+            )
+
+    def _on_ros_image(self, cam_id: str) -> Callable[[zenoh.Sample], None]:
+        pipe = self.pipelines[cam_id]
+
+        def callback(sample: zenoh.Sample) -> None:
+            try:
+                frame = frame_from_sample(sample)
+            except (CodecError, Ros2ZenohError) as exc:
+                log.warning("camera %s: ROS 2 image on %s: %s", cam_id, sample.key_expr, exc)
+                return
+            pipe.submit_stream(Job("stream", frame))
+
+        return callback
 
     def _check_replicas(self) -> None:
         """Refuse to start if an older instance serves one of our cameras differently.
@@ -338,6 +385,8 @@ class DetectionService:
         if self._closed:
             return
         self._closed = True
+        if self._ros is not None:  # the ROS graph forgets the node and its topics first
+            _quietly(self._ros.close)
         for obj in [*self._tokens, *reversed(self._declared)]:  # tokens first: clients see us go
             _quietly(obj.undeclare)
         self._tokens.clear()
@@ -530,6 +579,11 @@ class DetectionService:
                 query.reply(key(camera, "detect"), payload)
         else:
             self._publishers[camera].put(payload)
+            if camera in self._ros_publishers:
+                msg = decode_keypoints(payload)
+                kp_pub, ann_pub = self._ros_publishers[camera]
+                kp_pub.publish(encode_keypoints_cdr(msg))
+                ann_pub.publish(encode_annotations_cdr(msg.xy, msg.stamp_ns))
         if self._recorder is not None:
             if self._record_error is not None:
                 self._unrecorded += 1
@@ -555,6 +609,9 @@ class DetectionService:
             "model": det.model.params(),
             "image_size_hw": list(pipe.size_hw),
             "detector": dict(det.settings),
+            "valid_region": None
+            if getattr(det, "valid_region", None) is None
+            else det.valid_region.describe(),
             "mask_sha256": self._mask_digests.get(cam_id),
             "stats": self._stats(cam_id),
             "limits": {

@@ -46,19 +46,19 @@ from spherefast_warp import DetectorConfig, SphereFast, SphereFastError
 from spherefast_warp.camera import load
 from spherefast_warp.masks import load_mask
 from spherefast_warp.overlay import draw_keypoints
+from spherefast_warp.region_tracker import ValidRegionTracker
+from spherefast_warp.valid_region import ring_reach_px
 
 from .codec import Frame
 from .codec.messages import keypoints_message
 from .mcap_input import (
     ImageMessage,
-    McapImageReader,
     McapInputError,
     ReadReport,
-    summary_image_topics,
 )
 from .progress import Progress
 from .recorder import KeypointRecorder, RecorderError
-from .rosbag2 import input_profile
+from .rosbag2 import BagReader, image_topics, input_profile
 
 EXIT_OK, EXIT_DAMAGED, EXIT_USAGE, EXIT_NOTHING, EXIT_INTERRUPTED = 0, 1, 2, 3, 130
 _END = object()
@@ -80,6 +80,7 @@ class ProcessOptions:
     detector: DetectorConfig = field(default_factory=DetectorConfig)
     device: str | None = None
     mask: str | None = None
+    auto_mask: bool = True
     copy_input: bool = False
     overlay: str | None = None
     queue_size: int = 8
@@ -266,7 +267,7 @@ def _announce_topics(opts: ProcessOptions, factory: Callable[[str], Any],
     Raises:
         ProcessError: a ``--topic`` the file's summary does not list.
     """
-    listed = summary_image_topics(opts.input)
+    listed = image_topics(opts.input)
     if listed is None:
         say(f"{opts.input} has no summary (unfinished or damaged); reading it front to back")
         return None
@@ -323,7 +324,7 @@ def run_process(
     """
     say = (lambda msg: print(msg, file=log)) if log is not None else (lambda msg: None)
     try:
-        reader = McapImageReader(opts.input, topics=opts.topics, include_raw=opts.copy_input)
+        reader = BagReader(opts.input, topics=opts.topics, include_raw=opts.copy_input)
     except McapInputError as exc:
         raise ProcessError(str(exc)) from exc
     _check_paths(opts)
@@ -358,6 +359,7 @@ def run_process(
                                 name="mcap-writer", daemon=True)  # fmt: skip
     start = time.perf_counter()
     frame_index: Counter = Counter()
+    regions: dict[str, Any] | None = {} if opts.mask is None and opts.auto_mask else None
     failure: BaseException | None = None
     old_term = _sigterm_as_interrupt()
     reader_t.start()
@@ -374,7 +376,7 @@ def run_process(
             if opts.copy_input:
                 q_out.put(("copy", msg.schema, msg.channel, msg.record))
             kps = _detect_one(msg, detector_factory, summary, frame_index, q_out,
-                              decode_s, queued_at)  # fmt: skip
+                              decode_s, queued_at, regions)  # fmt: skip
             if kps is not None and opts.overlay and summary.frames == 1 and msg.image is not None:
                 _write_overlay(opts.overlay, msg.image, kps)
             bar.update(summary.frames)
@@ -396,6 +398,9 @@ def run_process(
     failure = failure or (writer_errors[0] if writer_errors else None)
     if failure is None:
         try:
+            for topic, tracker in sorted((regions or {}).items()):
+                rec.add_metadata("spherefast.valid_region",
+                                 {"topic": topic, **tracker.region.describe()})  # fmt: skip
             rec.add_metadata("spherefast.run", {
                 "frames": summary.frames, "keypoints": summary.keypoints,
                 "skipped": dict(summary.skipped), "input_complete": reader.report.complete,
@@ -444,8 +449,12 @@ def _os_reason(exc: BaseException) -> str:
 
 def _detect_one(msg: ImageMessage, factory: Callable[[str], Any], summary: ProcessSummary,
                 frame_index: Counter, q_out: queue.Queue, decode_s: float,
-                queued_at: float) -> Any:  # fmt: skip
-    """Detect in one frame and queue its outputs; returns the keypoints, or None if skipped."""
+                queued_at: float, regions: dict[str, Any] | None) -> Any:  # fmt: skip
+    """Detect in one frame and queue its outputs; returns the keypoints, or None if skipped.
+
+    ``regions`` (without ``--mask``, unless ``--no-auto-mask``): one valid-region tracker
+    per topic, fitted to that topic's frames as they come (the same detector may serve
+    several topics of one calibration)."""
     if msg.skip_reason is not None:
         summary.skipped[msg.skip_reason] += 1
         return None
@@ -457,9 +466,17 @@ def _detect_one(msg: ImageMessage, factory: Callable[[str], Any], summary: Proce
     if tuple(msg.image.shape[:2]) != tuple(det.model.size_hw):
         summary.skipped["size-mismatch"] += 1
         return None
+    mask = None
+    if regions is not None:
+        tracker = regions.get(msg.topic)
+        if tracker is None:
+            reach = ring_reach_px(det.lut)
+            tracker = regions[msg.topic] = ValidRegionTracker(det.model, ring_radius_px=reach)
+        tracker.update(msg.image)
+        mask = tracker.region.mask
     t0 = time.perf_counter()
     try:
-        kps = det.detect(msg.image)
+        kps = det.detect(msg.image, mask=mask)
     except SphereFastError:
         summary.skipped["detector-error"] += 1
         return None
@@ -539,6 +556,9 @@ def add_process_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--device", default=None, help="Warp device: cpu, cuda:0 (default: auto)")
     p.add_argument("--mask", metavar="PNG",
                    help="detection mask image, non-zero = detect (the image circle)")  # fmt: skip
+    p.add_argument("--auto-mask", action=argparse.BooleanOptionalAction, default=True,
+                   help="without --mask, fit each topic's valid region (image circle, blind "
+                   "spot) to its frames [default: on]")  # fmt: skip
     p.add_argument(
         "--copy-input",
         action="store_true",
@@ -556,7 +576,8 @@ def process_main(args: argparse.Namespace) -> int:
         opts = ProcessOptions(input=args.input, output=args.output,
                               calib=parse_calib(args.calib), topics=args.topics,
                               detector=DetectorConfig.from_args(args), device=args.device,
-                              mask=args.mask, copy_input=args.copy_input,
+                              mask=args.mask, auto_mask=args.auto_mask,
+                              copy_input=args.copy_input,
                               overlay=args.overlay)  # fmt: skip
         summary = run_process(opts, log=log)
     except (ProcessError, RecorderError, SphereFastError) as exc:

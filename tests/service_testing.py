@@ -35,8 +35,14 @@ SIZE_HW = DEMO_CAMERAS_HW["front"]
 
 
 def service_config(calibs: dict[str, Path], port: int, **overrides: Any):
-    """A CPU config for ``calibs`` listening on ``port``, multicast scouting off."""
-    base = {"zenoh.listen": [endpoint(port)], "zenoh.multicast_scouting": False, "device": "cpu"}
+    """A CPU config for ``calibs`` listening on ``port``, multicast scouting off; no
+    automatic valid region (the tests compare with ``SphereFast(model)`` in process)."""
+    base = {
+        "zenoh.listen": [endpoint(port)],
+        "zenoh.multicast_scouting": False,
+        "device": "cpu",
+        "detector.auto_mask": False,
+    }
     return load_config(
         cameras=[(k, str(v)) for k, v in calibs.items()], overrides={**base, **overrides}
     )

@@ -298,3 +298,24 @@ def test_bundled_recordings(tmp_path: Path, name: str) -> None:
     summary = run_process(opts, log=None)
     assert summary.exit_code == EXIT_OK and summary.frames in (30, 60)
     assert summary.keypoints / summary.frames > 50
+
+
+def test_without_a_mask_each_topic_gets_its_valid_region_recorded(tmp_path):
+    """Issue 16: the automatic valid region is on by default, per topic, and recorded."""
+    from mcap.reader import make_reader
+
+    from spherefast_service.process import ProcessOptions, run_process
+
+    repo = Path(__file__).resolve().parents[1]
+    out = tmp_path / "out.mcap"
+    opts = ProcessOptions(input=str(repo / "recordings" / "fisheye_ros2.mcap"), output=str(out),
+                          calib={None: str(repo / "recordings" / "fisheye_ros2_calib.txt")})  # fmt: skip
+    summary = run_process(opts)
+    assert summary.exit_code == 0 and summary.frames > 0
+    with open(out, "rb") as f:
+        regions = [m for m in make_reader(f).iter_metadata() if m.name == "spherefast.valid_region"]
+    topics = {m.metadata["topic"] for m in regions}
+    assert topics == {"/front/image_raw", "/rear/image_raw/compressed"}
+    for m in regions:
+        assert m.metadata["source"] in ("frames", "calibration")
+        assert 0.0 < float(m.metadata["mask_fraction"]) < 1.0

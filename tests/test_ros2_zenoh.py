@@ -344,3 +344,42 @@ def test_rmw_zenoh_publisher_gets_keypoints_and_annotations(network, store) -> N
             np.testing.assert_allclose([(p.x, p.y) for p in ann.points[0].points], ref.xy + 0.5)
     for s in subs:
         s.undeclare()
+
+
+def test_serve_takes_a_ros2_image_topic_and_answers_on_rmw_zenoh_keys(tmp_path, store) -> None:
+    """`serve --ros-topic front=/front/image_raw`: a ROS 2 node on rmw_zenoh gets keypoints."""
+    from service_testing import noise_image, write_calibrations
+
+    from spherefast_service.config import load_config
+    from spherefast_service.node import DetectionService
+    from spherefast_warp.camera import load as load_camera
+
+    calibs = write_calibrations(tmp_path)
+    model = load_camera(calibs["front"])
+    port = free_port()
+    flags = {"zenoh.listen": [endpoint(port)], "zenoh.multicast_scouting": False,
+             "device": "cpu", "detector.auto_mask": False}  # fmt: skip
+    config = load_config(cameras=[("front", str(calibs["front"]))], overrides=flags,
+                         ros_topics=[("front", "/front/image_raw")])  # fmt: skip
+    assert config.cameras[0].ros_topic == "/front/image_raw"
+    img = noise_image(model.size_hw, 3)
+    with DetectionService(config):
+        conf = zenoh.Config()
+        conf.insert_json5("mode", '"peer"')
+        conf.insert_json5("connect/endpoints", json.dumps([endpoint(port)]))
+        conf.insert_json5("scouting/multicast/enabled", "false")
+        with zenoh.open(conf) as ros_session:
+            ros = _RosNode(ros_session, store)
+            got: queue.Queue = queue.Queue()
+            sub = ros_session.declare_subscriber(
+                ros.key("/front/image_raw/keypoints", KEYPOINTS_TYPE), got.put
+            )
+            pub = ros.publisher("/front/image_raw", "sensor_msgs/msg/Image")
+            _wait_matched(pub)
+            ros.put(pub, _ros_image(store, img, 4321), seq=1)
+            kp = store.deserialize_cdr(got.get(timeout=TIMEOUT).payload.to_bytes(), KEYPOINTS_TYPE)
+            sub.undeclare()
+    ref = SphereFast(model, device="cpu").detect(img)
+    assert len(ref) > 0
+    np.testing.assert_array_equal(kp.positions.reshape(-1, 2), ref.xy)
+    assert kp.header.stamp.nanosec == 4321

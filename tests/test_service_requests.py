@@ -390,3 +390,16 @@ def test_every_malformed_camera_query_gets_an_error_reply(running, selector, cod
     errors = [decode_error(r.err.payload.to_bytes()) for r in replies if r.err is not None]
     assert len(replies) == 1 and errors[0][0] == code, replies
     assert re.search(match, errors[0][1]), errors
+
+
+def test_cameras_without_a_mask_file_get_the_automatic_valid_region(tmp_path):
+    """On by default (issue 16): `info` says which region the camera's detector uses."""
+    calibs = write_calibrations(tmp_path)
+    port = free_port()
+    config = service_config(calibs, port, **{"detector.auto_mask": None})
+    with DetectionService(config):
+        with client(port) as c:
+            c.detect("front", noise_image(SIZE_HW, 1))
+            region = c.info("front")["valid_region"]
+    assert region["source"] in ("frames", "calibration")
+    assert 0 < region["mask_fraction"] <= 1
