@@ -110,9 +110,15 @@ def add_serve_arguments(p: argparse.ArgumentParser) -> None:
         help="MCAP channels of --record: Foxglove protobuf or a ROS 2 bag [default: foxglove]",
     )
     r = p.add_argument_group("ROS 2 over rmw_zenoh (docs/wire-format.md)")
-    r.add_argument("--ros-topic", metavar="NAME=TOPIC", type=_key_value, action="append",
-                   default=[], help="take camera NAME's frames from a ROS 2 image topic "
-                   "(repeatable); results go to TOPIC/keypoints and TOPIC/annotations")  # fmt: skip
+    r.add_argument(
+        "--ros-topic",
+        metavar="NAME=TOPIC",
+        type=_key_value,
+        action="append",
+        default=[],
+        help="take camera NAME's frames from a ROS 2 image topic "
+        "(repeatable); results go to TOPIC/keypoints and TOPIC/annotations",
+    )
     r.add_argument("--ros-domain-id", type=int, help="ROS_DOMAIN_ID [default: $ROS_DOMAIN_ID or 0]")
 
 

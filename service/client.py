@@ -82,8 +82,9 @@ class Backoff:
         [0.0084, 0.0152, 0.0168, 0.0207]
     """
 
-    def __init__(self, base: float = 0.01, cap: float = 0.5,
-                 rng: random.Random | None = None) -> None:  # fmt: skip
+    def __init__(
+        self, base: float = 0.01, cap: float = 0.5, rng: random.Random | None = None
+    ) -> None:
         self.base, self.cap = base, cap
         self.attempts = 0
         self._rng = rng or random.Random()
@@ -254,8 +255,11 @@ class DetectorClient:
             self._seen_service.set()
             return
         nodes = len(self._session.info.peers_zid()) + len(self._session.info.routers_zid())
-        where = (f"connected to {nodes} Zenoh node(s), none of them a spherefast service"
-                 if nodes else "nothing answers there")  # fmt: skip
+        where = (
+            f"connected to {nodes} Zenoh node(s), none of them a spherefast service"
+            if nodes
+            else "nothing answers there"
+        )
         raise ServiceUnreachableError(
             f"no spherefast service is reachable on {self._where()}: {where} (no liveliness "
             f"token {liveliness_key('*')} within {wait:g} s)"
@@ -276,8 +280,10 @@ class DetectorClient:
             remaining = deadline - time.monotonic()
             if remaining <= 0:
                 if isinstance(last, BusyError):
-                    raise BusyError(f"{last.message} (still busy after {backoff.attempts + 1} "
-                                    f"tries over {timeout:g} s)")  # fmt: skip
+                    raise BusyError(
+                        f"{last.message} (still busy after {backoff.attempts + 1} "
+                        f"tries over {timeout:g} s)"
+                    )
                 said = f"; the last reply was {last}" if last is not None else ""
                 raise DetectTimeoutError(f"no service answered {what} within {timeout:g} s{said}")
             with self._seq_lock:
@@ -318,8 +324,10 @@ class DetectorClient:
                 return  # the request itself says what is wrong
         limit = self._limits[camera]
         if limit is not None and len(payload) > limit:
-            raise TooLargeError(f"frame payload is {len(payload)} bytes, more than the {limit} "
-                                f"camera {camera!r} accepts (not sent)")  # fmt: skip
+            raise TooLargeError(
+                f"frame payload is {len(payload)} bytes, more than the {limit} "
+                f"camera {camera!r} accepts (not sent)"
+            )
 
     def _next_sequence(self) -> int:
         with self._seq_lock:
@@ -339,8 +347,9 @@ class DetectorClient:
         stamp = time.time_ns() if stamp_ns is None else int(stamp_ns)
         if fmt == "raw":
             return encode_raw_frame(image, frame_id=frame_id, sequence=seq, stamp_ns=stamp), seq
-        return encode_compressed_frame(image, fmt, frame_id=frame_id, sequence=seq,
-                                       stamp_ns=stamp), seq  # fmt: skip
+        return encode_compressed_frame(
+            image, fmt, frame_id=frame_id, sequence=seq, stamp_ns=stamp
+        ), seq
 
     def detect(
         self,

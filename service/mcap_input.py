@@ -91,8 +91,17 @@ _CORRUPT = (
     EOFError,
     OverflowError,  # a length of 2^64 - 1 handed to BytesIO.read
 )
-_DECODE_ERRORS = (McapError, DecodeError, struct.error, ValueError, IndexError, TypeError,
-                  AttributeError, UnicodeDecodeError, KeyError)  # fmt: skip
+_DECODE_ERRORS = (
+    McapError,
+    DecodeError,
+    struct.error,
+    ValueError,
+    IndexError,
+    TypeError,
+    AttributeError,
+    UnicodeDecodeError,
+    KeyError,
+)
 
 # image, stamp_ns, frame_id, (format, bytes) of a compressed image or None
 Decoded = tuple[np.ndarray, int, str, "tuple[str, bytes] | None"]
@@ -195,8 +204,10 @@ class ReadReport:
         if not self.complete:
             parts.append(f"input ends early at byte {self.stopped_at} ({self.error})")
         if self.skipped_chunks:
-            parts.append(f"{len(self.skipped_chunks)} damaged chunk(s) skipped: "
-                         + "; ".join(self.skipped_chunks[:3]))  # fmt: skip
+            parts.append(
+                f"{len(self.skipped_chunks)} damaged chunk(s) skipped: "
+                + "; ".join(self.skipped_chunks[:3])
+            )
         return ", ".join(parts) + f"; {self.messages} messages recovered"
 
 
@@ -289,8 +300,11 @@ class McapImageReader:
         with open(self.path, "rb") as fh:
             # No record can be longer than the file: a corrupt length stops reading at
             # once instead of attempting a huge allocation.
-            stream = StreamReader(cast(IO[bytes], _ClampedReads(fh, self._size)), emit_chunks=True,
-                                  record_size_limit=self._size)  # fmt: skip
+            stream = StreamReader(
+                cast(IO[bytes], _ClampedReads(fh, self._size)),
+                emit_chunks=True,
+                record_size_limit=self._size,
+            )
             records = stream.records
             while True:
                 offset = fh.tell()
@@ -328,8 +342,9 @@ class McapImageReader:
             data = _decompress(chunk, self.max_chunk_bytes)
             crc = zlib.crc32(data)
             if chunk.uncompressed_crc not in (0, crc):
-                raise _DamagedChunk(f"CRC mismatch (0x{crc:08x}, the chunk says "
-                                    f"0x{chunk.uncompressed_crc:08x})")  # fmt: skip
+                raise _DamagedChunk(
+                    f"CRC mismatch (0x{crc:08x}, the chunk says 0x{chunk.uncompressed_crc:08x})"
+                )
             return list(_records_in(data))
         except (_DamagedChunk, *_CORRUPT) as exc:
             kept = self._keep_definitions(chunk)
@@ -345,8 +360,7 @@ class McapImageReader:
         """
         kept = 0
         try:
-            data = _decompress(chunk, min(self.max_chunk_bytes, _DEFINITIONS_PREFIX),
-                               prefix=True)  # fmt: skip
+            data = _decompress(chunk, min(self.max_chunk_bytes, _DEFINITIONS_PREFIX), prefix=True)
             for rec in _records_in(data):
                 if isinstance(rec, (Schema, Channel)):
                     table: dict[int, Any] = (
@@ -383,11 +397,27 @@ class McapImageReader:
                 yield RawMessage(schema, channel, rec)
 
     def _decode(self, schema: Schema | None, channel: Channel, rec: Message) -> ImageMessage:
-        def result(image: np.ndarray | None, stamp: int, frame_id: str, reason: str | None,
-                   detail: str = "", compressed: tuple[str, bytes] | None = None
-                   ) -> ImageMessage:  # fmt: skip
-            return ImageMessage(channel.topic, rec.log_time, image, stamp, frame_id, reason,
-                                detail, schema, channel, rec, compressed)  # fmt: skip
+        def result(
+            image: np.ndarray | None,
+            stamp: int,
+            frame_id: str,
+            reason: str | None,
+            detail: str = "",
+            compressed: tuple[str, bytes] | None = None,
+        ) -> ImageMessage:
+            return ImageMessage(
+                channel.topic,
+                rec.log_time,
+                image,
+                stamp,
+                frame_id,
+                reason,
+                detail,
+                schema,
+                channel,
+                rec,
+                compressed,
+            )
 
         if channel.id not in self._decoders:
             try:
@@ -396,8 +426,13 @@ class McapImageReader:
                 self._decoders[channel.id] = None
         decoder = self._decoders[channel.id]
         if decoder is None:
-            return result(None, rec.log_time, "", "unsupported-schema",
-                          f"cannot parse schema {schema.name if schema else '?'}")  # fmt: skip
+            return result(
+                None,
+                rec.log_time,
+                "",
+                "unsupported-schema",
+                f"cannot parse schema {schema.name if schema else '?'}",
+            )
         try:
             image, stamp, frame_id, compressed = decoder(rec.data)
         except ImageDecodeError as exc:
@@ -431,8 +466,9 @@ def _decompress(chunk: Chunk, limit: int, *, prefix: bool = False) -> bytes:
     """
     claimed = chunk.uncompressed_size
     if claimed > limit and not prefix:
-        raise _DamagedChunk(f"chunk claims {claimed} bytes uncompressed, over the "
-                            f"{limit}-byte limit")  # fmt: skip
+        raise _DamagedChunk(
+            f"chunk claims {claimed} bytes uncompressed, over the {limit}-byte limit"
+        )
     want = limit if prefix else claimed + 1  # one byte more shows a chunk that lies
     if chunk.compression == "":
         data = chunk.data[:want]
@@ -515,8 +551,9 @@ def _fgros_stamp(msg: Any) -> int:
 def _ros2_fg_raw(cdr: Callable[[bytes], Any]) -> Callable[[bytes], Decoded]:
     def decode(data: bytes) -> Decoded:
         m = cdr(data)
-        img = decode_raw_image(m.data, width=m.width, height=m.height, encoding=m.encoding,
-                               step=m.step)  # fmt: skip
+        img = decode_raw_image(
+            m.data, width=m.width, height=m.height, encoding=m.encoding, step=m.step
+        )
         return img, _fgros_stamp(m), m.frame_id, None
 
     return decode
@@ -537,8 +574,7 @@ def _pb_stamp(msg: Any) -> int:
 
 def _pb_raw(data: bytes) -> Decoded:
     m = PbRawImage.FromString(data)
-    img = decode_raw_image(m.data, width=m.width, height=m.height, encoding=m.encoding,
-                           step=m.step)  # fmt: skip
+    img = decode_raw_image(m.data, width=m.width, height=m.height, encoding=m.encoding, step=m.step)
     return img, _pb_stamp(m), m.frame_id, None
 
 

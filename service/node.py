@@ -448,9 +448,12 @@ class DetectionService:
                 return
             if len(payload) > limit:
                 self._count_oversize(cam_id, len(payload), limit)
-                self._to_control(query, ErrorCode.TOO_LARGE,
-                                 f"frame payload is {len(payload)} bytes, more than the "
-                                 f"{limit} camera {cam_id!r} accepts")  # fmt: skip
+                self._to_control(
+                    query,
+                    ErrorCode.TOO_LARGE,
+                    f"frame payload is {len(payload)} bytes, more than the "
+                    f"{limit} camera {cam_id!r} accepts",
+                )
                 return
             # zenoh-python's stub types Parameters.__iter__ as returning a list; it iterates pairs.
             params = dict(cast("Iterable[tuple[str, str]]", query.parameters))
@@ -492,13 +495,14 @@ class DetectionService:
             elif (problem := camera_id_problem(name)) is not None:
                 code, text = ErrorCode.BAD_REQUEST, f"camera name {name!r} {problem}"
             elif was is not None:
-                code, text = (ErrorCode.SHUTTING_DOWN,
-                              f"camera {name!r} is not served now: instance {was!r} served it "
-                              "and has gone (stopping or restarting); retry")  # fmt: skip
+                code, text = (
+                    ErrorCode.SHUTTING_DOWN,
+                    f"camera {name!r} is not served now: instance {was!r} served it "
+                    "and has gone (stopping or restarting); retry",
+                )
             else:
                 code = ErrorCode.UNKNOWN_CAMERA
-                text = (f"no camera {name!r} on this network (announced: "
-                        f"{sorted(known) or 'none'})")  # fmt: skip
+                text = f"no camera {name!r} on this network (announced: {sorted(known) or 'none'})"
             self.unserved[name] += 1
             self._to_control(query, code, text)
 
@@ -524,17 +528,26 @@ class DetectionService:
             # (the control thread is behind by _CONTROL_QUEUE replies).
             try:
                 with query:
-                    query.reply_err(encode_error(
-                        ErrorCode.BUSY, f"the service is behind ({_CONTROL_QUEUE} replies "
-                        "waiting); retry later"))  # fmt: skip
+                    query.reply_err(
+                        encode_error(
+                            ErrorCode.BUSY,
+                            f"the service is behind ({_CONTROL_QUEUE} replies "
+                            "waiting); retry later",
+                        )
+                    )
             except Exception as exc:  # the querier may be gone
                 log.debug("busy reply to %s failed: %s", query.key_expr, exc)
 
     def _count_oversize(self, cam_id: str, size: int, limit: int) -> None:
         self._oversize[cam_id] += 1
         if self._oversize[cam_id] in (1, 10, 100) or self._oversize[cam_id] % 1000 == 0:
-            log.warning("camera %s: refused a %d-byte frame (limit %d; %d so far)",
-                        cam_id, size, limit, self._oversize[cam_id])  # fmt: skip
+            log.warning(
+                "camera %s: refused a %d-byte frame (limit %d; %d so far)",
+                cam_id,
+                size,
+                limit,
+                self._oversize[cam_id],
+            )
 
     # Worker-side ----------------------------------------------------------------------
 
@@ -561,16 +574,23 @@ class DetectionService:
             except OSError as exc:  # a full disk: say it once, stop writing, keep serving
                 self._record_error = exc
                 self._unrecorded += 1
-                log.error("recording to %s failed: %s; recording stopped (the file keeps the "
-                          "frames up to its last flush), detection goes on",
-                          self.config.record or "the recorder", exc.strerror or exc)  # fmt: skip
+                log.error(
+                    "recording to %s failed: %s; recording stopped (the file keeps the "
+                    "frames up to its last flush), detection goes on",
+                    self.config.record or "the recorder",
+                    exc.strerror or exc,
+                )
             except Exception as exc:  # one frame's problem: logged at most every 10 s
                 self._unrecorded += 1
                 now = time.monotonic()
                 if now - self._last_record_log >= 10.0:
                     self._last_record_log = now
-                    log.error("recording a frame failed (%d not recorded so far): %s: %s",
-                              self._unrecorded, type(exc).__name__, exc)  # fmt: skip
+                    log.error(
+                        "recording a frame failed (%d not recorded so far): %s: %s",
+                        self._unrecorded,
+                        type(exc).__name__,
+                        exc,
+                    )
 
     def deliver(self, camera: str, job: Job, payload: bytes) -> None:
         """Pipeline sink: reply or publish the keypoints, then queue them for recording."""

@@ -103,8 +103,10 @@ class ProcessSummary:
         """Human-readable summary lines."""
         fps = self.frames / self.elapsed_s if self.elapsed_s > 0 else 0.0
         per = self.keypoints / self.frames if self.frames else 0.0
-        out = [f"{self.frames} frames in {self.elapsed_s:.2f} s ({fps:.1f} fps), "
-               f"{per:.0f} keypoints per frame"]  # fmt: skip
+        out = [
+            f"{self.frames} frames in {self.elapsed_s:.2f} s ({fps:.1f} fps), "
+            f"{per:.0f} keypoints per frame"
+        ]
         for topic in sorted(set(self.per_topic) | set(self.read.topics_found)):
             schema = self.read.topics_found.get(topic, "")
             out.append(f"  {topic} ({schema}): {self.per_topic[topic]} frames")
@@ -155,8 +157,9 @@ def _check_paths(opts: ProcessOptions) -> None:
             if _same_file(out, path):
                 raise ProcessError(f"{flag} {out} is {what} ({path}); it would be overwritten")
     if opts.overlay and not cv2.haveImageWriter(opts.overlay):
-        raise ProcessError(f"--overlay {opts.overlay}: OpenCV cannot write that image format "
-                           "(use .png or .jpg)")  # fmt: skip
+        raise ProcessError(
+            f"--overlay {opts.overlay}: OpenCV cannot write that image format (use .png or .jpg)"
+        )
 
 
 def _same_file(a: str, b: str) -> bool:
@@ -229,8 +232,9 @@ def _put(q: queue.Queue, item: Any, stop: threading.Event) -> bool:
     return False
 
 
-def _reader(source: Iterator[Any], q: queue.Queue, stop: threading.Event,
-            errors: list[BaseException]) -> None:  # fmt: skip
+def _reader(
+    source: Iterator[Any], q: queue.Queue, stop: threading.Event, errors: list[BaseException]
+) -> None:
     try:
         t0 = time.perf_counter()
         for item in source:
@@ -260,8 +264,9 @@ def _writer(rec: Any, q: queue.Queue, errors: list[BaseException]) -> None:
             errors.append(exc)
 
 
-def _announce_topics(opts: ProcessOptions, factory: Callable[[str], Any],
-                     say: Callable[[str], None]) -> int | None:  # fmt: skip
+def _announce_topics(
+    opts: ProcessOptions, factory: Callable[[str], Any], say: Callable[[str], None]
+) -> int | None:
     """Say which image topics the summary lists; return the frame total (None: unknown).
 
     Raises:
@@ -275,8 +280,9 @@ def _announce_topics(opts: ProcessOptions, factory: Callable[[str], Any],
     missing = sorted(set(opts.topics or []) - {t.topic for t in listed})
     if missing:
         have = ", ".join(t.topic for t in listed) or "none"
-        raise ProcessError(f"topic(s) {', '.join(missing)} not in {opts.input} "
-                           f"(image topics: {have})")  # fmt: skip
+        raise ProcessError(
+            f"topic(s) {', '.join(missing)} not in {opts.input} (image topics: {have})"
+        )
     for t in chosen:
         cal = "" if factory(t.topic) else "  [no calibration: frames skipped]"
         say(f"found image topic {t.topic} ({t.schema_name}, {t.message_count} msgs){cal}")
@@ -285,16 +291,23 @@ def _announce_topics(opts: ProcessOptions, factory: Callable[[str], Any],
     return sum(t.message_count or 0 for t in chosen)
 
 
-def _add_setup_metadata(rec: KeypointRecorder, opts: ProcessOptions,
-                        by_file: dict[str, SphereFast]) -> None:  # fmt: skip
+def _add_setup_metadata(
+    rec: KeypointRecorder, opts: ProcessOptions, by_file: dict[str, SphereFast]
+) -> None:
     """Calibrations (file text and model) and detector settings as MCAP metadata."""
     for topic, path in sorted(opts.calib.items(), key=lambda kv: kv[0] or ""):
         det = by_file.get(path)
         with open(path, encoding="utf-8") as fh:
             text = fh.read()
-        rec.add_metadata("spherefast.calibration", {
-            "topic": topic or "*", "file": os.path.basename(path), "calib_results.txt": text,
-            "model": det.model.params() if det else {}})  # fmt: skip
+        rec.add_metadata(
+            "spherefast.calibration",
+            {
+                "topic": topic or "*",
+                "file": os.path.basename(path),
+                "calib_results.txt": text,
+                "model": det.model.params() if det else {},
+            },
+        )
     settings = next(iter(by_file.values())).settings if by_file else {}
     rec.add_metadata("spherefast.detector", {**settings, "input": os.path.basename(opts.input)})
 
@@ -347,16 +360,19 @@ def run_process(
         _add_setup_metadata(rec, opts, by_file)
     except (RecorderError, OSError) as exc:
         _discard(rec)
-        raise ProcessError(f"cannot write {opts.output}: {_os_reason(exc)}; "
-                           f"{_remove(partial)}") from exc  # fmt: skip
+        raise ProcessError(
+            f"cannot write {opts.output}: {_os_reason(exc)}; {_remove(partial)}"
+        ) from exc
     if progress is None:
         progress = log is not None and log.isatty()
     bar = Progress(total, log or sys.stderr, bool(progress) and log is not None)
-    reader_t = threading.Thread(target=_reader, args=(iter(reader), q_in, stop, errors),
-                                name="mcap-reader", daemon=True)  # fmt: skip
+    reader_t = threading.Thread(
+        target=_reader, args=(iter(reader), q_in, stop, errors), name="mcap-reader", daemon=True
+    )
     writer_errors: list[BaseException] = []
-    writer_t = threading.Thread(target=_writer, args=(rec, q_out, writer_errors),
-                                name="mcap-writer", daemon=True)  # fmt: skip
+    writer_t = threading.Thread(
+        target=_writer, args=(rec, q_out, writer_errors), name="mcap-writer", daemon=True
+    )
     start = time.perf_counter()
     frame_index: Counter = Counter()
     regions: dict[str, Any] | None = {} if opts.mask is None and opts.auto_mask else None
@@ -375,8 +391,9 @@ def run_process(
                 continue
             if opts.copy_input:
                 q_out.put(("copy", msg.schema, msg.channel, msg.record))
-            kps = _detect_one(msg, detector_factory, summary, frame_index, q_out,
-                              decode_s, queued_at, regions)  # fmt: skip
+            kps = _detect_one(
+                msg, detector_factory, summary, frame_index, q_out, decode_s, queued_at, regions
+            )
             if kps is not None and opts.overlay and summary.frames == 1 and msg.image is not None:
                 _write_overlay(opts.overlay, msg.image, kps)
             bar.update(summary.frames)
@@ -399,13 +416,20 @@ def run_process(
     if failure is None:
         try:
             for topic, tracker in sorted((regions or {}).items()):
-                rec.add_metadata("spherefast.valid_region",
-                                 {"topic": topic, **tracker.region.describe()})  # fmt: skip
-            rec.add_metadata("spherefast.run", {
-                "frames": summary.frames, "keypoints": summary.keypoints,
-                "skipped": dict(summary.skipped), "input_complete": reader.report.complete,
-                "damaged_chunks": len(reader.report.skipped_chunks),
-                "interrupted": summary.interrupted})  # fmt: skip
+                rec.add_metadata(
+                    "spherefast.valid_region", {"topic": topic, **tracker.region.describe()}
+                )
+            rec.add_metadata(
+                "spherefast.run",
+                {
+                    "frames": summary.frames,
+                    "keypoints": summary.keypoints,
+                    "skipped": dict(summary.skipped),
+                    "input_complete": reader.report.complete,
+                    "damaged_chunks": len(reader.report.skipped_chunks),
+                    "interrupted": summary.interrupted,
+                },
+            )
             rec.close()
             os.replace(partial, opts.output)
         except (RecorderError, OSError) as exc:
@@ -416,8 +440,10 @@ def run_process(
         if isinstance(failure, ProcessError):
             raise ProcessError(f"{failure}; {gone}") from failure
         if isinstance(failure, (RecorderError, OSError)):
-            raise ProcessError(f"writing {opts.output} failed after {summary.frames} frames: "
-                               f"{_os_reason(failure)}; {gone}") from failure  # fmt: skip
+            raise ProcessError(
+                f"writing {opts.output} failed after {summary.frames} frames: "
+                f"{_os_reason(failure)}; {gone}"
+            ) from failure
         raise failure
     if errors:
         raise errors[0]
@@ -447,9 +473,16 @@ def _os_reason(exc: BaseException) -> str:
     return str(exc)
 
 
-def _detect_one(msg: ImageMessage, factory: Callable[[str], Any], summary: ProcessSummary,
-                frame_index: Counter, q_out: queue.Queue, decode_s: float,
-                queued_at: float, regions: dict[str, Any] | None) -> Any:  # fmt: skip
+def _detect_one(
+    msg: ImageMessage,
+    factory: Callable[[str], Any],
+    summary: ProcessSummary,
+    frame_index: Counter,
+    q_out: queue.Queue,
+    decode_s: float,
+    queued_at: float,
+    regions: dict[str, Any] | None,
+) -> Any:
     """Detect in one frame and queue its outputs; returns the keypoints, or None if skipped.
 
     ``regions`` (without ``--mask``, unless ``--no-auto-mask``): one valid-region tracker
@@ -484,13 +517,33 @@ def _detect_one(msg: ImageMessage, factory: Callable[[str], Any], summary: Proce
     seq = frame_index[msg.topic]
     frame_index[msg.topic] += 1
     frame = Frame(image=msg.image, frame_id=msg.frame_id, sequence=seq, stamp_ns=msg.stamp_ns)
-    timing = {"queue_s": t0 - queued_at, "decode_s": decode_s, "detect_s": t1 - t0,
-              "total_s": t1 - queued_at + decode_s}  # fmt: skip
-    payload = keypoints_message(kps, frame_id=msg.frame_id, sequence=seq, stamp_ns=msg.stamp_ns,
-                                settings=det.settings, timing=timing)  # fmt: skip
+    timing = {
+        "queue_s": t0 - queued_at,
+        "decode_s": decode_s,
+        "detect_s": t1 - t0,
+        "total_s": t1 - queued_at + decode_s,
+    }
+    payload = keypoints_message(
+        kps,
+        frame_id=msg.frame_id,
+        sequence=seq,
+        stamp_ns=msg.stamp_ns,
+        settings=det.settings,
+        timing=timing,
+    )
     # The outputs keep the input message's times and sequence (log, publish, sequence).
-    q_out.put(("write", msg.topic, frame, payload, kps, msg.log_time_ns,
-               msg.record.publish_time, msg.record.sequence))  # fmt: skip
+    q_out.put(
+        (
+            "write",
+            msg.topic,
+            frame,
+            payload,
+            kps,
+            msg.log_time_ns,
+            msg.record.publish_time,
+            msg.record.sequence,
+        )
+    )
     summary.frames += 1
     summary.keypoints += len(kps)
     summary.per_topic[msg.topic] += 1
@@ -543,9 +596,14 @@ def add_process_arguments(p: argparse.ArgumentParser) -> None:
     """The ``process`` subcommand's flags (``spherefast_service.cli`` registers the subcommand)."""
     p.add_argument("input", help="input MCAP file (never modified)")
     p.add_argument("-o", "--output", required=True, help="output MCAP file")
-    p.add_argument("--calib", action="append", required=True, metavar="[TOPIC=]FILE",
-                   help="calibration file (OCamCalib, OpenCV, ROS, Kalibr, Basalt, ...); "
-                        "FILE for every image topic, TOPIC=FILE for one (repeatable)")  # fmt: skip
+    p.add_argument(
+        "--calib",
+        action="append",
+        required=True,
+        metavar="[TOPIC=]FILE",
+        help="calibration file (OCamCalib, OpenCV, ROS, Kalibr, Basalt, ...); "
+        "FILE for every image topic, TOPIC=FILE for one (repeatable)",
+    )
     p.add_argument(
         "--topic",
         action="append",
@@ -554,11 +612,16 @@ def add_process_arguments(p: argparse.ArgumentParser) -> None:
         help="image topic to process (repeatable; default: every image topic)",
     )
     p.add_argument("--device", default=None, help="Warp device: cpu, cuda:0 (default: auto)")
-    p.add_argument("--mask", metavar="PNG",
-                   help="detection mask image, non-zero = detect (the image circle)")  # fmt: skip
-    p.add_argument("--auto-mask", action=argparse.BooleanOptionalAction, default=True,
-                   help="without --mask, fit each topic's valid region (image circle, blind "
-                   "spot) to its frames [default: on]")  # fmt: skip
+    p.add_argument(
+        "--mask", metavar="PNG", help="detection mask image, non-zero = detect (the image circle)"
+    )
+    p.add_argument(
+        "--auto-mask",
+        action=argparse.BooleanOptionalAction,
+        default=True,
+        help="without --mask, fit each topic's valid region (image circle, blind "
+        "spot) to its frames [default: on]",
+    )
     p.add_argument(
         "--copy-input",
         action="store_true",
@@ -573,12 +636,18 @@ def process_main(args: argparse.Namespace) -> int:
     """Run ``process`` from parsed arguments; returns the exit status."""
     log = None if args.quiet else sys.stderr
     try:
-        opts = ProcessOptions(input=args.input, output=args.output,
-                              calib=parse_calib(args.calib), topics=args.topics,
-                              detector=DetectorConfig.from_args(args), device=args.device,
-                              mask=args.mask, auto_mask=args.auto_mask,
-                              copy_input=args.copy_input,
-                              overlay=args.overlay)  # fmt: skip
+        opts = ProcessOptions(
+            input=args.input,
+            output=args.output,
+            calib=parse_calib(args.calib),
+            topics=args.topics,
+            detector=DetectorConfig.from_args(args),
+            device=args.device,
+            mask=args.mask,
+            auto_mask=args.auto_mask,
+            copy_input=args.copy_input,
+            overlay=args.overlay,
+        )
         summary = run_process(opts, log=log)
     except (ProcessError, RecorderError, SphereFastError) as exc:
         print(f"spherefast-service process: error: {exc}", file=sys.stderr)

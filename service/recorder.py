@@ -166,8 +166,9 @@ def _salvage(path: str, offset: int, profile: str) -> None:
         fh.seek(offset)
         end = offset
         try:
-            records = StreamReader(fh, skip_magic=offset > 0, emit_chunks=True,
-                                   record_size_limit=max(1, size)).records  # fmt: skip
+            records = StreamReader(
+                fh, skip_magic=offset > 0, emit_chunks=True, record_size_limit=max(1, size)
+            ).records
             for rec in records:
                 if isinstance(rec, (DataEnd, Footer)):
                     break
@@ -201,9 +202,14 @@ def raw_image_message(image: np.ndarray, stamp_ns: int, frame_id: str) -> RawIma
     """A ``foxglove.RawImage`` (``mono8`` or ``bgr8``) holding ``image``."""
     img = np.ascontiguousarray(image)
     sec, nsec = divmod(int(stamp_ns), 1_000_000_000)
-    msg = RawImage(frame_id=frame_id, width=img.shape[1], height=img.shape[0],
-                   encoding="mono8" if img.ndim == 2 else "bgr8", step=img.strides[0],
-                   data=img.tobytes())  # fmt: skip
+    msg = RawImage(
+        frame_id=frame_id,
+        width=img.shape[1],
+        height=img.shape[0],
+        encoding="mono8" if img.ndim == 2 else "bgr8",
+        step=img.strides[0],
+        data=img.tobytes(),
+    )
     msg.timestamp.seconds, msg.timestamp.nanos = sec, nsec
     return msg
 
@@ -222,11 +228,22 @@ def _ros2_frame(schema: str, message: bytes) -> bytes:
     """The Foxglove image message as the ``sensor_msgs`` CDR message of the same image."""
     if schema == COMPRESSED_SCHEMA:
         c = CompressedImage.FromString(message)
-        return encode_compressed_image_cdr(RosCompressedImage(
-            c.timestamp.ToNanoseconds(), c.frame_id, c.format, c.data))  # fmt: skip
+        return encode_compressed_image_cdr(
+            RosCompressedImage(c.timestamp.ToNanoseconds(), c.frame_id, c.format, c.data)
+        )
     r = RawImage.FromString(message)
-    return encode_image_cdr(RosImage(r.timestamp.ToNanoseconds(), r.frame_id, r.height,
-                                     r.width, r.encoding, False, r.step, r.data))  # fmt: skip
+    return encode_image_cdr(
+        RosImage(
+            r.timestamp.ToNanoseconds(),
+            r.frame_id,
+            r.height,
+            r.width,
+            r.encoding,
+            False,
+            r.step,
+            r.data,
+        )
+    )
 
 
 def _keypoints_value(keypoints: KeypointsMessage | bytes) -> KeypointsMessage:
@@ -310,10 +327,14 @@ class KeypointRecorder:
         if name not in self._schemas:
             if self._ros2:
                 self._schemas[name] = self._writer.register_schema(
-                    name, "ros2msg", ros2msg_schema(name).encode())  # fmt: skip
+                    name, "ros2msg", ros2msg_schema(name).encode()
+                )
             else:
-                cls = {KEYPOINTS_TYPE: KeypointsProto, ANNOTATIONS_TYPE: ImageAnnotations,
-                       COMPRESSED_SCHEMA: CompressedImage}.get(name, RawImage)  # fmt: skip
+                cls = {
+                    KEYPOINTS_TYPE: KeypointsProto,
+                    ANNOTATIONS_TYPE: ImageAnnotations,
+                    COMPRESSED_SCHEMA: CompressedImage,
+                }.get(name, RawImage)
                 self._schemas[name] = register_schema(self._writer, cls)
         return self._schemas[name]
 
@@ -326,16 +347,24 @@ class KeypointRecorder:
             channel_topic = name.get(kind, topic)
             if self._ros2:
                 ros_type = {"keypoints": KEYPOINTS_TYPE, "annotations": ANNOTATIONS_TYPE}.get(
-                    kind) or _ROS2_IMAGE_TYPES[kind]  # fmt: skip
+                    kind
+                ) or _ROS2_IMAGE_TYPES[kind]
                 self._channels[key] = self._writer.register_channel(
-                    "/" + channel_topic.lstrip("/"), "cdr", self._schema(ros_type),
-                    {"offered_qos_profiles": ROS2_QOS_PROFILES,
-                     "topic_type_hash": type_hash(ros_type)})  # fmt: skip
+                    "/" + channel_topic.lstrip("/"),
+                    "cdr",
+                    self._schema(ros_type),
+                    {
+                        "offered_qos_profiles": ROS2_QOS_PROFILES,
+                        "topic_type_hash": type_hash(ros_type),
+                    },
+                )
             else:
                 schema = {"keypoints": KEYPOINTS_TYPE, "annotations": ANNOTATIONS_TYPE}.get(
-                    kind, kind)  # fmt: skip
+                    kind, kind
+                )
                 self._channels[key] = self._writer.register_channel(
-                    channel_topic, "protobuf", self._schema(schema))  # fmt: skip
+                    channel_topic, "protobuf", self._schema(schema)
+                )
         return self._channels[key]
 
     def write(
@@ -387,12 +416,15 @@ class KeypointRecorder:
         with self._lock:
             self._check_open()
             if img is not None:
-                self._writer.add_message(self._channel(topic, img_schema), log_time_ns, img,
-                                         pub, seq)  # fmt: skip
-            self._writer.add_message(self._channel(topic, "keypoints"), log_time_ns, kp_data,
-                                     pub, seq)  # fmt: skip
-            self._writer.add_message(self._channel(topic, "annotations"), log_time_ns, ann,
-                                     pub, seq)  # fmt: skip
+                self._writer.add_message(
+                    self._channel(topic, img_schema), log_time_ns, img, pub, seq
+                )
+            self._writer.add_message(
+                self._channel(topic, "keypoints"), log_time_ns, kp_data, pub, seq
+            )
+            self._writer.add_message(
+                self._channel(topic, "annotations"), log_time_ns, ann, pub, seq
+            )
             self.frames_written += 1
             self._maybe_flush()
 
@@ -417,8 +449,9 @@ class KeypointRecorder:
             if cid is None:
                 self.skipped_copies[channel.topic] += 1
                 return False
-            self._writer.add_message(cid, record.log_time, record.data, record.publish_time,
-                                     record.sequence)  # fmt: skip
+            self._writer.add_message(
+                cid, record.log_time, record.data, record.publish_time, record.sequence
+            )
             self._maybe_flush()
             return True
 
@@ -435,8 +468,7 @@ class KeypointRecorder:
             if not sid:
                 sid = self._writer.register_schema(schema.name, schema.encoding, schema.data)
                 self._copied_schemas[schema.id] = sid
-        return self._writer.register_channel(channel.topic, channel.message_encoding, sid,
-                                             metadata)  # fmt: skip
+        return self._writer.register_channel(channel.topic, channel.message_encoding, sid, metadata)
 
     def add_metadata(self, name: str, data: dict[str, Any]) -> None:
         """Add an MCAP metadata record; non-string values are stored as JSON.
@@ -444,8 +476,10 @@ class KeypointRecorder:
         Raises:
             RecorderError: after :meth:`close`.
         """
-        text = {str(k): v if isinstance(v, str) else json.dumps(v, default=float)
-                for k, v in data.items()}  # fmt: skip
+        text = {
+            str(k): v if isinstance(v, str) else json.dumps(v, default=float)
+            for k, v in data.items()
+        }
         with self._lock:
             self._check_open()
             self._writer.add_metadata(name, text)
@@ -485,8 +519,9 @@ class KeypointRecorder:
                     done = "it ends after its last complete record, finalised there"
                 except OSError as again:  # still no room: readable front to back as it is
                     done = f"it could not be finalised ({again.strerror})"
-                raise RecorderError(f"writing {self._target} failed: {exc.strerror or exc}; "
-                                    f"{done}") from exc  # fmt: skip
+                raise RecorderError(
+                    f"writing {self._target} failed: {exc.strerror or exc}; {done}"
+                ) from exc
             if self._atomic:
                 os.replace(self._target, self.path)
 

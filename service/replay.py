@@ -43,8 +43,15 @@ from .keys import camera_id_problem, key
 from .mcap_input import ImageMessage, McapImageReader, McapInputError
 from .zenoh_config import ConfigError, ZenohSettings
 
-_SUFFIXES = {"image_raw", "image", "compressed", "image_rect", "image_color", "image_mono",
-             "image_rect_color"}  # fmt: skip
+_SUFFIXES = {
+    "image_raw",
+    "image",
+    "compressed",
+    "image_rect",
+    "image_color",
+    "image_mono",
+    "image_rect_color",
+}
 _BAD_CHARS = re.compile(r"[^A-Za-z0-9_.-]")
 
 
@@ -80,11 +87,11 @@ def frame_payload(msg: ImageMessage, sequence: int) -> bytes:
         if fmt is not None:
             out = CompressedImage(frame_id=msg.frame_id, format=fmt, data=msg.compressed[1])
             out.timestamp.FromNanoseconds(msg.stamp_ns)
-            return wrap_frame_message(COMPRESSED_SCHEMA, out.SerializeToString(),
-                                      sequence=sequence)  # fmt: skip
+            return wrap_frame_message(COMPRESSED_SCHEMA, out.SerializeToString(), sequence=sequence)
     assert msg.image is not None
-    return encode_raw_frame(msg.image, frame_id=msg.frame_id, sequence=sequence,
-                            stamp_ns=msg.stamp_ns)  # fmt: skip
+    return encode_raw_frame(
+        msg.image, frame_id=msg.frame_id, sequence=sequence, stamp_ns=msg.stamp_ns
+    )
 
 
 @dataclass
@@ -109,14 +116,17 @@ class ReplaySummary:
     @property
     def unanswered(self) -> Counter:
         """Frames sent with no result back (the service dropped them), by camera."""
-        return Counter({c: n - self.answered[c] for c, n in self.published.items()
-                        if n > self.answered[c]})  # fmt: skip
+        return Counter(
+            {c: n - self.answered[c] for c, n in self.published.items() if n > self.answered[c]}
+        )
 
     def lines(self) -> list[str]:
         """What to tell the user."""
         sent = ", ".join(f"{c}: {n}" for c, n in sorted(self.published.items())) or "nothing"
-        out = [f"sent {sum(self.published.values())} frames in {self.elapsed_s:.2f} s "
-               f"({sent}); {self.detail}"]  # fmt: skip
+        out = [
+            f"sent {sum(self.published.values())} frames in {self.elapsed_s:.2f} s "
+            f"({sent}); {self.detail}"
+        ]
         if self.skipped:
             out.append(f"skipped {dict(self.skipped)}")
         if not self.tracked or not self.published:
@@ -125,14 +135,18 @@ class ReplaySummary:
         if not lost:
             out.append(f"the service answered all {sum(self.answered.values())} frames")
         elif not self.answered:
-            out.append("no result came back: is the service running, and may this session "
-                       "subscribe to spherefast/<camera>/keypoints?")  # fmt: skip
+            out.append(
+                "no result came back: is the service running, and may this session "
+                "subscribe to spherefast/<camera>/keypoints?"
+            )
         else:
             by_cam = ", ".join(f"{c}: {n}" for c, n in sorted(lost.items()))
-            out.append(f"the service answered {sum(self.answered.values())}; "
-                       f"{sum(lost.values())} frames got no result ({by_cam}): it keeps only "
-                       "its newest frames when it falls behind (stream_queue); replay --wait "
-                       "sends each frame once the previous one is answered")  # fmt: skip
+            out.append(
+                f"the service answered {sum(self.answered.values())}; "
+                f"{sum(lost.values())} frames got no result ({by_cam}): it keeps only "
+                "its newest frames when it falls behind (stream_queue); replay --wait "
+                "sends each frame once the previous one is answered"
+            )
         return out
 
 
@@ -246,12 +260,15 @@ def run_replay(
                 continue
             cam = cameras.get(msg.topic) or camera_name(msg.topic)
             if owner.setdefault(cam, msg.topic) != msg.topic:
-                raise ReplayError(f"topics {owner[cam]} and {msg.topic} both map to camera "
-                                  f"{cam!r}; pass --camera TOPIC=NAME")  # fmt: skip
+                raise ReplayError(
+                    f"topics {owner[cam]} and {msg.topic} both map to camera "
+                    f"{cam!r}; pass --camera TOPIC=NAME"
+                )
             if cam not in pubs:
                 if track_results:  # before the first frame, so no result is missed
-                    subs.append(session.declare_subscriber(key(cam, "keypoints"),
-                                                           results.callback(cam)))  # fmt: skip
+                    subs.append(
+                        session.declare_subscriber(key(cam, "keypoints"), results.callback(cam))
+                    )
                 pubs[cam] = _publisher(session, cam, wait_s, log)
                 if log is not None:
                     print(f"{msg.topic} -> {key(cam, 'image')}", file=log)
@@ -266,8 +283,11 @@ def run_replay(
                 if not results.wait_for(cam, seq[cam], result_timeout_s) and not warned:
                     warned = True
                     if log is not None:
-                        print(f"no result for frame {seq[cam]} of {cam} within "
-                              f"{result_timeout_s:g} s; going on", file=log)  # fmt: skip
+                        print(
+                            f"no result for frame {seq[cam]} of {cam} within "
+                            f"{result_timeout_s:g} s; going on",
+                            file=log,
+                        )
             seq[cam] += 1
             summary.published[cam] += 1
         if track_results:
@@ -292,8 +312,10 @@ def _publisher(session: Any, camera: str, wait_s: float, log: TextIO | None) -> 
             lambda status: matched.set() if status.matching else None
         )
         if not pub.matching_status.matching and not matched.wait(wait_s) and log is not None:
-            print(f"no subscriber on {key(camera, 'image')} after {wait_s:g} s; sending anyway",
-                  file=log)  # fmt: skip
+            print(
+                f"no subscriber on {key(camera, 'image')} after {wait_s:g} s; sending anyway",
+                file=log,
+            )
         listener.undeclare()
     return pub
 
@@ -360,13 +382,21 @@ def replay_main(args: argparse.Namespace) -> int:
         if len(cams) != len(args.camera):
             raise ReplayError("--camera takes TOPIC=NAME")
         connect = tuple(args.connect or ["tcp/127.0.0.1:7447"])
-        settings = ZenohSettings(mode="peer", connect=connect, config_file=args.zenoh_config,
-                                 multicast_scouting=False)  # fmt: skip
+        settings = ZenohSettings(
+            mode="peer", connect=connect, config_file=args.zenoh_config, multicast_scouting=False
+        )
         with zenoh.open(settings.to_zenoh()) as session:
-            summary = run_replay(args.input, session, rate=None if args.max_rate else args.rate,
-                                 topics=args.topics, cameras=cams,
-                                 wait_s=args.subscriber_timeout, wait_results=args.wait,
-                                 result_timeout_s=args.result_timeout, log=log)  # fmt: skip
+            summary = run_replay(
+                args.input,
+                session,
+                rate=None if args.max_rate else args.rate,
+                topics=args.topics,
+                cameras=cams,
+                wait_s=args.subscriber_timeout,
+                wait_results=args.wait,
+                result_timeout_s=args.result_timeout,
+                log=log,
+            )
     except (ReplayError, ConfigError, zenoh.ZError) as exc:
         print(f"spherefast-service replay: error: {exc}", file=sys.stderr)
         return 2

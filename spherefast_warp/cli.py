@@ -44,13 +44,22 @@ def add_detect_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--json", help="write the keypoints as JSON")
     masks = p.add_mutually_exclusive_group()
     masks.add_argument("--mask", metavar="PNG", help="detection mask image (non-zero = detect)")
-    masks.add_argument("--auto-mask", action="store_true",
-                       help="detect inside the valid region found from the calibration and "
-                            "this image (image circle, catadioptric blind spot)")  # fmt: skip
-    p.add_argument("--write-mask", metavar="PNG",
-                   help="write the mask the detection used (255 = tested) as a PNG")  # fmt: skip
-    p.add_argument("--compare", action="store_true",
-                   help="overlay OpenCV FAST and ours side by side with counts")  # fmt: skip
+    masks.add_argument(
+        "--auto-mask",
+        action="store_true",
+        help="detect inside the valid region found from the calibration and "
+        "this image (image circle, catadioptric blind spot)",
+    )
+    p.add_argument(
+        "--write-mask",
+        metavar="PNG",
+        help="write the mask the detection used (255 = tested) as a PNG",
+    )
+    p.add_argument(
+        "--compare",
+        action="store_true",
+        help="overlay OpenCV FAST and ours side by side with counts",
+    )
     DetectorConfig.add_arguments(p)
 
 
@@ -72,8 +81,10 @@ def run_detect(a: argparse.Namespace) -> int:
     kps = det.detect(image, mask=frame_mask)  # validated inside detect
     dt = time.perf_counter() - t0
     s = det.settings
-    print(f"{len(kps)} keypoints ({s['ring']}, t={s['threshold']}, n={s['n']}, {s['device']}) "
-          f"in {dt * 1e3:.1f} ms{' [truncated]' if kps.truncated else ''}")  # fmt: skip
+    print(
+        f"{len(kps)} keypoints ({s['ring']}, t={s['threshold']}, n={s['n']}, {s['device']}) "
+        f"in {dt * 1e3:.1f} ms{' [truncated]' if kps.truncated else ''}"
+    )
     if region is not None:
         print(f"mask: {describe_region(region)}")
     if a.write_mask:
@@ -84,11 +95,18 @@ def run_detect(a: argparse.Namespace) -> int:
             raise SphereFastError(f"cannot write mask image {a.write_mask}")
         print(f"wrote {a.write_mask}")
     if a.json:
-        Path(a.json).write_text(json.dumps({
-            "image": a.image, "settings": det.settings,
-            "mask": None if region is None else region.describe(),
-            "xy": kps.xy.tolist(), "bearings": kps.bearings.tolist(), "scores": kps.scores.tolist(),
-        }))  # fmt: skip
+        Path(a.json).write_text(
+            json.dumps(
+                {
+                    "image": a.image,
+                    "settings": det.settings,
+                    "mask": None if region is None else region.describe(),
+                    "xy": kps.xy.tolist(),
+                    "bearings": kps.bearings.tolist(),
+                    "scores": kps.scores.tolist(),
+                }
+            )
+        )
     if a.output:
         g = image if image.ndim == 2 else cv2.cvtColor(image[..., :3], cv2.COLOR_BGR2GRAY)
         ours = draw_keypoints(g, kps.xy, label=f"spherefast {s['ring']}: {len(kps)}")
@@ -140,8 +158,9 @@ def run_demo(a: argparse.Namespace) -> int:
 
     model = EquidistantModel.from_fov(190.0, size_hw=(a.size, a.size))
     print(f"rendering a checkerboard room through an ideal 190-degree lens ({a.size}x{a.size})")
-    view = render(model, checkerboard_room(seed=1), supersample=4, blur_sigma=0.6,
-                  noise_sigma=1.0, seed=1)  # fmt: skip
+    view = render(
+        model, checkerboard_room(seed=1), supersample=4, blur_sigma=0.6, noise_sigma=1.0, seed=1
+    )
     truth = view.corners_xy[view.corners_visible]
     config = DetectorConfig.from_args(a)
     # the baseline: OpenCV's circle with our per-frame options, none of our ring's own
@@ -156,8 +175,10 @@ def run_demo(a: argparse.Namespace) -> int:
         d = np.linalg.norm(truth[:, None, :] - xy[None, :, :], axis=2)
         return int((d.min(axis=1) <= tol).sum())
 
-    rows = [("planar FAST (OpenCV-equivalent)", kp_planar),
-            (f"spherefast ({ours.settings['ring']})", kp_ours)]  # fmt: skip
+    rows = [
+        ("planar FAST (OpenCV-equivalent)", kp_planar),
+        (f"spherefast ({ours.settings['ring']})", kp_ours),
+    ]
     print(f"{len(truth)} true corners visible")
     for name, k in rows:
         print(f"  {name:34s} {len(k):5d} keypoints, {near(k.xy):4d} true corners within 3 px")
@@ -212,15 +233,21 @@ def zoom_panel(
 
 #: Every sub-command: name -> where it lives (imported only when chosen).
 COMMANDS: dict[str, Subcommand] = {
-    "detect": Subcommand("detect corners in one image", __name__, "add_detect_arguments",
-                         "run_detect"),
-    "demo": Subcommand("render a synthetic 190-degree fisheye scene and compare", __name__,
-                       "add_demo_arguments", "run_demo"),
-    "eval": Subcommand("measure detection quality: ours vs planar FAST",
-                       "spherefast_warp.evaluation.cli"),
+    "detect": Subcommand(
+        "detect corners in one image", __name__, "add_detect_arguments", "run_detect"
+    ),
+    "demo": Subcommand(
+        "render a synthetic 190-degree fisheye scene and compare",
+        __name__,
+        "add_demo_arguments",
+        "run_demo",
+    ),
+    "eval": Subcommand(
+        "measure detection quality: ours vs planar FAST", "spherefast_warp.evaluation.cli"
+    ),
     "bench": Subcommand("speed and LUT memory against OpenCV FAST", "spherefast_warp.bench"),
     "cache": Subcommand("the LUT disk cache: info, clear", "spherefast_warp.ring.cache_cli"),
-}  # fmt: skip
+}
 
 
 def main(argv: list[str] | None = None) -> int:

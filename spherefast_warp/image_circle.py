@@ -188,8 +188,9 @@ def fit_image_circle(
         outer, reason = _accept(rays, guess, drops, min_coverage)
     inner = None
     if outer is not None:
-        inner = find_blind_spot(smooth, (float(cx), float(cy)), outer.centre_xy,
-                                outer.radius_px, outer.dark_grey)  # fmt: skip
+        inner = find_blind_spot(
+            smooth, (float(cx), float(cy)), outer.centre_xy, outer.radius_px, outer.dark_grey
+        )
     return CircleFit(outer, inner, reason)
 
 
@@ -350,8 +351,9 @@ def _best_circle(
         return None
     hint = np.asarray(rays.centre)
     # concentric seeds: the peaks of the strength-weighted radius histogram
-    hist = np.convolve(np.bincount(np.round(pts.r).astype(int), weights=pts.strength),
-                       np.ones(3), mode="same")  # fmt: skip
+    hist = np.convolve(
+        np.bincount(np.round(pts.r).astype(int), weights=pts.strength), np.ones(3), mode="same"
+    )
     seeds_r = np.argsort(-hist)[:8].astype(np.float64)
     prob = pts.strength / pts.strength.sum()
     triples = rng.choice(len(pts), size=(RANSAC_ITERATIONS, 3), p=prob)

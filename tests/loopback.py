@@ -60,8 +60,12 @@ def write_demo_cameras(folder: Path) -> dict[str, Path]:
     """
     folder = Path(folder)
     folder.mkdir(parents=True, exist_ok=True)
-    ocam = OCamModel(pol=[-200.0, 0, 1e-3], center_rc=(119.5, 159.5), affine=(1.0, 0.0, 0.0),
-                     size_hw=DEMO_CAMERAS_HW["front"])  # fmt: skip
+    ocam = OCamModel(
+        pol=[-200.0, 0, 1e-3],
+        center_rc=(119.5, 159.5),
+        affine=(1.0, 0.0, 0.0),
+        size_hw=DEMO_CAMERAS_HW["front"],
+    )
     equi = EquidistantModel.from_fov(180.0, size_hw=DEMO_CAMERAS_HW["rear"])
     (folder / "front.txt").write_text(ocam.to_text())
     (folder / "rear.json").write_text(json.dumps(equi.params()))

@@ -118,9 +118,13 @@ class ServiceProcess:
     def __init__(self, args: list[str], *, preexec_fn: Callable[[], None] | None = None):
         exe = shutil.which("spherefast-service", path=str(Path(sys.executable).parent))
         command = [exe] if exe else [sys.executable, "-m", "spherefast_service.cli"]
-        self.proc = subprocess.Popen([*command, *args], stdout=subprocess.PIPE,
-                                     stderr=subprocess.STDOUT, text=True,
-                                     preexec_fn=preexec_fn)  # fmt: skip
+        self.proc = subprocess.Popen(
+            [*command, *args],
+            stdout=subprocess.PIPE,
+            stderr=subprocess.STDOUT,
+            text=True,
+            preexec_fn=preexec_fn,
+        )
         self.lines: queue.Queue[str | None] = queue.Queue()
         self.output: list[str] = []
         threading.Thread(target=self._pump, daemon=True).start()
@@ -146,11 +150,14 @@ class ServiceProcess:
             try:
                 line = self.lines.get(timeout=max(0.01, deadline - time.monotonic()))
             except queue.Empty:
-                raise AssertionError(f"no line with {text!r} after {timeout} s:\n"
-                                     + "".join(self.output)) from None  # fmt: skip
+                raise AssertionError(
+                    f"no line with {text!r} after {timeout} s:\n" + "".join(self.output)
+                ) from None
             if line is None:
-                raise AssertionError(f"exited ({self.proc.wait()}) before a line with "
-                                     f"{text!r}:\n" + "".join(self.output))  # fmt: skip
+                raise AssertionError(
+                    f"exited ({self.proc.wait()}) before a line with "
+                    f"{text!r}:\n" + "".join(self.output)
+                )
             if text in line:
                 return line
 
@@ -187,11 +194,21 @@ class ServiceProcess:
             self.proc.wait(30)
 
 
-def serve_args(calibs: dict[str, Path], port: int, *extra: str,
-               log_level: str = "WARNING") -> list[str]:  # fmt: skip
+def serve_args(
+    calibs: dict[str, Path], port: int, *extra: str, log_level: str = "WARNING"
+) -> list[str]:
     """``serve`` on loopback ``port`` with ``calibs``' cameras, CPU, then ``extra``."""
-    args = ["--log-level", log_level, "serve", "--listen", endpoint(port),
-            "--multicast-scouting", "off", "--device", "cpu"]  # fmt: skip
+    args = [
+        "--log-level",
+        log_level,
+        "serve",
+        "--listen",
+        endpoint(port),
+        "--multicast-scouting",
+        "off",
+        "--device",
+        "cpu",
+    ]
     for cam, path in calibs.items():
         args += ["--camera", f"{cam}={path}"]
     return [*args, *extra]

@@ -153,8 +153,10 @@ def test_sigkill_and_restart_mid_run(calibs, reference, tmp_path):
     sent_first = [seq for _, seq, *_ in seen[: killed_at + 1]]
     got = recovered_sequences(killed)
     assert 1 <= len(got) and got == sent_first[: len(got)]
-    print(f"killed run: {len(got)} of {killed_at} answered frames recovered; outage: "
-          f"{len(down)} timeouts; after restart: {len(answered_after)} answered")  # fmt: skip
+    print(
+        f"killed run: {len(got)} of {killed_at} answered frames recovered; outage: "
+        f"{len(down)} timeouts; after restart: {len(answered_after)} answered"
+    )
     # The cleanly stopped run's file is complete: summary, every frame it answered.
     with open(record, "rb") as fh:
         reader = make_reader(fh)

@@ -99,9 +99,15 @@ def overwrite(data: bytes, at: int, value: bytes) -> bytes:
 
 
 EXTREMES = st.sampled_from(
-    [b"\xff" * 8, b"\x00" * 8, struct.pack("<Q", 1 << 63), struct.pack("<I", 100000) * 2,
-     struct.pack(">I", 100000) * 2, b"\x7f\xff\xff\xff"]
-)  # fmt: skip
+    [
+        b"\xff" * 8,
+        b"\x00" * 8,
+        struct.pack("<Q", 1 << 63),
+        struct.pack("<I", 100000) * 2,
+        struct.pack(">I", 100000) * 2,
+        b"\x7f\xff\xff\xff",
+    ]
+)
 
 
 def mutations(seed: bytes) -> st.SearchStrategy[bytes]:
@@ -277,9 +283,24 @@ def test_keypoints_mutated(payload):
 def test_keypoints_header_fields(values, tail):
     n, fid_len, settings_len, offset = values
     header = struct.pack(
-        "<4sHHIIIQqIIIIHHII", b"SFKP", 1, 0, n, 1, 1, 0, 0, 0, 0, 0, 0,
-        fid_len & 0xFFFF, 0, settings_len, offset,
-    )  # fmt: skip
+        "<4sHHIIIQqIIIIHHII",
+        b"SFKP",
+        1,
+        0,
+        n,
+        1,
+        1,
+        0,
+        0,
+        0,
+        0,
+        0,
+        0,
+        fid_len & 0xFFFF,
+        0,
+        settings_len,
+        offset,
+    )
     check_keypoints(header + tail)
 
 
@@ -306,17 +327,49 @@ HOSTILE_VALUES = st.one_of(
     st.booleans(),
 )
 PARAM_SEEDS = [
-    {"type": "equidistant", "f": 76.4, "center_xy": [143.5, 127.5], "size_hw": [256, 288],
-     "fov_deg": 180.0},
-    {"type": "ocamcalib", "pol": [-200.0, 0.0, 1e-3], "center_rc": [119.5, 159.5],
-     "affine": [1.0, 0.0, 0.0], "size_hw": [240, 320]},
-    {"type": "kannala_brandt", "fx": 100.0, "fy": 100.0, "cx": 160.0, "cy": 120.0,
-     "k": [0.0, 0.0, 0.0, 0.0], "size_hw": [240, 320]},
-    {"type": "double_sphere", "fx": 100.0, "fy": 100.0, "cx": 160.0, "cy": 120.0,
-     "xi": -0.2, "alpha": 0.6, "size_hw": [240, 320]},
-    {"type": "pinhole_radtan", "fx": 300.0, "fy": 300.0, "cx": 160.0, "cy": 120.0,
-     "dist": [0.0, 0.0, 0.0, 0.0], "size_hw": [240, 320]},
-]  # fmt: skip
+    {
+        "type": "equidistant",
+        "f": 76.4,
+        "center_xy": [143.5, 127.5],
+        "size_hw": [256, 288],
+        "fov_deg": 180.0,
+    },
+    {
+        "type": "ocamcalib",
+        "pol": [-200.0, 0.0, 1e-3],
+        "center_rc": [119.5, 159.5],
+        "affine": [1.0, 0.0, 0.0],
+        "size_hw": [240, 320],
+    },
+    {
+        "type": "kannala_brandt",
+        "fx": 100.0,
+        "fy": 100.0,
+        "cx": 160.0,
+        "cy": 120.0,
+        "k": [0.0, 0.0, 0.0, 0.0],
+        "size_hw": [240, 320],
+    },
+    {
+        "type": "double_sphere",
+        "fx": 100.0,
+        "fy": 100.0,
+        "cx": 160.0,
+        "cy": 120.0,
+        "xi": -0.2,
+        "alpha": 0.6,
+        "size_hw": [240, 320],
+    },
+    {
+        "type": "pinhole_radtan",
+        "fx": 300.0,
+        "fy": 300.0,
+        "cx": 160.0,
+        "cy": 120.0,
+        "dist": [0.0, 0.0, 0.0, 0.0],
+        "size_hw": [240, 320],
+    },
+]
 
 
 def check_model_file(path: Path) -> None:
@@ -441,8 +494,9 @@ def small_mcap(path: Path) -> bytes:
         w = Writer(fh, chunk_size=512)
         w.start()
         raw_s = w.register_schema(RAW_SCHEMA, "protobuf", RawImage.DESCRIPTOR.file.serialized_pb)
-        cmp_s = w.register_schema(COMPRESSED_SCHEMA, "protobuf",
-                                  CompressedImage.DESCRIPTOR.file.serialized_pb)  # fmt: skip
+        cmp_s = w.register_schema(
+            COMPRESSED_SCHEMA, "protobuf", CompressedImage.DESCRIPTOR.file.serialized_pb
+        )
         json_s = w.register_schema(RAW_SCHEMA, "jsonschema", b"{}")
         raw_c = w.register_channel("/raw", "protobuf", raw_s)
         cmp_c = w.register_channel("/png", "protobuf", cmp_s)
@@ -452,9 +506,15 @@ def small_mcap(path: Path) -> bytes:
             w.add_message(raw_c, t, img.SerializeToString(), t)
             png = CompressedImage(format="png", data=cv2.imencode(".png", IMG)[1].tobytes())
             w.add_message(cmp_c, t, png.SerializeToString(), t)
-            obj = {"width": 16, "height": 12, "encoding": "mono8", "step": 16,
-                   "data": base64.b64encode(IMG.tobytes()).decode(), "frame_id": "j",
-                   "timestamp": {"sec": t, "nsec": 0}}  # fmt: skip
+            obj = {
+                "width": 16,
+                "height": 12,
+                "encoding": "mono8",
+                "step": 16,
+                "data": base64.b64encode(IMG.tobytes()).decode(),
+                "frame_id": "j",
+                "timestamp": {"sec": t, "nsec": 0},
+            }
             w.add_message(json_c, t, json.dumps(obj).encode(), t)
         w.finish()
     ros = path.with_name("ros.mcap")
@@ -462,9 +522,15 @@ def small_mcap(path: Path) -> bytes:
         rw = Ros2Writer(fh, chunk_size=256)
         schema = rw.register_msgdef("sensor_msgs/msg/Image", ROS_IMAGE)
         for t in range(2):
-            msg = {"header": {"stamp": {"sec": t, "nanosec": 0}, "frame_id": "r"}, "height": 12,
-                   "width": 16, "encoding": "mono8", "is_bigendian": 0, "step": 16,
-                   "data": IMG.tobytes()}  # fmt: skip
+            msg = {
+                "header": {"stamp": {"sec": t, "nanosec": 0}, "frame_id": "r"},
+                "height": 12,
+                "width": 16,
+                "encoding": "mono8",
+                "is_bigendian": 0,
+                "step": 16,
+                "data": IMG.tobytes(),
+            }
             rw.write_message("/ros", schema, msg, log_time=t, publish_time=t)
         rw.finish()
     return path.read_bytes(), ros.read_bytes()
@@ -554,9 +620,14 @@ def _rechunk(
         body = lz4.frame.compress(plain)
     else:
         body = plain
-    recs[at] = Chunk(compression=compression, data=body, message_start_time=0,
-                     message_end_time=0, uncompressed_size=claimed,
-                     uncompressed_crc=old.uncompressed_crc if crc is None else crc)  # fmt: skip
+    recs[at] = Chunk(
+        compression=compression,
+        data=body,
+        message_start_time=0,
+        message_end_time=0,
+        uncompressed_size=claimed,
+        uncompressed_crc=old.uncompressed_crc if crc is None else crc,
+    )
     b = RecordBuilder()
     for rec in recs:
         rec.write(b)
@@ -564,10 +635,11 @@ def _rechunk(
 
 
 CLAIMED_SIZES = st.one_of(
-    st.sampled_from([0, 1, 255, 1 << 20, (1 << 28) + 1, 1 << 31, 1 << 36, (1 << 63) - 1,
-                     (1 << 64) - 1]),
+    st.sampled_from(
+        [0, 1, 255, 1 << 20, (1 << 28) + 1, 1 << 31, 1 << 36, (1 << 63) - 1, (1 << 64) - 1]
+    ),
     st.integers(0, 1 << 16),
-)  # fmt: skip
+)
 
 
 @FUZZ

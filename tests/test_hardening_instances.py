@@ -122,11 +122,14 @@ def test_same_camera_with_other_settings_is_refused_at_start(calibs, router):
         clash = instance(calibs, router, "gpu1", "front", **{"detector.threshold": 35})
         other_lens = instance(calibs, router, "gpu2", "front", **{"detector.ring": "planar"})
         try:
-            with pytest.raises(CameraClashError, match=(
-                r"camera 'front' is already served by instance 'gpu0' with other settings "
-                r"\(threshold: 20 there, 35 here\): give this camera another id, or the same "
-                r"calibration, mask and detector settings to run a replica"
-            )):  # fmt: skip
+            with pytest.raises(
+                CameraClashError,
+                match=(
+                    r"camera 'front' is already served by instance 'gpu0' with other settings "
+                    r"\(threshold: 20 there, 35 here\): give this camera another id, or the same "
+                    r"calibration, mask and detector settings to run a replica"
+                ),
+            ):
                 clash.start()
             with pytest.raises(CameraClashError, match="ring: 'shape' there, 'planar' here"):
                 other_lens.start()
@@ -143,8 +146,10 @@ def test_same_camera_with_other_settings_is_refused_at_start(calibs, router):
 def test_replicas_with_identical_settings_are_allowed(calibs, router):
     img = noise_image(SIZE_HW, 5)
     ref = SphereFast(load_camera(calibs["front"]), device="cpu")
-    with instance(calibs, router, "gpu0", "front") as a, instance(calibs, router, "gpu1",
-                                                                   "front") as b:  # fmt: skip
+    with (
+        instance(calibs, router, "gpu0", "front") as a,
+        instance(calibs, router, "gpu1", "front") as b,
+    ):
         with DetectorClient(endpoint(router), mode="client") as c:
             wait_for(lambda: c.services() == ["gpu0", "gpu1"], what="both replicas")
             for _ in range(6):

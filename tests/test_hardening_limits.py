@@ -105,8 +105,10 @@ def test_huge_queries_leave_the_service_bounded_and_get_too_large(calibs):
         grown = svc.status("VmHWM") - peak_before
         assert grown < 24 << 20, f"peak RSS grew by {grown / 2**20:.0f} MiB"
         assert len(c.detect("front", img, timeout=30)) == len(reference.detect(img))
-        stats = wait_for(lambda: (st := c.info("front")["stats"]).get("errors.too_large", 0)
-                         >= 2 and st, what="the refusals counted")  # fmt: skip
+        stats = wait_for(
+            lambda: (st := c.info("front")["stats"]).get("errors.too_large", 0) >= 2 and st,
+            what="the refusals counted",
+        )
         assert stats.get("stream_frames", 0) == 0  # neither stream frame reached a worker
         print(f"peak RSS +{grown / 2**20:.1f} MiB after 3 x 64 MiB + 3 MiB queries and puts")
         assert svc.stop(signal.SIGTERM) == 0
@@ -120,8 +122,7 @@ def small_control_queue(monkeypatch):
     monkeypatch.setattr(node_mod, "_CONTROL_QUEUE", 8)
 
 
-def test_a_burst_past_the_control_queue_gets_a_reply_for_every_query(calibs,
-                                                                     small_control_queue):  # fmt: skip
+def test_a_burst_past_the_control_queue_gets_a_reply_for_every_query(calibs, small_control_queue):
     port = free_port()
     factory = GatedFactory()
     cfg = service_config({"front": calibs["front"]}, port, request_queue=1)
@@ -141,10 +142,12 @@ def test_a_burst_past_the_control_queue_gets_a_reply_for_every_query(calibs,
             first = s.get("spherefast/front/detect", payload=frame, timeout=60)
             det.entered.get(timeout=10)  # the one request slot is taken
             handles = [s.get("spherefast/front/info", timeout=60) for _ in range(40)]
-            handles += [s.get("spherefast/front/detect", payload=frame, timeout=60)
-                        for _ in range(40)]  # fmt: skip
-            handles += [s.get("spherefast/nope/detect", payload=frame, timeout=60)
-                        for _ in range(20)]  # fmt: skip
+            handles += [
+                s.get("spherefast/front/detect", payload=frame, timeout=60) for _ in range(40)
+            ]
+            handles += [
+                s.get("spherefast/nope/detect", payload=frame, timeout=60) for _ in range(20)
+            ]
         finally:
             release.set()
             det.gate.set()
@@ -172,8 +175,9 @@ def test_bursts_of_3000_queries_all_get_replies(calibs):
     counts = {}
     with DetectionService(cfg), raw_session(port) as s:
         for leaf, payload in (("info", None), ("detect", frame)):
-            handles = [s.get(f"spherefast/front/{leaf}", payload=payload, timeout=120)
-                       for _ in range(3000)]  # fmt: skip
+            handles = [
+                s.get(f"spherefast/front/{leaf}", payload=payload, timeout=120) for _ in range(3000)
+            ]
             replies = [list(h) for h in handles]
             got = collections.Counter(
                 "ok" if r[0].ok is not None else decode_error(r[0].err.payload.to_bytes())[0]
@@ -228,8 +232,9 @@ def test_full_disk_while_recording_is_said_once_exits_1_and_finalises(calibs, tm
         for _ in range(3):
             ask()
         # Frames on disk in complete records (a flush, or a full chunk), read front to back.
-        on_disk = wait_for(lambda: len(recovered(out)) >= 3 or ask(), timeout=60,
-                           what="frames on disk") and len(recovered(out))  # fmt: skip
+        on_disk = wait_for(
+            lambda: len(recovered(out)) >= 3 or ask(), timeout=60, what="frames on disk"
+        ) and len(recovered(out))
         flushed = out.stat().st_size
         resource.prlimit(svc.pid, resource.RLIMIT_FSIZE, (flushed + 20_000, flushed + 20_000))
         for _ in range(40):  # keeps answering whether or not it can record

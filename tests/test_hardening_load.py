@@ -27,9 +27,14 @@ FRAME_BYTES = 320 * 240
 @pytest.mark.slow
 def test_load_all_answered_no_leak_drops_counted(tmp_path):
     report = load_test.run_load(
-        clients=4, requests=100, fps=30.0, bad_every=20, timeout=20.0, deadline_s=120.0,
+        clients=4,
+        requests=100,
+        fps=30.0,
+        bad_every=20,
+        timeout=20.0,
+        deadline_s=120.0,
         workdir=tmp_path,
-    )  # fmt: skip
+    )
     print("\n".join(report.lines()))
     assert report.sent == 400 and report.answered == report.sent
     assert report.wrong_results == 0 and report.ok == 400 - 40

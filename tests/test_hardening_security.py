@@ -47,17 +47,51 @@ def make_certificates(folder: Path) -> None:
 
     ec = ("-newkey", "ec", "-pkeyopt", "ec_paramgen_curve:prime256v1", "-nodes")
     ca, key, csr, crt = (folder / n for n in ("ca.pem", "ca.key", "service.csr", "service.pem"))
-    openssl("req", "-x509", *ec, "-days", "2", "-subj", "/CN=spherefast test CA",
-            "-keyout", str(key), "-out", str(ca))  # fmt: skip
-    openssl("req", *ec, "-subj", "/CN=localhost", "-keyout", str(folder / "service.key"),
-            "-out", str(csr))  # fmt: skip
+    openssl(
+        "req",
+        "-x509",
+        *ec,
+        "-days",
+        "2",
+        "-subj",
+        "/CN=spherefast test CA",
+        "-keyout",
+        str(key),
+        "-out",
+        str(ca),
+    )
+    openssl(
+        "req",
+        *ec,
+        "-subj",
+        "/CN=localhost",
+        "-keyout",
+        str(folder / "service.key"),
+        "-out",
+        str(csr),
+    )
     ext = folder / "ext.cnf"
     ext.write_text(
         "subjectAltName=DNS:localhost,IP:127.0.0.1\nbasicConstraints=CA:FALSE\n"
         "extendedKeyUsage=serverAuth\n"
     )
-    openssl("x509", "-req", "-in", str(csr), "-CA", str(ca), "-CAkey", str(key),
-            "-CAcreateserial", "-days", "2", "-extfile", str(ext), "-out", str(crt))  # fmt: skip
+    openssl(
+        "x509",
+        "-req",
+        "-in",
+        str(csr),
+        "-CA",
+        str(ca),
+        "-CAkey",
+        str(key),
+        "-CAcreateserial",
+        "-days",
+        "2",
+        "-extfile",
+        str(ext),
+        "-out",
+        str(crt),
+    )
 
 
 @pytest.fixture(scope="module")
@@ -91,8 +125,9 @@ def secured(tmp_path_factory):
 
 
 def connect(port: int, config: Path, **kwargs) -> DetectorClient:
-    return DetectorClient(f"tls/localhost:{port}", mode="client", zenoh_config=str(config),
-                          **kwargs)  # fmt: skip
+    return DetectorClient(
+        f"tls/localhost:{port}", mode="client", zenoh_config=str(config), **kwargs
+    )
 
 
 def test_authorised_client_detects_over_tls(secured):
@@ -149,8 +184,13 @@ def camera_config(render, camera: str) -> Path:
     """``camera.json5`` (written for camera front) for ``camera``'s credential."""
     if camera == "front":
         return render("camera.json5")
-    return render("camera.json5", **{'user: "camera-front"': f'user: "camera-{camera}"',
-                                     "front-camera-secret": f"{camera}-camera-secret"})  # fmt: skip
+    return render(
+        "camera.json5",
+        **{
+            'user: "camera-front"': f'user: "camera-{camera}"',
+            "front-camera-secret": f"{camera}-camera-secret",
+        },
+    )
 
 
 def published_until_seen(cam: DetectorClient, pipe, camera: str, hw) -> int:
@@ -187,10 +227,20 @@ def test_camera_credential_may_replay_and_wait_for_its_own_results(secured, tmp_
     from spherefast_service.replay import run_replay
 
     svc, port, render, _ = secured
-    src = write_ros2(tmp_path / "front.mcap", [noise_image(SIZE_HW, s) for s in range(5)],
-                     topic="/front/image_raw")  # fmt: skip
+    src = write_ros2(
+        tmp_path / "front.mcap",
+        [noise_image(SIZE_HW, s) for s in range(5)],
+        topic="/front/image_raw",
+    )
     conf = zenoh.Config.from_file(str(camera_config(render, "front")))
     with zenoh.open(conf) as session:
-        summary = run_replay(str(src), session, rate=None, wait_s=10.0, wait_results=True,
-                             result_timeout_s=30.0, log=None)  # fmt: skip
+        summary = run_replay(
+            str(src),
+            session,
+            rate=None,
+            wait_s=10.0,
+            wait_results=True,
+            result_timeout_s=30.0,
+            log=None,
+        )
     assert summary.published == summary.answered == {"front": 5}

@@ -91,9 +91,14 @@ def test_the_automatic_mask_keeps_detections_off_the_circle_border():
 
 
 def test_process_with_the_bundled_mask(tmp_path):
-    opts = ProcessOptions(input=str(REC / "fisheye_ros2.mcap"), output=str(tmp_path / "o.mcap"),
-                          calib={None: str(REC / "fisheye_ros2_calib.txt")}, device="cpu",
-                          topics=["/front/image_raw"], mask=str(REC / "fisheye_ros2_mask.png"))  # fmt: skip
+    opts = ProcessOptions(
+        input=str(REC / "fisheye_ros2.mcap"),
+        output=str(tmp_path / "o.mcap"),
+        calib={None: str(REC / "fisheye_ros2_calib.txt")},
+        device="cpu",
+        topics=["/front/image_raw"],
+        mask=str(REC / "fisheye_ros2_mask.png"),
+    )
     masked = run_process(opts, log=None)
     opts.mask = None
     opts.output = str(tmp_path / "p.mcap")

@@ -30,9 +30,16 @@ MAGIC = b"\x89MCAP0\r\n"
 
 
 def _json_frame(img: np.ndarray) -> bytes:
-    return json.dumps({"width": img.shape[1], "height": img.shape[0], "encoding": "mono8",
-                       "step": img.shape[1], "frame_id": "cam",
-                       "data": base64.b64encode(img.tobytes()).decode()}).encode()  # fmt: skip
+    return json.dumps(
+        {
+            "width": img.shape[1],
+            "height": img.shape[0],
+            "encoding": "mono8",
+            "step": img.shape[1],
+            "frame_id": "cam",
+            "data": base64.b64encode(img.tobytes()).decode(),
+        }
+    ).encode()
 
 
 def write_chunked(path: Path, n: int = 60, *, compression=CompressionType.ZSTD) -> Path:
@@ -131,9 +138,14 @@ def test_bad_crc_in_the_first_chunk_of_a_file_without_summary(tmp_path):
 def _lying_chunk(chunk: Chunk, claimed: int) -> Chunk:
     """``chunk`` (uncompressed) as zstd without a content size, claiming ``claimed`` bytes."""
     data = zstandard.ZstdCompressor(write_content_size=False).compress(chunk.data)
-    return Chunk(compression="zstd", data=data, message_start_time=chunk.message_start_time,
-                 message_end_time=chunk.message_end_time, uncompressed_crc=chunk.uncompressed_crc,
-                 uncompressed_size=claimed)  # fmt: skip
+    return Chunk(
+        compression="zstd",
+        data=data,
+        message_start_time=chunk.message_start_time,
+        message_end_time=chunk.message_end_time,
+        uncompressed_crc=chunk.uncompressed_crc,
+        uncompressed_size=claimed,
+    )
 
 
 def test_chunk_claiming_2_to_the_36_bytes_is_skipped_not_allocated(tmp_path):
@@ -173,9 +185,14 @@ def _zero_message_chunk(size: int, claimed: int | None = None) -> Chunk:
         out.append(comp.compress(zeros))
         crc = zlib.crc32(zeros, crc)
     out.append(comp.flush())
-    return Chunk(compression="zstd", data=b"".join(out), message_start_time=T0,
-                 message_end_time=T0, uncompressed_crc=crc,
-                 uncompressed_size=len(head) + size if claimed is None else claimed)  # fmt: skip
+    return Chunk(
+        compression="zstd",
+        data=b"".join(out),
+        message_start_time=T0,
+        message_end_time=T0,
+        uncompressed_crc=crc,
+        uncompressed_size=len(head) + size if claimed is None else claimed,
+    )
 
 
 @pytest.mark.parametrize("claimed", [None, 1000], ids=["honest", "understated"])
@@ -215,9 +232,14 @@ def test_unknown_compression_is_a_damaged_chunk(tmp_path):
     recs = records(src)
     second = [i for i, r in enumerate(recs) if isinstance(r, Chunk)][1]
     c = recs[second]
-    recs[second] = Chunk(compression="brotli", data=c.data, message_start_time=0,
-                         message_end_time=0, uncompressed_crc=0,
-                         uncompressed_size=c.uncompressed_size)  # fmt: skip
+    recs[second] = Chunk(
+        compression="brotli",
+        data=c.data,
+        message_start_time=0,
+        message_end_time=0,
+        uncompressed_crc=0,
+        uncompressed_size=c.uncompressed_size,
+    )
     msgs, reader = read_frames(rewrite(tmp_path / "b.mcap", recs[:-1]))
     assert frame_indexes(msgs) == list(range(PER_CHUNK))
     assert "unknown compression 'brotli'" in reader.report.skipped_chunks[0]
@@ -230,9 +252,14 @@ def test_lz4_chunks_are_bounded_too(tmp_path):
     recs = records(src)
     first = next(i for i, r in enumerate(recs) if isinstance(r, Chunk))
     c = recs[first]
-    recs[first] = Chunk(compression="lz4", data=c.data, message_start_time=0,
-                        message_end_time=0, uncompressed_crc=c.uncompressed_crc,
-                        uncompressed_size=100)  # fmt: skip
+    recs[first] = Chunk(
+        compression="lz4",
+        data=c.data,
+        message_start_time=0,
+        message_end_time=0,
+        uncompressed_crc=c.uncompressed_crc,
+        uncompressed_size=100,
+    )
     msgs, reader = read_frames(rewrite(tmp_path / "l.mcap", recs[:-1]))
     assert frame_indexes(msgs) == list(range(PER_CHUNK, 12))
     assert "more than the 100 bytes it claims" in reader.report.skipped_chunks[0]

@@ -63,27 +63,38 @@ def _png(img: np.ndarray) -> bytes:
     return buf.tobytes()
 
 
-def write_ros2(path: Path, imgs: list[np.ndarray], *, compressed: bool = False,
-               topic: str = "/cam/image_raw", chunk_size: int = 1 << 20) -> Path:  # fmt: skip
+def write_ros2(
+    path: Path,
+    imgs: list[np.ndarray],
+    *,
+    compressed: bool = False,
+    topic: str = "/cam/image_raw",
+    chunk_size: int = 1 << 20,
+) -> Path:
     """ROS 2 ``sensor_msgs/msg/Image`` (mono8) or ``CompressedImage`` (PNG), via mcap-ros2."""
     with open(path, "wb") as fh:
         w = Ros2Writer(fh, chunk_size=chunk_size)
         if compressed:
-            schema = w.register_msgdef("sensor_msgs/msg/CompressedImage",
-                                       ROS_COMPRESSED_IMAGE_MSGDEF)  # fmt: skip
+            schema = w.register_msgdef(
+                "sensor_msgs/msg/CompressedImage", ROS_COMPRESSED_IMAGE_MSGDEF
+            )
         else:
             schema = w.register_msgdef("sensor_msgs/msg/Image", ROS_IMAGE_MSGDEF)
         for i, img in enumerate(imgs):
             t = T0 + i * PERIOD
-            msg = (array_to_ros_compressed(img, stamp_ns=t + 7, frame_id="cam", fmt="png")
-                   if compressed else array_to_ros_image(img, stamp_ns=t + 7, frame_id="cam"))  # fmt: skip
+            msg = (
+                array_to_ros_compressed(img, stamp_ns=t + 7, frame_id="cam", fmt="png")
+                if compressed
+                else array_to_ros_image(img, stamp_ns=t + 7, frame_id="cam")
+            )
             w.write_message(topic, schema, msg, log_time=t, publish_time=t, sequence=i)
         w.finish()
     return path
 
 
-def write_foxglove_pb(path: Path, imgs: list[np.ndarray], *, compressed: bool = False,
-                      topic: str = "/cam/image") -> Path:  # fmt: skip
+def write_foxglove_pb(
+    path: Path, imgs: list[np.ndarray], *, compressed: bool = False, topic: str = "/cam/image"
+) -> Path:
     """Foxglove ``RawImage`` (mono8) or ``CompressedImage`` (PNG), protobuf."""
     with open(path, "wb") as fh, ProtobufWriter(fh) as w:
         for i, img in enumerate(imgs):
@@ -91,16 +102,27 @@ def write_foxglove_pb(path: Path, imgs: list[np.ndarray], *, compressed: bool = 
             if compressed:
                 msg = CompressedImage(frame_id="cam", format="png", data=_png(img))
             else:
-                msg = RawImage(frame_id="cam", width=img.shape[1], height=img.shape[0],
-                               encoding="mono8", step=img.shape[1], data=img.tobytes())  # fmt: skip
+                msg = RawImage(
+                    frame_id="cam",
+                    width=img.shape[1],
+                    height=img.shape[0],
+                    encoding="mono8",
+                    step=img.shape[1],
+                    data=img.tobytes(),
+                )
             msg.timestamp.FromNanoseconds(t + 7)
             w.write_message(topic, msg, log_time=t, publish_time=t, sequence=i)
     return path
 
 
-def write_foxglove_json(path: Path, imgs: list[np.ndarray], *, compressed: bool = False,
-                        topic: str = "/cam/image", extra: list[bytes] | None = None
-                        ) -> Path:  # fmt: skip
+def write_foxglove_json(
+    path: Path,
+    imgs: list[np.ndarray],
+    *,
+    compressed: bool = False,
+    topic: str = "/cam/image",
+    extra: list[bytes] | None = None,
+) -> Path:
     """Foxglove images in JSON encoding (bytes base64), as Foxglove's own tools write them."""
     name = "foxglove.CompressedImage" if compressed else "foxglove.RawImage"
     with open(path, "wb") as fh:
@@ -110,13 +132,20 @@ def write_foxglove_json(path: Path, imgs: list[np.ndarray], *, compressed: bool 
         cid = w.register_channel(topic, "json", sid)
         for i, img in enumerate(imgs):
             t = T0 + i * PERIOD
-            obj: dict = {"timestamp": {"sec": (t + 7) // 10**9, "nsec": (t + 7) % 10**9},
-                         "frame_id": "cam"}  # fmt: skip
+            obj: dict = {
+                "timestamp": {"sec": (t + 7) // 10**9, "nsec": (t + 7) % 10**9},
+                "frame_id": "cam",
+            }
             if compressed:
                 obj.update(format="png", data=base64.b64encode(_png(img)).decode())
             else:
-                obj.update(width=img.shape[1], height=img.shape[0], encoding="mono8",
-                           step=img.shape[1], data=base64.b64encode(img.tobytes()).decode())  # fmt: skip
+                obj.update(
+                    width=img.shape[1],
+                    height=img.shape[0],
+                    encoding="mono8",
+                    step=img.shape[1],
+                    data=base64.b64encode(img.tobytes()).decode(),
+                )
             w.add_message(cid, t, json.dumps(obj).encode(), t, i)
         for j, data in enumerate(extra or []):
             w.add_message(cid, T0 + (len(imgs) + j) * PERIOD, data, 0, 0)

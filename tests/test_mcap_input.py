@@ -85,12 +85,15 @@ def test_compressed_png_jpeg_and_16_bit() -> None:
     assert np.abs(got.astype(int) - color).mean() < 2.0
 
 
-@pytest.mark.parametrize(("data", "fmt", "reason"), [
-    (b"\xff\xd8 not really a jpeg", "jpeg", "undecodable"),
-    (b"", "png", "undecodable"),
-    (b"\0" * 20, "16UC1; compressedDepth png", "unknown-format"),
-    (b"\0" * 20, "h264", "unknown-format"),
-])  # fmt: skip
+@pytest.mark.parametrize(
+    ("data", "fmt", "reason"),
+    [
+        (b"\xff\xd8 not really a jpeg", "jpeg", "undecodable"),
+        (b"", "png", "undecodable"),
+        (b"\0" * 20, "16UC1; compressedDepth png", "unknown-format"),
+        (b"\0" * 20, "h264", "unknown-format"),
+    ],
+)
 def test_bad_compressed_images_have_reasons(data: bytes, fmt: str, reason: str) -> None:
     with pytest.raises(ImageDecodeError) as exc:
         decode_compressed_image(data, fmt)[0]
@@ -99,8 +102,15 @@ def test_bad_compressed_images_have_reasons(data: bytes, fmt: str, reason: str) 
 
 def test_foxglove_json_fields_and_errors() -> None:
     img = frames(1)[0]
-    obj = {"timestamp": {"sec": 3, "nsec": 5}, "frame_id": "f", "width": 64, "height": 48,
-           "encoding": "mono8", "step": 64, "data": base64.b64encode(img.tobytes()).decode()}  # fmt: skip
+    obj = {
+        "timestamp": {"sec": 3, "nsec": 5},
+        "frame_id": "f",
+        "width": 64,
+        "height": 48,
+        "encoding": "mono8",
+        "step": 64,
+        "data": base64.b64encode(img.tobytes()).decode(),
+    }
     got, stamp, fid, compressed = foxglove_json_to_array(obj, "foxglove.RawImage")
     assert compressed is None
     np.testing.assert_array_equal(got, img)
@@ -125,8 +135,11 @@ def test_every_kind_round_trips(tmp_path: Path, kind: str) -> None:
     assert [m.skip_reason for m in msgs] == [None] * 3
     for i, (m, img) in enumerate(zip(msgs, imgs, strict=True)):
         np.testing.assert_array_equal(m.image, img)
-        assert (m.log_time_ns, m.stamp_ns, m.frame_id) == (T0 + i * PERIOD, T0 + i * PERIOD + 7,
-                                                           "cam")  # fmt: skip
+        assert (m.log_time_ns, m.stamp_ns, m.frame_id) == (
+            T0 + i * PERIOD,
+            T0 + i * PERIOD + 7,
+            "cam",
+        )
     assert reader.report.complete and reader.report.messages == 3
 
 
@@ -145,12 +158,18 @@ def test_reads_a_bag_written_by_rosbags(tmp_path: Path) -> None:
     imgs = frames(2)
     with BagWriter(tmp_path / "bag", version=8, storage_plugin=StoragePlugin.MCAP) as bag:
         raw = bag.add_connection("/cam/image_raw", Image.__msgtype__, typestore=ts)
-        comp = bag.add_connection("/cam/image_raw/compressed", Compressed.__msgtype__,
-                                  typestore=ts)  # fmt: skip
+        comp = bag.add_connection("/cam/image_raw/compressed", Compressed.__msgtype__, typestore=ts)
         for i, img in enumerate(imgs):
             hdr = Header(stamp=Time(sec=100 + i, nanosec=5), frame_id="cam")
-            msg = Image(header=hdr, height=48, width=64, encoding="mono8", is_bigendian=0,
-                        step=64, data=img.ravel())  # fmt: skip
+            msg = Image(
+                header=hdr,
+                height=48,
+                width=64,
+                encoding="mono8",
+                is_bigendian=0,
+                step=64,
+                data=img.ravel(),
+            )
             bag.write(raw, T0 + i, ts.serialize_cdr(msg, Image.__msgtype__))
             png = np.frombuffer(cv2.imencode(".png", img)[1].tobytes(), np.uint8)
             cmsg = Compressed(header=hdr, format="png", data=png)
@@ -195,8 +214,12 @@ def test_not_an_mcap_file(tmp_path: Path) -> None:
 
 
 def test_undecodable_messages_are_skipped_with_reasons(tmp_path: Path) -> None:
-    path = write_foxglove_json(tmp_path / "j.mcap", frames(1), compressed=True,
-                               extra=[b"not json", b'{"format": "png", "data": "AAAA"}'])  # fmt: skip
+    path = write_foxglove_json(
+        tmp_path / "j.mcap",
+        frames(1),
+        compressed=True,
+        extra=[b"not json", b'{"format": "png", "data": "AAAA"}'],
+    )
     msgs, _ = _images(path)
     assert [m.skip_reason for m in msgs] == [None, "bad-message", "undecodable"]
 
@@ -234,8 +257,10 @@ def test_unfinished_file_is_fully_recovered(tmp_path: Path) -> None:
     sid = w.register_schema("foxglove.RawImage", "jsonschema", b"{}")
     cid = w.register_channel("/cam", "json", sid)
     for i, img in enumerate(frames(3)):
-        obj = (f'{{"width": 64, "height": 48, "encoding": "mono8", "step": 64, '
-               f'"data": "{base64.b64encode(img.tobytes()).decode()}"}}')  # fmt: skip
+        obj = (
+            f'{{"width": 64, "height": 48, "encoding": "mono8", "step": 64, '
+            f'"data": "{base64.b64encode(img.tobytes()).decode()}"}}'
+        )
         w.add_message(cid, T0 + i, obj.encode(), T0 + i)
     w.flush()
     fh.close()

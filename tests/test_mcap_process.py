@@ -55,8 +55,12 @@ def _read_output(path: Path) -> tuple[dict[str, list], dict[str, list[dict]]]:
         reader = make_reader(fh)
         for _, channel, msg in reader.iter_messages():
             by_topic.setdefault(channel.topic, []).append((msg.log_time, msg.data))
-        _KIND.update({ch.topic: reader.get_summary().schemas[ch.schema_id].name
-                      for ch in reader.get_summary().channels.values()})  # fmt: skip
+        _KIND.update(
+            {
+                ch.topic: reader.get_summary().schemas[ch.schema_id].name
+                for ch in reader.get_summary().channels.values()
+            }
+        )
         meta: dict[str, list[dict]] = {}
         for m in reader.iter_metadata():
             meta.setdefault(m.name, []).append(dict(m.metadata))
@@ -81,16 +85,21 @@ def _annotation_points(topic: str, data: bytes):
 
     from spherefast_service.msgs import ANNOTATIONS_TYPE, ros2msg_schema
 
-    schema = Schema(id=1, name=ANNOTATIONS_TYPE, encoding="ros2msg",
-                    data=ros2msg_schema(ANNOTATIONS_TYPE).encode())  # fmt: skip
+    schema = Schema(
+        id=1,
+        name=ANNOTATIONS_TYPE,
+        encoding="ros2msg",
+        data=ros2msg_schema(ANNOTATIONS_TYPE).encode(),
+    )
     ann = Ros2DecoderFactory().decoder_for("cdr", schema)(data).points[0]
     stamp = ann.timestamp.sec * 10**9 + ann.timestamp.nanosec
     return np.array([(p.x, p.y) for p in ann.points]), stamp
 
 
 def _opts(src: Path, out: Path, calib_path: Path, **kw) -> ProcessOptions:
-    return ProcessOptions(input=str(src), output=str(out), calib={None: str(calib_path)},
-                          device="cpu", **kw)  # fmt: skip
+    return ProcessOptions(
+        input=str(src), output=str(out), calib={None: str(calib_path)}, device="cpu", **kw
+    )
 
 
 @pytest.mark.parametrize("kind", KINDS)
@@ -120,7 +129,8 @@ def test_round_trip_matches_in_process_detect(tmp_path: Path, calib: Path, kind:
         assert stamp == T0 + i * PERIOD + 7
     ros2 = kind.startswith("ros2")
     assert _KIND[f"{topic}/keypoints"] == (
-        "spherefast_msgs/msg/Keypoints" if ros2 else "spherefast.v1.Keypoints")  # fmt: skip
+        "spherefast_msgs/msg/Keypoints" if ros2 else "spherefast.v1.Keypoints"
+    )
     assert meta["spherefast.detector"][0]["threshold"] == "20"
     assert meta["spherefast.calibration"][0]["calib_results.txt"] == calib.read_text()
     assert not (tmp_path / "out.mcap.partial").exists()
@@ -138,29 +148,39 @@ def test_copy_input_keeps_input_channels_byte_for_byte(tmp_path: Path, calib: Pa
 
 def test_bad_frames_are_counted_not_fatal(tmp_path: Path, calib: Path) -> None:
     big = np.zeros((SIZE_HW[0] + 2, SIZE_HW[1]), np.uint8)
-    src = write_foxglove_json(tmp_path / "in.mcap", [frames(1)[0], big], extra=[
-        b'{"width": 2, "height": 1, "encoding": "nv21", "data": "AAAA"}',
-        b"{broken json",
-    ])  # fmt: skip
+    src = write_foxglove_json(
+        tmp_path / "in.mcap",
+        [frames(1)[0], big],
+        extra=[
+            b'{"width": 2, "height": 1, "encoding": "nv21", "data": "AAAA"}',
+            b"{broken json",
+        ],
+    )
     summary = run_process(_opts(src, tmp_path / "o.mcap", calib), log=None)
     assert summary.frames == 1
     assert dict(summary.skipped) == {"size-mismatch": 1, "unknown-encoding": 1, "bad-message": 1}
     assert summary.exit_code == EXIT_OK
     assert "skipped 3 messages (bad-message: 1, size-mismatch: 1, unknown-encoding: 1)" in (
-        summary.lines())  # fmt: skip
+        summary.lines()
+    )
 
 
 def test_undecodable_png_and_nothing_processed(tmp_path: Path, calib: Path) -> None:
-    src = write_foxglove_json(tmp_path / "in.mcap", [], compressed=True,
-                              extra=[b'{"format": "png", "data": "iVBORw0KGgo="}'])  # fmt: skip
+    src = write_foxglove_json(
+        tmp_path / "in.mcap",
+        [],
+        compressed=True,
+        extra=[b'{"format": "png", "data": "iVBORw0KGgo="}'],
+    )
     summary = run_process(_opts(src, tmp_path / "o.mcap", calib), log=None)
     assert dict(summary.skipped) == {"undecodable": 1}
     assert summary.exit_code == EXIT_NOTHING
 
 
 @pytest.mark.parametrize("damage", ["truncate", "corrupt"])
-def test_damaged_input_gives_valid_output_and_nonzero_exit(tmp_path: Path, calib: Path,
-                                                           damage: str) -> None:  # fmt: skip
+def test_damaged_input_gives_valid_output_and_nonzero_exit(
+    tmp_path: Path, calib: Path, damage: str
+) -> None:
     src = write_ros2(tmp_path / "in.mcap", frames(6), chunk_size=1024)
     data = bytearray(src.read_bytes())
     if damage == "truncate":
@@ -179,7 +199,8 @@ def test_damaged_input_gives_valid_output_and_nonzero_exit(tmp_path: Path, calib
     assert len(msgs["/cam/image_raw/keypoints"]) == summary.frames
     run = meta["spherefast.run"][0]
     assert (run["input_complete"], run["damaged_chunks"]) == (
-        ("false", "0") if damage == "truncate" else ("true", "1"))  # fmt: skip
+        ("false", "0") if damage == "truncate" else ("true", "1")
+    )
     assert "messages recovered" in log.getvalue()
     assert hashlib.sha256(bad.read_bytes()).hexdigest() == digest
 
@@ -200,8 +221,9 @@ def test_interrupt_finalises_the_output(tmp_path: Path, calib: Path) -> None:
             return det.detect(image)
 
     out = tmp_path / "out.mcap"
-    summary = run_process(_opts(src, out, calib), log=None,
-                          detector_factory=lambda topic: Interrupting())  # fmt: skip
+    summary = run_process(
+        _opts(src, out, calib), log=None, detector_factory=lambda topic: Interrupting()
+    )
     assert summary.exit_code == EXIT_INTERRUPTED and summary.interrupted
     msgs, meta = _read_output(out)
     assert len(msgs["/cam/image_raw/keypoints"]) == 3
@@ -211,8 +233,12 @@ def test_interrupt_finalises_the_output(tmp_path: Path, calib: Path) -> None:
 def test_calibration_per_topic(tmp_path: Path) -> None:
     a = write_ros2(tmp_path / "a.mcap", frames(2), topic="/left/image_raw")
     cal = write_calib(tmp_path / "left.txt")
-    opts = ProcessOptions(input=str(a), output=str(tmp_path / "o.mcap"), device="cpu",
-                          calib={"/right/image_raw": str(cal)})  # fmt: skip
+    opts = ProcessOptions(
+        input=str(a),
+        output=str(tmp_path / "o.mcap"),
+        device="cpu",
+        calib={"/right/image_raw": str(cal)},
+    )
     summary = run_process(opts, log=None)
     assert dict(summary.skipped) == {"no-calibration": 2}
     opts.calib = {"/left/image_raw": str(cal)}
@@ -233,31 +259,51 @@ def _cli(*argv: str) -> int:
 def test_cli_errors_and_quiet(tmp_path: Path, calib: Path, capsys) -> None:
     src = write_ros2(tmp_path / "in.mcap", frames(2))
     out = tmp_path / "out.mcap"
-    assert _cli(str(src), "-o", str(out), "--calib", str(calib), "--quiet", "--device", "cpu",
-                "--overlay", str(tmp_path / "o.png")) == EXIT_OK  # fmt: skip
+    assert (
+        _cli(
+            str(src),
+            "-o",
+            str(out),
+            "--calib",
+            str(calib),
+            "--quiet",
+            "--device",
+            "cpu",
+            "--overlay",
+            str(tmp_path / "o.png"),
+        )
+        == EXIT_OK
+    )
     assert capsys.readouterr().err == "" and (tmp_path / "o.png").stat().st_size > 0
     cases = [
         ((str(src), "-o", str(src), "--calib", str(calib)), "is the input"),
         ((str(calib), "-o", str(out), "--calib", str(calib)), "is not an MCAP file"),
         ((str(src), "-o", str(out), "--calib", str(tmp_path / "no.txt")), "cannot read"),
-        ((str(src), "-o", str(out), "--calib", str(calib), "--topic", "/nope"),
-         "topic(s) /nope not in"),
-        ((str(src), "-o", str(tmp_path / "no" / "o.mcap"), "--calib", str(calib)),
-         "does not exist"),
-    ]  # fmt: skip
+        (
+            (str(src), "-o", str(out), "--calib", str(calib), "--topic", "/nope"),
+            "topic(s) /nope not in",
+        ),
+        (
+            (str(src), "-o", str(tmp_path / "no" / "o.mcap"), "--calib", str(calib)),
+            "does not exist",
+        ),
+    ]
     for argv, message in cases:
         assert _cli(*argv, "--device", "cpu") == EXIT_USAGE
         assert message in capsys.readouterr().err
 
 
-def test_cli_detector_flags_reach_the_detector_and_the_metadata(tmp_path: Path,
-                                                                calib: Path) -> None:  # fmt: skip
+def test_cli_detector_flags_reach_the_detector_and_the_metadata(
+    tmp_path: Path, calib: Path
+) -> None:
     imgs = frames(2)
     src = write_ros2(tmp_path / "in.mcap", imgs)
     out = tmp_path / "out.mcap"
     flags = ["--threshold", "35", "--no-nonmax", "--max-keypoints", "40", "--ring", "planar"]
-    assert _cli(str(src), "-o", str(out), "--calib", str(calib), "--quiet", "--device", "cpu",
-                *flags) == EXIT_OK  # fmt: skip
+    assert (
+        _cli(str(src), "-o", str(out), "--calib", str(calib), "--quiet", "--device", "cpu", *flags)
+        == EXIT_OK
+    )
     config = DetectorConfig(threshold=35, nonmax=False, max_keypoints=40, ring="planar")
     det = SphereFast(small_model(), config, device="cpu")
     msgs, meta = _read_output(out)
@@ -267,7 +313,11 @@ def test_cli_detector_flags_reach_the_detector_and_the_metadata(tmp_path: Path,
         assert got.settings == det.settings
     written = meta["spherefast.detector"][0]
     assert {k: written[k] for k in ("threshold", "nonmax", "max_keypoints", "ring")} == {
-        "threshold": "35", "nonmax": "false", "max_keypoints": "40", "ring": "planar"}  # fmt: skip
+        "threshold": "35",
+        "nonmax": "false",
+        "max_keypoints": "40",
+        "ring": "planar",
+    }
 
 
 def test_progress_bar_on_a_terminal() -> None:
@@ -293,8 +343,12 @@ def test_bundled_recordings(tmp_path: Path, name: str) -> None:
     if not rec.exists():
         pytest.skip("recordings/ not generated (tools/make_recordings.py)")
     out = tmp_path / "out.mcap"
-    opts = ProcessOptions(input=str(rec), output=str(out), device="cpu",
-                          calib={None: str(REPO / "recordings" / f"{name}_calib.txt")})  # fmt: skip
+    opts = ProcessOptions(
+        input=str(rec),
+        output=str(out),
+        device="cpu",
+        calib={None: str(REPO / "recordings" / f"{name}_calib.txt")},
+    )
     summary = run_process(opts, log=None)
     assert summary.exit_code == EXIT_OK and summary.frames in (30, 60)
     assert summary.keypoints / summary.frames > 50
@@ -308,8 +362,11 @@ def test_without_a_mask_each_topic_gets_its_valid_region_recorded(tmp_path):
 
     repo = Path(__file__).resolve().parents[1]
     out = tmp_path / "out.mcap"
-    opts = ProcessOptions(input=str(repo / "recordings" / "fisheye_ros2.mcap"), output=str(out),
-                          calib={None: str(repo / "recordings" / "fisheye_ros2_calib.txt")})  # fmt: skip
+    opts = ProcessOptions(
+        input=str(repo / "recordings" / "fisheye_ros2.mcap"),
+        output=str(out),
+        calib={None: str(repo / "recordings" / "fisheye_ros2_calib.txt")},
+    )
     summary = run_process(opts)
     assert summary.exit_code == 0 and summary.frames > 0
     with open(out, "rb") as f:

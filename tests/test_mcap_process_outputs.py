@@ -44,8 +44,9 @@ def src(tmp_path: Path) -> Path:
 
 
 def _opts(src: Path, out: Path, calib: Path, **kw) -> ProcessOptions:
-    return ProcessOptions(input=str(src), output=str(out), calib={None: str(calib)},
-                          device="cpu", **kw)  # fmt: skip
+    return ProcessOptions(
+        input=str(src), output=str(out), calib={None: str(calib)}, device="cpu", **kw
+    )
 
 
 def _digest(path: Path) -> str:
@@ -77,8 +78,9 @@ def test_input_named_like_the_temporary_output_is_left_intact(tmp_path, src, cal
 
 
 @pytest.mark.parametrize("how", ["same path", "hard link", "symlink", "relative path"])
-def test_output_that_is_the_input_under_another_name_is_refused(tmp_path, src, calib,
-                                                                 monkeypatch, how):  # fmt: skip
+def test_output_that_is_the_input_under_another_name_is_refused(
+    tmp_path, src, calib, monkeypatch, how
+):
     before = _digest(src)
     if how == "same path":
         out = src
@@ -133,8 +135,20 @@ def test_output_that_is_a_directory_is_refused_before_any_work(tmp_path, src, ca
 
 
 def process_main_exit(src: Path, out: Path, calib: Path, *extra: str) -> int:
-    return main(["process", str(src), "-o", str(out), "--calib", str(calib), "--device", "cpu",
-                 "--quiet", *extra])  # fmt: skip
+    return main(
+        [
+            "process",
+            str(src),
+            "-o",
+            str(out),
+            "--calib",
+            str(calib),
+            "--device",
+            "cpu",
+            "--quiet",
+            *extra,
+        ]
+    )
 
 
 class _FullDiskFile(io.FileIO):
@@ -167,9 +181,9 @@ def full_disk(monkeypatch):
 
 
 @pytest.mark.parametrize("budget", [0, 300, 6_000, 14_000])  # output: ~16.7 KB
-def test_full_disk_is_a_clean_error_and_removes_the_partial_output(tmp_path, src, calib,
-                                                                   full_disk, capsys,
-                                                                   budget):  # fmt: skip
+def test_full_disk_is_a_clean_error_and_removes_the_partial_output(
+    tmp_path, src, calib, full_disk, capsys, budget
+):
     full_disk.budget = budget
     before = _digest(src)
     out = tmp_path / "out.mcap"
@@ -214,8 +228,7 @@ def test_unwritable_overlay_is_refused_before_any_work(tmp_path, src, calib, ove
     assert not out.exists() and _leftovers(tmp_path) == []
 
 
-def test_overlay_failing_mid_run_leaves_no_one_frame_output(tmp_path, src, calib,
-                                                           monkeypatch):  # fmt: skip
+def test_overlay_failing_mid_run_leaves_no_one_frame_output(tmp_path, src, calib, monkeypatch):
     monkeypatch.setattr(process_mod.cv2, "imwrite", lambda path, img: False)
     out = tmp_path / "out.mcap"
     with pytest.raises(

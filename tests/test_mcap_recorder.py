@@ -27,11 +27,15 @@ from spherefast_warp import Keypoints
 def _kps(n: int, seed: int = 0) -> Keypoints:
     rng = np.random.default_rng(seed)
     b = rng.normal(size=(n, 3))
-    return Keypoints(xy=rng.uniform(0, 40, (n, 2)).astype(np.float32),
-                     bearings=(b / np.linalg.norm(b, axis=1, keepdims=True)).astype(np.float32),
-                     scores=rng.uniform(1, 50, n).astype(np.float32),
-                     pixels=np.zeros((n, 2), np.int32), truncated=False, total=n,
-                     image_size_hw=(48, 64))  # fmt: skip
+    return Keypoints(
+        xy=rng.uniform(0, 40, (n, 2)).astype(np.float32),
+        bearings=(b / np.linalg.norm(b, axis=1, keepdims=True)).astype(np.float32),
+        scores=rng.uniform(1, 50, n).astype(np.float32),
+        pixels=np.zeros((n, 2), np.int32),
+        truncated=False,
+        total=n,
+        image_size_hw=(48, 64),
+    )
 
 
 def _frame(i: int, **kw) -> Frame:
@@ -52,18 +56,29 @@ def test_writes_keypoints_annotations_and_metadata(tmp_path: Path) -> None:
     with KeypointRecorder(out) as rec:
         for i in range(3):
             kps = _kps(5 + i, seed=i)
-            sent.append(keypoints_message(kps, frame_id="cam", sequence=i, stamp_ns=1000 + i,
-                                          settings={"threshold": 20}))  # fmt: skip
+            sent.append(
+                keypoints_message(
+                    kps, frame_id="cam", sequence=i, stamp_ns=1000 + i, settings={"threshold": 20}
+                )
+            )
             # the SFKP payload the service publishes is accepted too (frame 1)
-            payload = (encode_keypoints(kps, frame_id="cam", sequence=i, stamp_ns=1000 + i,
-                                        settings={"threshold": 20}) if i == 1 else sent[-1])  # fmt: skip
+            payload = (
+                encode_keypoints(
+                    kps, frame_id="cam", sequence=i, stamp_ns=1000 + i, settings={"threshold": 20}
+                )
+                if i == 1
+                else sent[-1]
+            )
             rec.write("cam0", _frame(i), payload, kps, log_time_ns=5000 + i)
         rec.add_metadata("spherefast.detector", {"threshold": 20, "ring": "circle"})
     msgs = _messages(out)
     assert sorted(msgs) == ["cam0/annotations", "cam0/keypoints"]
     schema, channel, _ = msgs["cam0/keypoints"][0]
     assert (schema.name, schema.encoding, channel.message_encoding) == (
-        "spherefast.v1.Keypoints", "protobuf", "protobuf")  # fmt: skip
+        "spherefast.v1.Keypoints",
+        "protobuf",
+        "protobuf",
+    )
     assert [m.log_time for _, _, m in msgs["cam0/keypoints"]] == [5000, 5001, 5002]
     for want, (_, _, m) in zip(sent, msgs["cam0/keypoints"], strict=True):
         got = decode_keypoints_proto(m.data)
@@ -71,12 +86,17 @@ def test_writes_keypoints_annotations_and_metadata(tmp_path: Path) -> None:
         np.testing.assert_array_equal(got.bearings, want.bearings)
         np.testing.assert_array_equal(got.scores, want.scores)
         assert (got.sequence, got.stamp_ns, got.frame_id, got.settings) == (
-            want.sequence, want.stamp_ns, "cam", {"threshold": 20})  # fmt: skip
+            want.sequence,
+            want.stamp_ns,
+            "cam",
+            {"threshold": 20},
+        )
     ann_schema, _, ann_msg = msgs["cam0/annotations"][1]
     assert ann_schema.name == "foxglove.ImageAnnotations"
     ann = ImageAnnotations.FromString(ann_msg.data)
-    np.testing.assert_allclose([(p.x, p.y) for p in ann.points[0].points], _kps(6, 1).xy + 0.5,
-                               rtol=1e-6)  # fmt: skip
+    np.testing.assert_allclose(
+        [(p.x, p.y) for p in ann.points[0].points], _kps(6, 1).xy + 0.5, rtol=1e-6
+    )
     assert ann.points[0].timestamp.ToNanoseconds() == 1001
     with open(out, "rb") as fh:
         (meta,) = list(make_reader(fh).iter_metadata())
@@ -91,8 +111,13 @@ def test_record_frames_keeps_the_received_message(tmp_path: Path) -> None:
     schema_name, _, message = split_frame(encode_compressed_frame(img, "png", stamp_ns=9))
     kps = _kps(2)
     with KeypointRecorder(out, record_frames=True) as rec:
-        rec.write("a", Frame(image=img, stamp_ns=9, schema=schema_name, message=message),
-                  keypoints_message(kps), kps, 10)  # fmt: skip
+        rec.write(
+            "a",
+            Frame(image=img, stamp_ns=9, schema=schema_name, message=message),
+            keypoints_message(kps),
+            kps,
+            10,
+        )
         rec.write("b", Frame(image=img, stamp_ns=9), keypoints_message(kps), kps, 10)
     msgs = _messages(out)
     schema, _, m = msgs["a"][0]
@@ -113,8 +138,11 @@ def test_flushes_so_a_killed_process_loses_nothing(tmp_path: Path) -> None:
     for i in range(3):
         rec.write("cam0", _frame(i), keypoints_message(_kps(1), sequence=i), None, 100 + i)
     reader = McapImageReader(out, include_raw=True)  # read while still open
-    got = [decode_keypoints_proto(m.record.data).sequence for m in reader
-           if m.channel.topic == "cam0/keypoints"]  # fmt: skip
+    got = [
+        decode_keypoints_proto(m.record.data).sequence
+        for m in reader
+        if m.channel.topic == "cam0/keypoints"
+    ]
     assert got == [0, 1, 2]
     assert not reader.report.complete  # no footer yet
     rec.close()
@@ -167,8 +195,13 @@ def test_ros2_profile_records_a_bag_with_frames_as_sensor_msgs(tmp_path: Path) -
     schema_name, _, png = split_frame(encode_compressed_frame(img, "png", stamp_ns=9))
     kps = _kps(3)
     with KeypointRecorder(out, record_frames=True, profile="ros2") as rec:
-        rec.write("front", Frame(image=img, stamp_ns=9, frame_id="f", schema=schema_name,
-                                 message=png), keypoints_message(kps), kps, 10)  # fmt: skip
+        rec.write(
+            "front",
+            Frame(image=img, stamp_ns=9, frame_id="f", schema=schema_name, message=png),
+            keypoints_message(kps),
+            kps,
+            10,
+        )
         rec.write("rear", _frame(1), keypoints_message(kps, sequence=1), kps, 11)
     with AnyReader([out]) as bag:
         got = {c.topic: bag.deserialize(raw, c.msgtype) for c, _, raw in bag.messages()}

@@ -20,14 +20,17 @@ from spherefast_service.replay import ReplayError, camera_name, frame_payload, r
 from spherefast_service.ros_images import ROS_IMAGE_MSGDEF, array_to_ros_image
 
 
-@pytest.mark.parametrize(("topic", "name"), [
-    ("/front/image_raw", "front"),
-    ("/rear/image_raw/compressed", "rear"),
-    ("/rig/left/image/compressed", "rig_left"),
-    ("camera", "camera"),
-    ("/image_raw", "camera"),
-    ("/a b/c:d/image", "a_b_c_d"),
-])  # fmt: skip
+@pytest.mark.parametrize(
+    ("topic", "name"),
+    [
+        ("/front/image_raw", "front"),
+        ("/rear/image_raw/compressed", "rear"),
+        ("/rig/left/image/compressed", "rig_left"),
+        ("camera", "camera"),
+        ("/image_raw", "camera"),
+        ("/a b/c:d/image", "a_b_c_d"),
+    ],
+)
 def test_camera_name(topic: str, name: str) -> None:
     assert camera_name(topic) == name
 
@@ -83,8 +86,9 @@ def test_original_timing_scaled_by_rate(tmp_path: Path, rate: float | None) -> N
         clock[0] += dt
 
     session = _Session(clock)
-    summary = run_replay(str(src), session, rate=rate, clock=lambda: clock[0], sleep=sleep,
-                         drain_s=0.0, log=None)  # fmt: skip
+    summary = run_replay(
+        str(src), session, rate=rate, clock=lambda: clock[0], sleep=sleep, drain_s=0.0, log=None
+    )
     assert session.keys == ["spherefast/cam/image"]
     assert summary.published == {"cam": 4} and summary.complete
     times = np.array([t for t, _ in session.sent]) - 100.0
@@ -111,12 +115,14 @@ def test_replay_errors(tmp_path: Path) -> None:
         w.finish()
     with pytest.raises(ReplayError, match="both map to camera 'cam'"):
         run_replay(str(two), _Session([0.0]), rate=None, log=None)
-    summary = run_replay(str(two), _Session([0.0]), rate=None, log=None, drain_s=0.0,
-                         cameras={"/cam/image": "other"})  # fmt: skip
+    summary = run_replay(
+        str(two), _Session([0.0]), rate=None, log=None, drain_s=0.0, cameras={"/cam/image": "other"}
+    )
     assert summary.published == {"cam": 1, "other": 1}
     with pytest.raises(ReplayError, match="the camera name contains '/'"):
-        run_replay(str(two), _Session([0.0]), rate=None, log=None,
-                   cameras={"/cam/image": "rig/left"})  # fmt: skip
+        run_replay(
+            str(two), _Session([0.0]), rate=None, log=None, cameras={"/cam/image": "rig/left"}
+        )
 
 
 def _config(listen: str | None = None, connect: str | None = None) -> zenoh.Config:
@@ -136,12 +142,11 @@ def test_replay_over_zenoh_loopback(tmp_path: Path) -> None:
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     got: queue.Queue = queue.Queue()
     with zenoh.open(_config(listen=endpoint)) as service_side:
-        sub = service_side.declare_subscriber("spherefast/*/image",
-                                              lambda s: got.put((str(s.key_expr),
-                                                                 s.payload.to_bytes())))  # fmt: skip
+        sub = service_side.declare_subscriber(
+            "spherefast/*/image", lambda s: got.put((str(s.key_expr), s.payload.to_bytes()))
+        )
         with zenoh.open(_config(connect=endpoint)) as replayer:
-            summary = run_replay(str(src), replayer, rate=None, wait_s=10.0, drain_s=0.0,
-                                 log=None)  # fmt: skip
+            summary = run_replay(str(src), replayer, rate=None, wait_s=10.0, drain_s=0.0, log=None)
         received = [got.get(timeout=10.0) for _ in range(3)]
         sub.undeclare()
     assert summary.published == {"cam": 3}
@@ -213,8 +218,9 @@ def test_max_rate_replay_says_how_many_frames_the_service_dropped(front_recordin
             opener = threading.Thread(target=lambda: (counting.sent_all.wait(60), det.gate.set()))
             opener.start()
             try:
-                summary = run_replay(str(front_recording), counting, rate=None, wait_s=10.0,
-                                     log=None)  # fmt: skip
+                summary = run_replay(
+                    str(front_recording), counting, rate=None, wait_s=10.0, log=None
+                )
             finally:
                 det.gate.set()
                 opener.join(30)
@@ -240,8 +246,15 @@ def test_wait_mode_waits_for_each_result_and_drops_nothing(front_recording, fron
     with DetectionService(service_config(front_calib, port), detector_factory=factory) as svc:
         pipe = svc.pipelines["front"]
         with zenoh.open(_config(connect=ep(port))) as replayer:
-            summary = run_replay(str(front_recording), replayer, rate=None, wait_s=10.0,
-                                 wait_results=True, result_timeout_s=30.0, log=None)  # fmt: skip
+            summary = run_replay(
+                str(front_recording),
+                replayer,
+                rate=None,
+                wait_s=10.0,
+                wait_results=True,
+                result_timeout_s=30.0,
+                log=None,
+            )
         # The service counts a frame just after publishing its result.
         stats = wait_for(lambda: (st := pipe.stats())["processed"] == 30 and st, what="counts")
     assert summary.published == summary.answered == {"front": 30}
@@ -257,8 +270,9 @@ def test_replay_cli_flags(tmp_path: Path) -> None:
 
     p = argparse.ArgumentParser()
     add_replay_arguments(p)
-    args = p.parse_args(["in.mcap", "--max-rate", "--wait", "--result-timeout", "3",
-                         "--subscriber-timeout", "0"])  # fmt: skip
+    args = p.parse_args(
+        ["in.mcap", "--max-rate", "--wait", "--result-timeout", "3", "--subscriber-timeout", "0"]
+    )
     assert (args.wait, args.result_timeout, args.subscriber_timeout) == (True, 3.0, 0.0)
     none_back = ReplaySummary(published=Counter(front=5))
     assert "no result came back" in none_back.lines()[-1]

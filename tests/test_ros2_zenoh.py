@@ -357,10 +357,17 @@ def test_serve_takes_a_ros2_image_topic_and_answers_on_rmw_zenoh_keys(tmp_path, 
     calibs = write_calibrations(tmp_path)
     model = load_camera(calibs["front"])
     port = free_port()
-    flags = {"zenoh.listen": [endpoint(port)], "zenoh.multicast_scouting": False,
-             "device": "cpu", "detector.auto_mask": False}  # fmt: skip
-    config = load_config(cameras=[("front", str(calibs["front"]))], overrides=flags,
-                         ros_topics=[("front", "/front/image_raw")])  # fmt: skip
+    flags = {
+        "zenoh.listen": [endpoint(port)],
+        "zenoh.multicast_scouting": False,
+        "device": "cpu",
+        "detector.auto_mask": False,
+    }
+    config = load_config(
+        cameras=[("front", str(calibs["front"]))],
+        overrides=flags,
+        ros_topics=[("front", "/front/image_raw")],
+    )
     assert config.cameras[0].ros_topic == "/front/image_raw"
     img = noise_image(model.size_hw, 3)
     with DetectionService(config):

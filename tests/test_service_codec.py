@@ -197,8 +197,9 @@ def test_unsupported_compressed_format():
     assert info.value.code is ErrorCode.UNSUPPORTED_ENCODING
 
 
-@pytest.mark.parametrize(("ext", "fmt"), [(".webp", "webp"), (".jpg", "bgr8; jpeg compressed bgr8"),
-                                          (".png", "")])  # fmt: skip
+@pytest.mark.parametrize(
+    ("ext", "fmt"), [(".webp", "webp"), (".jpg", "bgr8; jpeg compressed bgr8"), (".png", "")]
+)
 def test_the_wire_takes_every_compressed_format_a_recording_may_hold(ext, fmt):
     """One compressed decoder: what `process` reads offline, the service reads too."""
     img = np.dstack([GRAY, GRAY // 2, 255 - GRAY])

@@ -168,13 +168,31 @@ def test_serve_flags_map_onto_the_config(calibs):
 
     parser = argparse.ArgumentParser()
     add_serve_arguments(parser)
-    args = parser.parse_args([
-        "--camera", f"front={calibs['front']}", "--camera", f"rear={calibs['rear']}",
-        "--listen", "tcp/127.0.0.1:7100", "--connect", "tcp/127.0.0.1:7200",
-        "--device", "cpu", "--record", "x.mcap", "--record-frames", "--threshold", "33",
-        "--multicast-scouting", "off", "--zenoh-option", "transport/auth/usrpwd/user=bob",
-        "--request-queue", "4",
-    ])  # fmt: skip
+    args = parser.parse_args(
+        [
+            "--camera",
+            f"front={calibs['front']}",
+            "--camera",
+            f"rear={calibs['rear']}",
+            "--listen",
+            "tcp/127.0.0.1:7100",
+            "--connect",
+            "tcp/127.0.0.1:7200",
+            "--device",
+            "cpu",
+            "--record",
+            "x.mcap",
+            "--record-frames",
+            "--threshold",
+            "33",
+            "--multicast-scouting",
+            "off",
+            "--zenoh-option",
+            "transport/auth/usrpwd/user=bob",
+            "--request-queue",
+            "4",
+        ]
+    )
     cfg = config_from_args(args)
     assert [c.id for c in cfg.cameras] == ["front", "rear"]
     assert all(c.detector.threshold == 33 for c in cfg.cameras)
@@ -217,27 +235,53 @@ ring = "linear"
 """,
     )
     (cam,) = load_config(path).cameras
-    assert cam.detector == DetectorConfig(nonmax=False, apex_shift=0.5, layout="affine",
-                                          merge=0.0, max_keypoints=700, k=0.25, ring="linear")  # fmt: skip
+    assert cam.detector == DetectorConfig(
+        nonmax=False,
+        apex_shift=0.5,
+        layout="affine",
+        merge=0.0,
+        max_keypoints=700,
+        k=0.25,
+        ring="linear",
+    )
     # the same keys, names and ranges as DetectorConfig.from_mapping
     assert cam.detector == DetectorConfig.from_mapping(
-        {"nonmax": False, "apex_shift": 0.5, "layout": "affine", "merge": 0.0,
-         "max_keypoints": 700, "k": 0.25, "ring": "linear"}
-    )  # fmt: skip
+        {
+            "nonmax": False,
+            "apex_shift": 0.5,
+            "layout": "affine",
+            "merge": 0.0,
+            "max_keypoints": 700,
+            "k": 0.25,
+            "ring": "linear",
+        }
+    )
 
 
 def test_flags_of_every_detector_option_beat_the_file(tmp_path, calibs):
     import argparse
 
-    path = write_toml(tmp_path, '[[cameras]]\nid = "front"\ncalibration = "front.txt"\n'
-                                'nonmax = true\nmerge = 1.0\n')  # fmt: skip
+    path = write_toml(
+        tmp_path,
+        '[[cameras]]\nid = "front"\ncalibration = "front.txt"\nnonmax = true\nmerge = 1.0\n',
+    )
     parser = argparse.ArgumentParser()
     add_serve_arguments(parser)
-    args = parser.parse_args(["--config", str(path), "--no-nonmax", "--merge", "0.5",
-                              "--layout", "exact", "--max-keypoints", "9"])  # fmt: skip
+    args = parser.parse_args(
+        [
+            "--config",
+            str(path),
+            "--no-nonmax",
+            "--merge",
+            "0.5",
+            "--layout",
+            "exact",
+            "--max-keypoints",
+            "9",
+        ]
+    )
     (cam,) = config_from_args(args).cameras
-    assert cam.detector == DetectorConfig(nonmax=False, merge=0.5, layout="exact",
-                                          max_keypoints=9)  # fmt: skip
+    assert cam.detector == DetectorConfig(nonmax=False, merge=0.5, layout="exact", max_keypoints=9)
     with pytest.raises(SystemExit):  # the flag's own validation, from the option table
         parser.parse_args(["--threshold", "0"])
 
@@ -245,10 +289,13 @@ def test_flags_of_every_detector_option_beat_the_file(tmp_path, calibs):
 def test_mask_precedence_flag_over_camera_over_detector(tmp_path, calibs):
     for name in ("d.png", "c.png", "f.png"):
         (tmp_path / name).write_bytes(b"")
-    path = write_toml(tmp_path, '[detector]\nmask = "d.png"\n'
-                                '[[cameras]]\nid = "front"\ncalibration = "front.txt"\n'
-                                'mask = "c.png"\n[[cameras]]\nid = "rear"\n'
-                                'calibration = "rear.json"\n')  # fmt: skip
+    path = write_toml(
+        tmp_path,
+        '[detector]\nmask = "d.png"\n'
+        '[[cameras]]\nid = "front"\ncalibration = "front.txt"\n'
+        'mask = "c.png"\n[[cameras]]\nid = "rear"\n'
+        'calibration = "rear.json"\n',
+    )
     front, rear = load_config(path).cameras
     assert (front.mask, rear.mask) == (tmp_path / "c.png", tmp_path / "d.png")
     flagged = load_config(path, overrides={"detector.mask": str(tmp_path / "f.png")})

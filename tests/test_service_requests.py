@@ -348,9 +348,11 @@ def test_no_reachable_service_is_said_quickly_not_after_the_timeout():
     silently return {}."""
     port = free_port()
     with client(port) as c:
-        with pytest.raises(ServiceUnreachableError,
-                           match=rf"no spherefast service is reachable on "
-                                 rf"tcp/127.0.0.1:{port}: nothing answers there"):  # fmt: skip
+        with pytest.raises(
+            ServiceUnreachableError,
+            match=rf"no spherefast service is reachable on "
+            rf"tcp/127.0.0.1:{port}: nothing answers there",
+        ):
             c.detect("front", noise_image(SIZE_HW, 0), timeout=30)
         with pytest.raises(ServiceUnreachableError):
             c.info("front", timeout=30)
@@ -385,8 +387,9 @@ def test_every_malformed_camera_query_gets_an_error_reply(running, selector, cod
     from spherefast_service.codec import decode_error, encode_raw_frame
 
     _, c, _ = running
-    replies = list(c._session.get(selector, payload=encode_raw_frame(noise_image(SIZE_HW, 0)),
-                                  timeout=10))  # fmt: skip
+    replies = list(
+        c._session.get(selector, payload=encode_raw_frame(noise_image(SIZE_HW, 0)), timeout=10)
+    )
     errors = [decode_error(r.err.payload.to_bytes()) for r in replies if r.err is not None]
     assert len(replies) == 1 and errors[0][0] == code, replies
     assert re.search(match, errors[0][1]), errors

@@ -268,8 +268,9 @@ def synthetic_cases(
             vis = v1.corners_visible & (v1.corners_kind != "edge")
             # a corner needs its neighbourhood in the picture to be one: keep true corners
             # at least DETECTABLE_MARGIN_PX inside the valid region (and the mask)
-            vis &= mask_at(_eroded(v1.valid_mask if mask is None else v1.valid_mask & mask),
-                           v1.corners_xy)  # fmt: skip
+            vis &= mask_at(
+                _eroded(v1.valid_mask if mask is None else v1.valid_mask & mask), v1.corners_xy
+            )
             dc = v1.corners_xy[v1.corners_visible & (v1.corners_kind == "edge")]
             region = v1.valid_mask if mask is None else (v1.valid_mask & mask)
             yield Case(
@@ -296,9 +297,13 @@ def synthetic_cases(
 def _black_outside(view: Rendered, area: np.ndarray) -> Rendered:
     """The view as the camera sees it: black outside ``area``, corners there invisible."""
     visible = view.corners_visible & mask_at(area, view.corners_xy)
-    return replace(view, image=np.where(area, view.image, 0).astype(np.uint8),
-                   valid_mask=view.valid_mask & area, corners_visible=visible,
-                   depth=np.where(area, view.depth, np.nan))  # fmt: skip
+    return replace(
+        view,
+        image=np.where(area, view.image, 0).astype(np.uint8),
+        valid_mask=view.valid_mask & area,
+        corners_visible=visible,
+        depth=np.where(area, view.depth, np.nan),
+    )
 
 
 def real_cases(*, quick: bool, borders: bool = False) -> Iterator[Case]:

@@ -48,11 +48,15 @@ ABLATION_DETECTORS = (
     DetectorSpec("default", "default"),
     DetectorSpec("default+calibration", "default", mask="calibration"),
     DetectorSpec("default+auto", "default", mask="auto"),
-    DetectorSpec("planar-ring+auto", "default", mask="auto",
-                 overrides=(("ring", "planar"), ("apex_shift", 0.7), ("merge", 1.3))),
+    DetectorSpec(
+        "planar-ring+auto",
+        "default",
+        mask="auto",
+        overrides=(("ring", "planar"), ("apex_shift", 0.7), ("merge", 1.3)),
+    ),
     DetectorSpec("no-shift+auto", "default", mask="auto", overrides=(("apex_shift", 0.0),)),
     DetectorSpec("no-merge+auto", "default", mask="auto", overrides=(("merge", 0.0),)),
-)  # fmt: skip
+)
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -122,9 +126,11 @@ def run(a: argparse.Namespace) -> int:
     if a.ablation:
         n, t = config.arcs[0], config.thresholds[0]
         by_source, pooled = aggregate(rows, by="source"), aggregate(rows, by="data")
-        rim = (f"## Rim false positives per image (fast{n}, t={t})\n\n"
-               f"{rim_table(agg, by_source, n=n, t=t)}\n"
-               f"## Ablation\n{ablation_table(pooled, names, n=n, t=t)}\n")  # fmt: skip
+        rim = (
+            f"## Rim false positives per image (fast{n}, t={t})\n\n"
+            f"{rim_table(agg, by_source, n=n, t=t)}\n"
+            f"## Ablation\n{ablation_table(pooled, names, n=n, t=t)}\n"
+        )
         print(rim)
     kind = "ablation" if a.ablation else "quick" if a.quick else "full"
     (out / "results.md").write_text(

@@ -238,31 +238,31 @@ REAL_IMAGE_SETS: dict[str, tuple[str, str, str, str]] = {
         "toolbox",
         "images/*.jpg",
         "catadioptric",
-    ),  # fmt: skip
+    ),
     "kodak-pixpro-sp360": (
         "kodak-pixpro-sp360",
         "calib_results_kodak.txt",
         "images/*.jpg",
         "fisheye>180",
-    ),  # fmt: skip
+    ),
     "vivekmudgal-fisheye-webcam": (
         "vivekmudgal-fisheye-webcam",
         "calib_results.txt",
         "calib_images/*.jpg",
         "fisheye",
-    ),  # fmt: skip
+    ),
     "jingdongzhang-fisheye-752x480": (
         "jingdongzhang-fisheye-752x480",
         "calib_results.txt",
         "images/*.jpg",
         "fisheye",
-    ),  # fmt: skip
+    ),
     "matsuren-dscamera-doublesphere": (
         "matsuren-dscamera-doublesphere",
         "calibration.json",
         "sample.jpg",
         "fisheye",
-    ),  # fmt: skip
+    ),
 }
 
 

@@ -35,8 +35,7 @@ _LUTS: dict[tuple, tuple[CameraModel, np.ndarray | None, RingLUT]] = {}
 def shared_lut(model: CameraModel, spec: RingSpec, mask: np.ndarray | None) -> RingLUT:
     key = (id(model), spec, None if mask is None else id(mask))
     if key not in _LUTS:
-        lut = build_lut(model, ring=spec.ring, rc=spec.rc, k=spec.k, mask=mask,
-                        layout=spec.layout)  # fmt: skip
+        lut = build_lut(model, ring=spec.ring, rc=spec.rc, k=spec.k, mask=mask, layout=spec.layout)
         _LUTS[key] = (model, mask, lut)
     return _LUTS[key][2]
 
@@ -104,8 +103,11 @@ class DetectorSpec:
             )
 
             def opencv(image: np.ndarray, frame_mask: np.ndarray | None = None) -> Detections:
-                both = mask if frame_mask is None else (
-                    frame_mask if mask is None else mask & frame_mask)  # fmt: skip
+                both = (
+                    mask
+                    if frame_mask is None
+                    else (frame_mask if mask is None else mask & frame_mask)
+                )
                 kps = fd.detect(image, mask=None if both is None else both.astype(np.uint8))
                 xy = np.array([k.pt for k in kps], np.float64).reshape(-1, 2)
                 sc = np.array([k.response for k in kps], np.float64)
@@ -122,9 +124,15 @@ class DetectorSpec:
             config = config.replace(**dict(self.overrides))
         else:
             ring = self.ring or "planar"
-            config = DetectorConfig(ring=ring, rc=self.rc(n) if ring != "planar" else None,
-                                    threshold=threshold, n=n, apex_shift=self.apex_shift,
-                                    merge=self.merge, max_keypoints=1_000_000)  # fmt: skip
+            config = DetectorConfig(
+                ring=ring,
+                rc=self.rc(n) if ring != "planar" else None,
+                threshold=threshold,
+                n=n,
+                apex_shift=self.apex_shift,
+                merge=self.merge,
+                max_keypoints=1_000_000,
+            )
         lut = shared_lut(model, config.ring_spec(), mask)
         det = SphereFast(model, config, mask=mask, lut=lut)
 

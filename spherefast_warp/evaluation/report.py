@@ -83,8 +83,10 @@ def markdown_tables(agg: list[dict], detectors: list[str]) -> str:
                 for d in detectors:
                     a = {b: idx.get((data, cls, d, n, t, "all", b)) for b in ("outer", "all")}
                     e = {b: idx.get((data, cls, d, n, t, "equal", b)) for b in ("outer", "all")}
-                    p = {b: idx.get((data, cls, BASELINE, n, t, f"equal:{d}", b))
-                         for b in ("outer", "all")}  # fmt: skip
+                    p = {
+                        b: idx.get((data, cls, BASELINE, n, t, f"equal:{d}", b))
+                        for b in ("outer", "all")
+                    }
                     aa, ao = a["all"], a["outer"]
                     if aa is None:
                         continue
@@ -284,13 +286,16 @@ def rim_table(
     lines = [head, "|---" * 11 + "|"]
     for agg, by in ((agg_class, "lens_class"), (agg_source, "source")):
         idx = _by(agg, by)
-        groups_ = sorted({(a["data"], a[by]) for a in agg if by == "lens_class" or
-                          a["data"] == "real"})  # fmt: skip
+        groups_ = sorted(
+            {(a["data"], a[by]) for a in agg if by == "lens_class" or a["data"] == "real"}
+        )
         for data, group in groups_:
             if by == "lens_class" and data == "real":
                 continue  # real sets are listed one by one
-            found = {d: idx.get((data, group, d, n, t, "all", "all"))
-                     for d in (BASELINE, plain, calibration, auto)}  # fmt: skip
+            found = {
+                d: idx.get((data, group, d, n, t, "all", "all"))
+                for d in (BASELINE, plain, calibration, auto)
+            }
             cell = {d: v for d, v in found.items() if v is not None}
             if len(cell) < len(found):
                 continue
@@ -306,8 +311,11 @@ def rim_table(
 
             e = idx.get((data, group, auto, n, t, "equal", "all"))
             b = idx.get((data, group, BASELINE, n, t, f"equal:{auto}", "all"))
-            eq = "-" if e is None or b is None or not e["n_det"] else (
-                f"{_f(e['precision'])} / {_f(b['precision'])}")  # fmt: skip
+            eq = (
+                "-"
+                if e is None or b is None or not e["n_det"]
+                else (f"{_f(e['precision'])} / {_f(b['precision'])}")
+            )
             name = group.removeprefix("real-")
             lines.append(
                 f"| {name} | {data} | {int(cell[plain]['n_images'])} | "

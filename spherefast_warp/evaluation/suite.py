@@ -78,9 +78,16 @@ class SuiteConfig:
 
 
 def _rotation_rep(case: Case, d: Detections, d2: Detections, valid: np.ndarray) -> dict:
-    return repeatability(d.bearings, d2.bearings, model1=case.model, model2=case.model,
-                         tol_rad=3.0 / case.model.focal_px, rotation_12=case.rotation_12,
-                         valid_mask1=valid, valid_mask2=valid)  # fmt: skip
+    return repeatability(
+        d.bearings,
+        d2.bearings,
+        model1=case.model,
+        model2=case.model,
+        tol_rad=3.0 / case.model.focal_px,
+        rotation_12=case.rotation_12,
+        valid_mask1=valid,
+        valid_mask2=valid,
+    )
 
 
 def _translation_rep(case: Case, d: Detections, d3: Detections, valid: np.ndarray) -> dict:
@@ -107,8 +114,10 @@ def _rim_counts(case: Case, d: Detections, distance: np.ndarray | None) -> tuple
         return 0, 0
     free = np.ones(len(d), bool)
     free[greedy_match(d.xy, case.gt_xy, 3.0)[0]] = False
-    return (int((free & near_border(d.xy, distance, RIM_PX)).sum()),
-            int((free & near_border(d.xy, distance, RIM_WIDE_PX)).sum()))  # fmt: skip
+    return (
+        int((free & near_border(d.xy, distance, RIM_PX)).sum()),
+        int((free & near_border(d.xy, distance, RIM_WIDE_PX)).sum()),
+    )
 
 
 def _score(
