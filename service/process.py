@@ -500,7 +500,7 @@ def _detect_one(
         summary.skipped["size-mismatch"] += 1
         return None
     mask = None
-    if regions is not None:
+    if regions is not None and hasattr(det, "lut"):  # a SphereFast (not a test stand-in)
         tracker = regions.get(msg.topic)
         if tracker is None:
             reach = ring_reach_px(det.lut)

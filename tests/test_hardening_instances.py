@@ -63,6 +63,7 @@ def instance(calibs, router_port: int, name: str, *cams: str, **overrides):
         "zenoh.multicast_scouting": False,
         "device": "cpu",
         "instance": name,
+        "detector.auto_mask": False,  # results are compared with SphereFast(model)
     }
     cfg = load_config(cameras=[(c, str(calibs[c])) for c in cams], overrides={**base, **overrides})
     return DetectionService(cfg)

@@ -101,6 +101,7 @@ def test_process_with_the_bundled_mask(tmp_path):
     )
     masked = run_process(opts, log=None)
     opts.mask = None
+    opts.auto_mask = False  # the whole calibrated frame
     opts.output = str(tmp_path / "p.mcap")
     free = run_process(opts, log=None)
     assert masked.frames == free.frames == 30

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import hashlib
 import io
 from pathlib import Path
@@ -212,13 +213,14 @@ def test_interrupt_finalises_the_output(tmp_path: Path, calib: Path) -> None:
 
     class Interrupting:
         model = det.model
+        lut = det.lut
         settings = det.settings
 
-        def detect(self, image: np.ndarray):
+        def detect(self, image: np.ndarray, mask: np.ndarray | None = None):
             calls.append(1)
             if len(calls) == 4:
                 raise KeyboardInterrupt  # what Ctrl-C raises in the main thread
-            return det.detect(image)
+            return det.detect(image, mask=mask)
 
     out = tmp_path / "out.mcap"
     summary = run_process(
@@ -351,7 +353,15 @@ def test_bundled_recordings(tmp_path: Path, name: str) -> None:
     )
     summary = run_process(opts, log=None)
     assert summary.exit_code == EXIT_OK and summary.frames in (30, 60)
-    assert summary.keypoints / summary.frames > 50
+    # the automatic valid region (on by default) finds what the bundled mask file says:
+    # within 5% of its keypoints (without either, the black border adds ~8x more)
+    bundled = run_process(
+        dataclasses.replace(opts, output=str(tmp_path / "bundled.mcap"),
+                            mask=str(REPO / "recordings" / f"{name}_mask.png")),
+        log=None,
+    )  # fmt: skip
+    assert summary.keypoints / summary.frames > 20
+    assert abs(summary.keypoints - bundled.keypoints) <= 0.05 * bundled.keypoints
 
 
 def test_without_a_mask_each_topic_gets_its_valid_region_recorded(tmp_path):
