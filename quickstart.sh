@@ -11,4 +11,4 @@ python3 -m venv .venv
 mkdir -p out
 .venv/bin/spherefast-service process recordings/fisheye_ros2.mcap -o out/keypoints.mcap \
     --calib recordings/fisheye_ros2_calib.txt --mask recordings/fisheye_ros2_mask.png \
-    --copy-input --overlay out/overlay.png "$@"
+    --copy-input --overlay out/overlay.png --force "$@"

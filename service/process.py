@@ -81,6 +81,7 @@ class ProcessOptions:
     device: str | None = None
     mask: str | None = None
     auto_mask: bool = True
+    force: bool = False
     copy_input: bool = False
     overlay: str | None = None
     queue_size: int = 8
@@ -98,13 +99,25 @@ class ProcessSummary:
     interrupted: bool = False
     read: ReadReport = field(default_factory=ReadReport)
     exit_code: int = EXIT_OK
+    #: seconds from the start until the first frame's result (ring tables, kernel loads)
+    startup_s: float = 0.0
+    #: topic -> "frames WxH, calibration WxH" for frames skipped as the wrong size
+    mismatched: dict[str, str] = field(default_factory=dict)
+    lines_extra: list[str] = field(default_factory=list)
+
+    @property
+    def steady_fps(self) -> float:
+        """Frames per second after the first result (the start-up excluded; elapsed time
+        counts from the start of the run, ring-table builds and kernel loads included)."""
+        rest = self.elapsed_s - self.startup_s
+        return (self.frames - 1) / rest if self.frames > 1 and rest > 0 else 0.0
 
     def lines(self) -> list[str]:
         """Human-readable summary lines."""
-        fps = self.frames / self.elapsed_s if self.elapsed_s > 0 else 0.0
         per = self.keypoints / self.frames if self.frames else 0.0
         out = [
-            f"{self.frames} frames in {self.elapsed_s:.2f} s ({fps:.1f} fps), "
+            f"{self.frames} frames in {self.elapsed_s:.2f} s: start-up {self.startup_s:.2f} s "
+            f"(ring tables, kernels, first frame), then {self.steady_fps:.1f} fps; "
             f"{per:.0f} keypoints per frame"
         ]
         for topic in sorted(set(self.per_topic) | set(self.read.topics_found)):
@@ -113,10 +126,12 @@ class ProcessSummary:
         if self.skipped:
             why = ", ".join(f"{k}: {v}" for k, v in sorted(self.skipped.items()))
             out.append(f"skipped {sum(self.skipped.values())} messages ({why})")
+        for topic, sizes in sorted(self.mismatched.items()):
+            out.append(f"  size-mismatch on {topic}: {sizes}")
         out.append(self.read.describe())
         if self.interrupted:
             out.append("interrupted: the output holds the frames processed so far")
-        return out
+        return out + self.lines_extra
 
 
 def parse_calib(values: list[str]) -> dict[str | None, str]:
@@ -156,6 +171,8 @@ def _check_paths(opts: ProcessOptions) -> None:
         for what, path in inputs + [(f"the {f} file", o) for f, o in outputs[:i]]:
             if _same_file(out, path):
                 raise ProcessError(f"{flag} {out} is {what} ({path}); it would be overwritten")
+    if os.path.exists(opts.output) and not opts.force:
+        raise ProcessError(f"-o {opts.output} exists; --force replaces it")
     if opts.overlay and not cv2.haveImageWriter(opts.overlay):
         raise ProcessError(
             f"--overlay {opts.overlay}: OpenCV cannot write that image format (use .png or .jpg)"
@@ -340,6 +357,7 @@ def run_process(
         reader = BagReader(opts.input, topics=opts.topics, include_raw=opts.copy_input)
     except McapInputError as exc:
         raise ProcessError(str(exc)) from exc
+    began = time.perf_counter()  # the start-up (ring tables, kernels) counts from here
     _check_paths(opts)
     by_file: dict[str, SphereFast] = {}
     if detector_factory is None:
@@ -373,7 +391,7 @@ def run_process(
     writer_t = threading.Thread(
         target=_writer, args=(rec, q_out, writer_errors), name="mcap-writer", daemon=True
     )
-    start = time.perf_counter()
+    first_at: float | None = None
     frame_index: Counter = Counter()
     regions: dict[str, Any] | None = {} if opts.mask is None and opts.auto_mask else None
     failure: BaseException | None = None
@@ -395,7 +413,9 @@ def run_process(
                 msg, detector_factory, summary, frame_index, q_out, decode_s, queued_at, regions
             )
             if kps is not None and opts.overlay and summary.frames == 1 and msg.image is not None:
-                _write_overlay(opts.overlay, msg.image, kps)
+                _write_overlay(opts.overlay, msg.image, kps, msg.topic)
+            if kps is not None and summary.frames == 1:
+                first_at = time.perf_counter()
             bar.update(summary.frames)
     except KeyboardInterrupt:
         summary.interrupted = True
@@ -408,7 +428,9 @@ def run_process(
         writer_t.join()
         reader_t.join(timeout=5.0)
         bar.close(summary.frames)
-        summary.elapsed_s = time.perf_counter() - start
+        now = time.perf_counter()
+        summary.elapsed_s = now - began
+        summary.startup_s = (first_at if first_at is not None else now) - began
         summary.read = reader.report
         for det in by_file.values():
             det.close()
@@ -448,6 +470,9 @@ def run_process(
     if errors:
         raise errors[0]
     summary.exit_code = _exit_code(summary)
+    if summary.exit_code == EXIT_NOTHING:  # every message skipped: no empty file behind
+        os.remove(opts.output)
+        summary.lines_extra.append(f"no output written: nothing to detect in {opts.input}")
     if log is not None:
         for line in summary.lines():
             say(line)
@@ -498,6 +523,8 @@ def _detect_one(
     assert msg.image is not None
     if tuple(msg.image.shape[:2]) != tuple(det.model.size_hw):
         summary.skipped["size-mismatch"] += 1
+        (fh, fw), (ch, cw) = msg.image.shape[:2], det.model.size_hw
+        summary.mismatched.setdefault(msg.topic, f"frames {fw}x{fh}, calibration {cw}x{ch}")
         return None
     mask = None
     if regions is not None and hasattr(det, "lut"):  # a SphereFast (not a test stand-in)
@@ -550,14 +577,14 @@ def _detect_one(
     return kps
 
 
-def _write_overlay(path: str, image: np.ndarray, kps: Any) -> None:
+def _write_overlay(path: str, image: np.ndarray, kps: Any, topic: str) -> None:
     """Save ``image`` with its keypoints drawn (:func:`~spherefast_warp.overlay.draw_keypoints`).
 
     Raises:
         ProcessError: OpenCV could not write it (a full disk, a folder gone read-only).
     """
     try:
-        ok = cv2.imwrite(path, draw_keypoints(image, kps.xy))
+        ok = cv2.imwrite(path, draw_keypoints(image, kps.xy, label=f"{topic}: {len(kps)} corners"))
     except cv2.error as exc:
         raise ProcessError(f"cannot write the overlay image {path}: {exc}") from exc
     if not ok:
@@ -627,6 +654,7 @@ def add_process_arguments(p: argparse.ArgumentParser) -> None:
         action="store_true",
         help="copy the input's channels into the output (view in Foxglove)",
     )
+    p.add_argument("--force", action="store_true", help="replace an existing output file")
     p.add_argument("--overlay", metavar="PNG", help="also save the first frame with its corners")
     p.add_argument("--quiet", action="store_true", help="no progress bar, no summary")
     DetectorConfig.add_arguments(p)
@@ -645,6 +673,7 @@ def process_main(args: argparse.Namespace) -> int:
             device=args.device,
             mask=args.mask,
             auto_mask=args.auto_mask,
+            force=args.force,
             copy_input=args.copy_input,
             overlay=args.overlay,
         )

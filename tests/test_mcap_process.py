@@ -39,7 +39,7 @@ from spherefast_service.process import (
     run_process,
 )
 from spherefast_service.progress import Progress
-from spherefast_warp import DetectorConfig, SphereFast
+from spherefast_warp import DetectorConfig, EquidistantModel, SphereFast
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -291,8 +291,40 @@ def test_cli_errors_and_quiet(tmp_path: Path, calib: Path, capsys) -> None:
         ),
     ]
     for argv, message in cases:
-        assert _cli(*argv, "--device", "cpu") == EXIT_USAGE
+        assert _cli(*argv, "--device", "cpu", "--force") == EXIT_USAGE
         assert message in capsys.readouterr().err
+    # an existing output is replaced only when asked
+    assert _cli(str(src), "-o", str(out), "--calib", str(calib), "--device", "cpu") == EXIT_USAGE
+    assert "exists; --force replaces it" in capsys.readouterr().err
+
+
+def test_nothing_to_detect_leaves_no_output_and_sizes_are_stated(tmp_path: Path, calib: Path):
+    """Exit 3 (every message skipped) leaves no empty file; a size mismatch names both."""
+    src = write_ros2(tmp_path / "in.mcap", frames(2))
+    other = tmp_path / "other.json"
+    other.write_text(
+        __import__("json").dumps(EquidistantModel.from_fov(190.0, size_hw=(50, 70)).params())
+    )
+    out = tmp_path / "out.mcap"
+    opts = ProcessOptions(input=str(src), output=str(out), device="cpu", calib={None: str(other)})
+    summary = run_process(opts, log=None)
+    assert summary.exit_code == EXIT_NOTHING and summary.frames == 0
+    assert not out.exists()
+    text = "\n".join(summary.lines())
+    assert f"frames {SIZE_HW[1]}x{SIZE_HW[0]}, calibration 70x50" in text
+    assert "no output written" in text
+
+
+def test_the_summary_reports_start_up_and_steady_rate(tmp_path: Path, calib: Path) -> None:
+    src = write_ros2(tmp_path / "in.mcap", frames(4))
+    opts = ProcessOptions(
+        input=str(src), output=str(tmp_path / "o.mcap"), device="cpu", calib={None: str(calib)}
+    )
+    summary = run_process(opts, log=None)
+    assert summary.frames == 4
+    assert 0 < summary.startup_s <= summary.elapsed_s
+    assert summary.steady_fps > 0
+    assert "start-up" in summary.lines()[0] and "fps" in summary.lines()[0]
 
 
 def test_cli_detector_flags_reach_the_detector_and_the_metadata(
@@ -356,10 +388,13 @@ def test_bundled_recordings(tmp_path: Path, name: str) -> None:
     # the automatic valid region (on by default) finds what the bundled mask file says:
     # within 5% of its keypoints (without either, the black border adds ~8x more)
     bundled = run_process(
-        dataclasses.replace(opts, output=str(tmp_path / "bundled.mcap"),
-                            mask=str(REPO / "recordings" / f"{name}_mask.png")),
+        dataclasses.replace(
+            opts,
+            output=str(tmp_path / "bundled.mcap"),
+            mask=str(REPO / "recordings" / f"{name}_mask.png"),
+        ),
         log=None,
-    )  # fmt: skip
+    )
     assert summary.keypoints / summary.frames > 20
     assert abs(summary.keypoints - bundled.keypoints) <= 0.05 * bundled.keypoints
 
