@@ -66,7 +66,11 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     :data:`FULL_DETECTORS`) swept over thresholds and arc lengths, so the single-detector
     flags of ``DetectorConfig`` do not apply here.
     """
-    p.add_argument("--quick", action="store_true", help="the < 2 minute subset")
+    p.add_argument(
+        "--quick",
+        action="store_true",
+        help="a subset: one lens per class, fewer scenes (3-6 min on 2 busy CPU cores)",
+    )
     p.add_argument("--out", default="eval_out", help="output folder (tables, CSV, plots)")
     p.add_argument(
         "--ablation",
