@@ -236,3 +236,22 @@ def test_scores_follow_their_documented_definition(ring, lens):
         at_t = det.detect(img, threshold=t)
         expected = {tuple(p) for p, s in zip(kps.pixels.tolist(), kps.scores) if s + 1 > t}
         assert {tuple(p) for p in at_t.pixels.tolist()} == expected
+
+
+@pytest.mark.parametrize(
+    ("mask", "match"),
+    [
+        (np.uint8(1), "got 0-D shape"),
+        ("abc", 'None or "auto"'),
+        ([1, 2, 3], "got 1-D shape"),
+        (np.ones((120, 160, 3)), "has 3 channels"),
+    ],
+)
+def test_bad_masks_are_typed_errors_at_construction_and_per_call(mask, match, lens):
+    """Reliability issue item 12: a scalar, string, 1-D or 3-channel mask is a clear error."""
+    with pytest.raises(ParameterError, match=match):
+        SphereFast(lens, device="cpu", mask=mask)
+    det = SphereFast(lens, ring="planar", device="cpu")
+    per_call = "must be" if isinstance(mask, str) else match
+    with pytest.raises(ParameterError, match=per_call):
+        det.detect(np.zeros(lens.size_hw, np.uint8), mask=mask)
