@@ -10,6 +10,9 @@ Installed as ``spherefast_service`` (built from the ``service/`` folder). Module
 (``spherefast-service``). Documentation: docs/service.md, docs/wire-format.md.
 """
 
-from importlib.metadata import version as _version
+import importlib.metadata as _metadata
 
-__version__ = _version("spherefast")
+try:  # the installed distribution's metadata (pyproject.toml) is the one source
+    __version__ = _metadata.version("spherefast")
+except _metadata.PackageNotFoundError:  # a source tree used without installing it
+    __version__ = "0+unknown"

@@ -23,6 +23,7 @@ import math
 import os
 import threading
 from concurrent.futures import ThreadPoolExecutor
+from contextlib import contextmanager
 from typing import Any
 
 import numpy as np
@@ -62,6 +63,56 @@ log = logging.getLogger("spherefast")
 DEFAULT_RING = OPTIONS["ring"].default
 #: Grid cell of the merge's neighbour search, pixels.
 MERGE_CELL_PX = 4
+
+
+class _CaptureGate:
+    """Keeps CUDA graph captures apart from every other use of the device.
+
+    While one thread captures, Warp refuses stream synchronisation anywhere on the device,
+    and work queued without an explicit stream would land in the graph being captured. So
+    a capture (rare: once per ring and workspace) waits until no detection is between its
+    first and last device call, and holds new ones off while it runs.
+    """
+
+    def __init__(self) -> None:
+        self._cond = threading.Condition()
+        self._users = 0
+        self._capturing = False
+
+    @contextmanager
+    def use(self) -> Any:
+        with self._cond:
+            self._cond.wait_for(lambda: not self._capturing)
+            self._users += 1
+        try:
+            yield
+        finally:
+            with self._cond:
+                self._users -= 1
+                self._cond.notify_all()
+
+    @contextmanager
+    def capture(self) -> Any:
+        with self._cond:
+            self._cond.wait_for(lambda: not self._capturing and self._users == 0)
+            self._capturing = True
+        try:
+            yield
+        finally:
+            with self._cond:
+                self._capturing = False
+                self._cond.notify_all()
+
+
+_GATES: dict[str, _CaptureGate] = {}
+_GATES_LOCK = threading.Lock()
+
+
+def _gate(device: str) -> _CaptureGate:
+    with _GATES_LOCK:
+        return _GATES.setdefault(device, _CaptureGate())
+
+
 #: Marks a workspace whose detection could not be captured as a CUDA graph.
 _UNCAPTURED = object()
 #: Threads of each post-processing launch on CUDA (each walks the candidates by stride).
@@ -266,20 +317,8 @@ class SphereFast:
         if pool is None:
             pool = self._local.batch_ws = [
                 self._workspace(),
-                Workspace(
-                    self.model.size_hw,
-                    self.device,
-                    self._bands,
-                    self._grid,
-                    self.config.max_keypoints,
-                ),
-                Workspace(
-                    self.model.size_hw,
-                    self.device,
-                    self._bands,
-                    self._grid,
-                    self.config.max_keypoints,
-                ),
+                self._new_workspace(),
+                self._new_workspace(),
             ]
         out: list[Keypoints] = []
         pending: list[bool] = [False] * len(pool)
@@ -355,16 +394,19 @@ class SphereFast:
     # -- launches ------------------------------------------------------------------------
 
     def _new_workspace(self) -> Workspace:
-        return Workspace(
-            self.model.size_hw, self.device, self._bands, self._grid, self.config.max_keypoints
-        )
+        if self.device == "cpu":
+            return Workspace(
+                self.model.size_hw, self.device, self._bands, self._grid, self.config.max_keypoints
+            )
+        with _gate(self.device).use():  # its allocations and memsets run on the device
+            return Workspace(
+                self.model.size_hw, self.device, self._bands, self._grid, self.config.max_keypoints
+            )
 
     def _workspace(self) -> Workspace:
         ws = getattr(self._local, "ws", None)
         if ws is None:
-            ws = self._local.ws = Workspace(
-                self.model.size_hw, self.device, self._bands, self._grid, self.config.max_keypoints
-            )
+            ws = self._local.ws = self._new_workspace()
         return ws
 
     #: CPU detections run the host pre-filter (:mod:`~spherefast_warp.prefilter`) and score
@@ -671,7 +713,8 @@ class SphereFast:
         graph = ws.graphs.get(stage)
         if graph is None:
             try:
-                graph = self._capture(ws, stage, copies=True)
+                with _gate(self.device).capture():
+                    graph = self._capture(ws, stage, copies=True)
             except Exception as exc:  # noqa: BLE001 - any capture failure: run uncaptured
                 # A driver or Warp version that cannot capture part of the sequence (e.g.
                 # the scans) still detects correctly, launch by launch, only slower.
@@ -709,26 +752,30 @@ class SphereFast:
         cfg: DetectorConfig,
         stage: int,
     ) -> None:
-        ws.ensure_rows(cfg.max_keypoints)
+        with _gate(self.device).use():
+            ws.ensure_rows(cfg.max_keypoints)
         graph = self._graph(ws, stage)
-        wp.synchronize_stream(ws.stream)  # the staging buffers may still be uploading
-        np.copyto(ws.host_image.numpy(), gray)
-        self._write_params(ws.host_params, cfg, stage, fmask is not None)
-        if fmask is not None:
-            wp.copy(ws.frame_mask, wp.array(fmask, dtype=wp.uint8, device="cpu"), stream=ws.stream)
-        if graph is _UNCAPTURED:
-            with wp.ScopedDevice(self.device), wp.ScopedStream(ws.stream):
-                self._enqueue(ws, stage, copies=True)
-        else:
-            wp.capture_launch(graph, stream=ws.stream)
+        with _gate(self.device).use():
+            wp.synchronize_stream(ws.stream)  # the staging buffers may still be uploading
+            np.copyto(ws.host_image.numpy(), gray)
+            self._write_params(ws.host_params, cfg, stage, fmask is not None)
+            if fmask is not None:
+                mask: wp.array = wp.array(fmask, dtype=wp.uint8, device="cpu")
+                wp.copy(ws.frame_mask, mask, stream=ws.stream)
+            if graph is _UNCAPTURED:
+                with wp.ScopedDevice(self.device), wp.ScopedStream(ws.stream):
+                    self._enqueue(ws, stage, copies=True)
+            else:
+                wp.capture_launch(graph, stream=ws.stream)
 
     def _finish_cuda(self, ws: Workspace, cfg: DetectorConfig) -> Keypoints:
-        wp.synchronize_stream(ws.stream)
-        total = int(ws.host_total.numpy()[0])
-        kept = min(total, cfg.max_keypoints)
-        if kept:
-            wp.copy(ws.host_rows, ws.rows, count=kept * ROW, stream=ws.stream)
+        with _gate(self.device).use():
             wp.synchronize_stream(ws.stream)
+            total = int(ws.host_total.numpy()[0])
+            kept = min(total, cfg.max_keypoints)
+            if kept:
+                wp.copy(ws.host_rows, ws.rows, count=kept * ROW, stream=ws.stream)
+                wp.synchronize_stream(ws.stream)
         return self._keypoints(ws.host_rows.numpy(), total, cfg)
 
     def _keypoints(self, rows: np.ndarray, total: int, cfg: DetectorConfig) -> Keypoints:

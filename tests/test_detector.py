@@ -255,3 +255,37 @@ def test_bad_masks_are_typed_errors_at_construction_and_per_call(mask, match, le
     per_call = "must be" if isinstance(mask, str) else match
     with pytest.raises(ParameterError, match=per_call):
         det.detect(np.zeros(lens.size_hw, np.uint8), mask=mask)
+
+
+def test_capture_gate_keeps_a_capture_apart_from_every_detection():
+    """A CUDA graph capture waits for detections in flight and holds new ones off (on the
+    GPU, Warp refuses stream synchronisation anywhere on the device during a capture)."""
+    import threading
+
+    from spherefast_warp.detector import _CaptureGate
+
+    gate, events = _CaptureGate(), []
+    inside, release = threading.Event(), threading.Event()
+
+    def detection() -> None:
+        with gate.use():
+            events.append("use")
+            inside.set()
+            release.wait(5)
+            events.append("use done")
+
+    def capture() -> None:
+        with gate.capture():
+            events.append("capture")
+
+    t1 = threading.Thread(target=detection)
+    t1.start()
+    inside.wait(5)
+    t2 = threading.Thread(target=capture)
+    t2.start()
+    t2.join(0.2)
+    assert t2.is_alive(), "the capture must wait for the detection in flight"
+    release.set()
+    t1.join(5)
+    t2.join(5)
+    assert events == ["use", "use done", "capture"]

@@ -2,8 +2,10 @@
 
 ``tests/golden/detections_v0.npz`` was written by ``tests/golden/make_golden.py`` at commit
 87d9450 (before the configuration and device-pipeline rework); it holds the scene images
-and every run's keypoints. Positions, scores, pixels, order, totals and truncation must
-match exactly; bearings within 1e-5 rad (they may now come from a float32 unprojection on
+and every run's keypoints. Scores, pixels, order, totals and truncation must match
+exactly on every device, positions exactly on the CPU (the saved run's device) and within
+1e-4 px on CUDA (its compiler fuses the apex shift's multiply-add: 1 float32 ulp, measured
+on an H200); bearings within 1e-5 rad (they may now come from a float32 unprojection on
 the device).
 """
 
@@ -38,7 +40,10 @@ def test_detections_match_the_saved_run(scene, config, models, device):
     assert (kps.total, kps.truncated) == (int(total), bool(truncated))
     np.testing.assert_array_equal(kps.pixels, _DATA[f"{key}/pixels"])
     np.testing.assert_array_equal(kps.scores, _DATA[f"{key}/scores"])
-    np.testing.assert_array_equal(kps.xy, _DATA[f"{key}/xy"])
+    if device == "cpu":
+        np.testing.assert_array_equal(kps.xy, _DATA[f"{key}/xy"])
+    else:  # CUDA contracts the apex shift's multiply-add (FMA): at most 1 float32 ulp apart
+        np.testing.assert_allclose(kps.xy, _DATA[f"{key}/xy"], rtol=0, atol=1e-4)
     ref = _DATA[f"{key}/bearings"].astype(np.float64)
     got = kps.bearings.astype(np.float64)
     angle = np.arctan2(np.linalg.norm(np.cross(ref, got), axis=1), (ref * got).sum(axis=1))
