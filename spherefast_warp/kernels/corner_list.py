@@ -16,35 +16,9 @@ import functools
 
 import warp as wp
 
-from .fast import longest_run
 from .frame import FrameParams
-from .nms import is_local_max
+from .nms import apex_xy, is_local_max
 from .sampling import LAYOUTS, RingTable, ring_point, ring_words, vec16i
-
-
-@wp.func
-def apex_xy(
-    layout: int, ring: RingTable, x: int, y: int, w: int, arc_mask: int, shift: float
-) -> wp.vec2:
-    """Pixel (x, y) moved by ``shift`` times the offset of the ring point in the middle of
-    the longest run of ``arc_mask`` (as in :func:`~spherefast_warp.kernels.nms.nms_kernel`)."""
-    pos = wp.vec2(float(x), float(y))
-    arc = wp.int32(-1)
-    if shift != 0.0:
-        arc = longest_run(arc_mask)
-    if arc >= 0:
-        words = ring_words(layout, ring, x, y, w)
-        k0 = (arc >> 1) & 15
-        k1 = k0
-        if (arc & 1) == 1:
-            k1 = (k0 + 1) & 15
-        a = ring_point(layout, ring, words, k0)
-        b = ring_point(layout, ring, words, k1)
-        pos = wp.vec2(
-            pos[0] + shift * (0.5 * float(a[0] + b[0]) / 256.0),
-            pos[1] + shift * (0.5 * float(a[1] + b[1]) / 256.0),
-        )
-    return pos
 
 
 @functools.cache

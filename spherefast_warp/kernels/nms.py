@@ -34,6 +34,32 @@ def is_local_max(scores: wp.array2d(dtype=wp.int32), x: int, y: int, s: int) -> 
     return True
 
 
+@wp.func
+def apex_xy(
+    layout: int, ring: RingTable, x: int, y: int, w: int, arc_mask: int, shift: float
+) -> wp.vec2:
+    """Pixel (x, y) moved by ``shift`` times the offset of the ring point in the middle of
+    the longest run of ``arc_mask``: FAST fires beside a corner's apex, on the side opposite
+    the arc (used by both NMS kernels)."""
+    pos = wp.vec2(float(x), float(y))
+    arc = wp.int32(-1)
+    if shift != 0.0:
+        arc = longest_run(arc_mask)
+    if arc >= 0:
+        words = ring_words(layout, ring, x, y, w)
+        k0 = (arc >> 1) & 15
+        k1 = k0
+        if (arc & 1) == 1:
+            k1 = (k0 + 1) & 15
+        a = ring_point(layout, ring, words, k0)
+        b = ring_point(layout, ring, words, k1)
+        pos = wp.vec2(
+            pos[0] + shift * (0.5 * float(a[0] + b[0]) / 256.0),
+            pos[1] + shift * (0.5 * float(a[1] + b[1]) / 256.0),
+        )
+    return pos
+
+
 @functools.cache
 def nms_kernel(layout: str) -> wp.Kernel:
     """Keep local maxima; append (x, y, score) and the apex-shifted position (x, y).
@@ -75,22 +101,6 @@ def nms_kernel(layout: str) -> wp.Kernel:
             if slot >= limit:
                 continue  # cannot happen: a band's slots hold all of its pixels
             cand_pix[slot] = wp.vec3i(x, y, s)
-            pos = wp.vec2(float(x), float(y))
-            arc = wp.int32(-1)
-            if fp.apex_shift != 0.0:
-                arc = longest_run(arcs[y, x])
-            if arc >= 0:
-                words = ring_words(wp.static(mode), ring, x, y, w)
-                k0 = (arc >> 1) & 15
-                k1 = k0
-                if (arc & 1) == 1:
-                    k1 = (k0 + 1) & 15
-                a = ring_point(wp.static(mode), ring, words, k0)
-                b = ring_point(wp.static(mode), ring, words, k1)
-                pos = wp.vec2(
-                    pos[0] + fp.apex_shift * (0.5 * float(a[0] + b[0]) / 256.0),
-                    pos[1] + fp.apex_shift * (0.5 * float(a[1] + b[1]) / 256.0),
-                )
-            cand_xy[slot] = pos
+            cand_xy[slot] = apex_xy(wp.static(mode), ring, x, y, w, arcs[y, x], fp.apex_shift)
 
     return nms_compact
