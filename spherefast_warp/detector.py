@@ -213,6 +213,8 @@ class SphereFast:
             reach = np.maximum.reduce([ring_reach_px(s.lut) for s in self._stages])
             self._tracker = ValidRegionTracker(model, ring_radius_px=reach)
         self._region_lock = threading.Lock()
+        # the region as the kernels read it, converted once per change, not per frame
+        self._region_u8: np.ndarray | None = None
         self._bearing = _device_bearing(model, self.device)
         self._output = output_kernel(self._bearing[0])
         for kernel in (cell_count, cell_fill, merge, bin_fill, self._output):
@@ -384,9 +386,10 @@ class SphereFast:
         if self._tracker is None:
             return user
         with self._region_lock:
-            self._tracker.update(gray)
-            region = self._tracker.region.mask
-        return region.astype(np.uint8) if user is None else (user & region).astype(np.uint8)
+            if self._tracker.update(gray) or self._region_u8 is None:
+                self._region_u8 = self._tracker.region.mask.astype(np.uint8)
+            region = self._region_u8
+        return region if user is None else user & region
 
     def _check_mask(self, mask: Any) -> np.ndarray:
         return check_mask(mask, self.model.size_hw).astype(np.uint8)
