@@ -6,7 +6,7 @@
 # `python benchmarks/pipeline.py --quick --scene-dir .bench` and a 2048x2048 one):
 #   call 1: carry [".gpu/a"]                          bash .gpu/a/receive.sh
 #   call 2: carry [".gpu/b", ".gpu/whl", ".bench"]    bash benchmarks/gpu_run.sh
-# Steps can be skipped with STEPS="parity pipeline service" (default: all three).
+# Steps can be skipped with STEPS="parity pipeline descriptor service" (default: all).
 set -uo pipefail
 source .gpu/b/activate.sh || exit 1
 OUT="${OUT:-/tmp/gpu_out}"
@@ -18,17 +18,19 @@ if ls .gpu/whl/*.whl >/dev/null 2>&1; then
     .gpu/whl/*.whl && export PYTHONPATH="/tmp/site2:${PYTHONPATH:-}"
 fi
 export PYTHONPATH="/tmp/sfpkg:$PWD:$PYTHONPATH" SPHEREFAST_CACHE_DIR=/tmp/sfcache PYTHONUNBUFFERED=1
-STEPS="${STEPS:-parity pipeline service}"
+STEPS="${STEPS:-parity pipeline descriptor service}"
 { nvidia-smi --query-gpu=name,driver_version,memory.total --format=csv,noheader; date -u;
   nproc; } | tee "$OUT/machine.txt"
 for step in $STEPS; do
   echo "=== $step ($(date -u +%T))"
   case "$step" in
     parity)
-      timeout 170 python3 -m pytest tests/test_golden.py tests/test_post_kernels.py \
-        tests/test_kernels_reference.py tests/test_bearings_device.py tests/test_detector.py \
-        tests/test_batch.py -q -k cuda -p no:cacheprovider 2>&1 | tee "$OUT/parity.txt" \
-        | tail -n 30 ;;
+      # every CUDA test of the suite (kernels, post-processing, descriptors, spread, ...)
+      timeout 240 python3 -m pytest tests -q -k cuda -p no:cacheprovider 2>&1 \
+        | tee "$OUT/parity.txt" | tail -n 30 ;;
+    descriptor)
+      timeout 120 python3 benchmarks/descriptor.py --device cuda:0 --json "$OUT/descriptor.json" \
+        2>&1 | tee "$OUT/descriptor.txt" ;;
     pipeline)
       timeout 170 python3 benchmarks/pipeline.py --device cuda:0 --scene-dir .bench \
         --repeat 50 --json "$OUT/pipeline.json" 2>&1 | tee "$OUT/pipeline.txt" ;;

@@ -29,9 +29,6 @@ import collections
 import json
 import os
 import queue
-import shutil
-import signal
-import subprocess
 import sys
 import tempfile
 import threading
@@ -44,6 +41,7 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))  # the loopback rig
 from loopback import (  # noqa: E402
     DEMO_CAMERAS_HW,
+    ServiceProcess,
     endpoint,
     free_port,
     noise_frame,
@@ -51,79 +49,9 @@ from loopback import (  # noqa: E402
 )
 
 from spherefast_service.client import DetectorClient, ServiceError  # noqa: E402
-from spherefast_service.codec import encode_raw_frame  # noqa: E402
+from spherefast_service.codec import RAW_ENCODING, encode_raw_frame  # noqa: E402
 
-# Service process -----------------------------------------------------------------------
-
-
-def serve_command() -> list[str]:
-    exe = shutil.which("spherefast-service", path=str(Path(sys.executable).parent))
-    return [exe] if exe else [sys.executable, "-m", "spherefast_service.cli"]
-
-
-class ServeProcess:
-    """``spherefast-service serve ARGS`` in a subprocess; a context manager.
-
-    Its output is pumped into :attr:`lines` (a queue; None at EOF) so the pipe never
-    fills; :meth:`wait_ready` waits for the ``ready`` line.
-    """
-
-    def __init__(self, args: list[str], *, env: dict[str, str] | None = None) -> None:
-        self.args = args
-        self.proc = subprocess.Popen(
-            [*serve_command(), *args],
-            stdout=subprocess.PIPE,
-            stderr=subprocess.STDOUT,
-            text=True,
-            env=env,
-        )
-        self.lines: queue.Queue[str | None] = queue.Queue()
-        self.output: list[str] = []
-        threading.Thread(target=self._pump, daemon=True).start()
-
-    def _pump(self) -> None:
-        for line in self.proc.stdout:
-            self.output.append(line)
-            self.lines.put(line)
-        self.lines.put(None)
-
-    @property
-    def pid(self) -> int:
-        return self.proc.pid
-
-    def wait_ready(self, timeout: float = 60.0) -> None:
-        """Block until the service prints ``ready``.
-
-        Raises:
-            RuntimeError: it exited first, or said nothing for ``timeout`` seconds.
-        """
-        while True:
-            try:
-                line = self.lines.get(timeout=timeout)
-            except queue.Empty:
-                raise RuntimeError(f"service not ready after {timeout} s") from None
-            if line is None:
-                raise RuntimeError(
-                    f"service exited with {self.proc.wait()} before ready:\n" + "".join(self.output)
-                )
-            if line.strip() == "ready":
-                return
-
-    def stop(self, sig: int = signal.SIGTERM, timeout: float = 30.0) -> int:
-        """Send ``sig`` and wait for the exit status (killed if it does not exit in time)."""
-        if self.proc.poll() is None:
-            self.proc.send_signal(sig)
-            try:
-                return self.proc.wait(timeout)
-            except subprocess.TimeoutExpired:
-                self.proc.kill()
-        return self.proc.wait(timeout)
-
-    def __enter__(self) -> ServeProcess:
-        return self
-
-    def __exit__(self, *exc: object) -> None:
-        self.stop(signal.SIGKILL if exc[0] is not None else signal.SIGTERM)
+# Service process ---------------------------------------------------------------------
 
 
 def rss_bytes(pid: int) -> int:
@@ -244,7 +172,7 @@ def run_load(
     try:
         calibs = write_demo_cameras(folder)
         port = free_port()
-        with ServeProcess(serve_args(calibs, port, device)) as svc:
+        with ServiceProcess(serve_args(calibs, port, device)) as svc:
             svc.wait_ready()
             return _drive(svc, port, clients, requests, fps, bad_every, timeout, deadline_s, greedy)
     finally:
@@ -253,7 +181,7 @@ def run_load(
 
 
 def _drive(
-    svc: ServeProcess,
+    svc: ServiceProcess,
     port: int,
     clients: int,
     requests: int,
@@ -277,7 +205,7 @@ def _drive(
         for _ in range(5):
             for c in cams:
                 for i, p in enumerate(payloads[c]):
-                    counts[c][i] = len(warm.detect(c, p))
+                    counts[c][i] = len(warm.detect(c, p, encoding=RAW_ENCODING))
     report.rss_mb["warm"] = rss_bytes(svc.pid) / 2**20
 
     plan: list[list[tuple[str, bytes, str | None, int]]] = []
@@ -311,7 +239,7 @@ def _drive(
                     break
                 t0 = time.perf_counter()
                 try:
-                    n = len(c.detect(cam, payload))
+                    n = len(c.detect(cam, payload, encoding=RAW_ENCODING))
                     got = (None, want_code, time.perf_counter() - t0, n == want_n)
                 except ServiceError as exc:
                     got = (exc.code, want_code, time.perf_counter() - t0, exc.code == want_code)
@@ -335,7 +263,7 @@ def _drive(
         tick = time.perf_counter()
         k = 0
         while not stop.is_set():
-            pub.publish("front", payloads["front"][k % 4])
+            pub.publish("front", payloads["front"][k % 4], encoding=RAW_ENCODING)
             stream["published"] += 1
             k += 1
             tick += period
@@ -347,7 +275,7 @@ def _drive(
     def hog_loop(hog: DetectorClient) -> None:  # one of the greedy client's threads
         while not stop.is_set():
             try:
-                hog.detect("front", payloads["front"][0])
+                hog.detect("front", payloads["front"][0], encoding=RAW_ENCODING)
                 code = "ok"
             except ServiceError as exc:
                 code = exc.code

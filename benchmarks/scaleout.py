@@ -32,7 +32,7 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from load_test import ServeProcess  # noqa: E402  (it puts tests/, the loopback rig, on sys.path)
+from load_test import ServiceProcess  # noqa: E402  (it puts tests/, the loopback rig, on sys.path)
 from loopback import endpoint, free_port, noise_frame, router_session  # noqa: E402
 
 from spherefast_warp import EquidistantModel  # noqa: E402
@@ -66,18 +66,20 @@ def _client_process(
     out: mp.Queue,
 ) -> None:
     from spherefast_service.client import DetectorClient, ServiceError
-    from spherefast_service.codec import encode_raw_frame
+    from spherefast_service.codec import RAW_ENCODING, encode_raw_frame
 
     payloads = [encode_raw_frame(noise_frame(size_hw, seed + k)) for k in range(4)]
     lat, kps, errors = [], 0, 0
     with DetectorClient(router, mode="client", timeout=timeout) as c:
-        len(c.detect(camera, payloads[0]))  # connected and routed before the clock starts
+        len(
+            c.detect(camera, payloads[0], encoding=RAW_ENCODING)
+        )  # connected and routed before the clock starts
         out.put(("ready", camera))
         start.wait(60)
         for i in range(requests):
             t0 = time.perf_counter()
             try:
-                kps += len(c.detect(camera, payloads[i % 4]))
+                kps += len(c.detect(camera, payloads[i % 4], encoding=RAW_ENCODING))
                 lat.append(time.perf_counter() - t0)
             except ServiceError:
                 errors += 1
@@ -101,7 +103,7 @@ def run_topology(
     calib.write_text(json.dumps(model.params()))
     port = free_port()
     router = router_session(port)
-    services: list[ServeProcess] = []
+    services: list[ServiceProcess] = []
     procs: list[mp.Process] = []
     try:
         cameras = []
@@ -125,7 +127,7 @@ def run_topology(
             ]
             for cam in mine:
                 args += ["--camera", f"{cam}={calib}"]
-            services.append(ServeProcess(args))
+            services.append(ServiceProcess(args))
         for s in services:
             s.wait_ready(120)
         ctx = mp.get_context("spawn")

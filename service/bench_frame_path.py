@@ -11,9 +11,10 @@ Each path a frame takes to the detector, with the copies it makes now and made b
   record's bytes, then the staging copy;
 * **NumPy array** (``SphereFast.detect``): the staging copy only.
 
-"Before" is timed with the same calls the old code made: ``bytes(payload[16:])``, the
-protobuf runtime's parse (which copies ``data``), and an encoder that went through
-``tobytes()``, the message field, ``SerializeToString()`` and the envelope.
+"Before" is timed with the same calls the old code made: a copy of the message out of its
+16-byte envelope (the private ``SFFR`` envelope is gone since: a frame is the message
+itself), the protobuf runtime's parse (which copies ``data``), and an encoder that went
+through ``tobytes()``, the message field, ``SerializeToString()`` and the envelope.
 """
 
 from __future__ import annotations
@@ -51,13 +52,11 @@ def _median_us(fn: Callable[[], Any], reps: int) -> float:
 def _old_encode(image: np.ndarray) -> bytes:
     from foxglove_schemas_protobuf.RawImage_pb2 import RawImage
 
-    from .codec import RAW_SCHEMA, wrap_frame_message
-
     h, w = image.shape
     msg = RawImage(width=w, height=h, encoding="mono8", step=w)
     msg.data = image.tobytes()
     msg.timestamp.FromNanoseconds(1)
-    return wrap_frame_message(RAW_SCHEMA, msg.SerializeToString())
+    return b"".join((bytes(16), msg.SerializeToString()))  # the old 16-byte envelope
 
 
 def _staging(shape: tuple[int, int], device: str | None) -> tuple[np.ndarray, str]:
@@ -94,7 +93,7 @@ def _measure_size(size_hw: tuple[int, int], device: str | None, n: int) -> dict[
     image = noise_frame(size_hw, 0)
     payload = encode_raw_frame(image)
     zbytes = zenoh.ZBytes(payload)
-    message = bytes(payload[16:])
+    enveloped = bytes(16) + payload  # what the old decoder had to split
     staging, kind = _staging(size_hw, device)
     frame = decode_frame(payload)
     steps = {
@@ -102,11 +101,11 @@ def _measure_size(size_hw: tuple[int, int], device: str | None, n: int) -> dict[
         "encode before (4 copies)": _median_us(lambda: _old_encode(image), n),
         "ZBytes(payload)": _median_us(lambda: zenoh.ZBytes(payload), n),
         "ZBytes.to_bytes()": _median_us(zbytes.to_bytes, n),
-        "envelope before: bytes(payload[16:])": _median_us(lambda: bytes(payload[16:]), n),
-        "protobuf parse + .data before": _median_us(lambda: RawImage.FromString(message).data, n),
+        "envelope before: bytes(payload[16:])": _median_us(lambda: bytes(enveloped[16:]), n),
+        "protobuf parse + .data before": _median_us(lambda: RawImage.FromString(payload).data, n),
         "decode_frame (views)": _median_us(lambda: decode_frame(payload), n),
         "decode before (envelope + parse)": _median_us(
-            lambda: RawImage.FromString(bytes(payload[16:])).data, n
+            lambda: RawImage.FromString(bytes(enveloped[16:])).data, n
         ),
         "staging copy": _median_us(lambda: np.copyto(staging, frame.image), n),
     }

@@ -18,6 +18,7 @@ from typing import Any
 from spherefast_warp import DetectorConfig, __version__
 from spherefast_warp.subcommands import Subcommand, parse_args, run
 
+from .live_view import add_foxglove_arguments
 from .zenoh_config import MODES
 
 log = logging.getLogger("spherefast.service")
@@ -109,6 +110,7 @@ def add_serve_arguments(p: argparse.ArgumentParser) -> None:
         choices=("foxglove", "ros2"),
         help="MCAP channels of --record: Foxglove protobuf or a ROS 2 bag [default: foxglove]",
     )
+    add_foxglove_arguments(s)
     r = p.add_argument_group("ROS 2 over rmw_zenoh (docs/wire-format.md)")
     r.add_argument(
         "--ros-topic",
@@ -140,6 +142,8 @@ def config_from_args(args: argparse.Namespace) -> Any:
         "max_pixels": args.max_pixels,
         "instance": args.instance,
         "record_profile": args.record_profile,
+        "foxglove_port": args.foxglove,
+        "foxglove_host": args.foxglove_host,
         "ros_domain_id": args.ros_domain_id,
         "zenoh.mode": args.mode,
         "zenoh.listen": args.listen,

@@ -1,4 +1,10 @@
-"""A Python client of the detection service.
+"""A Python client of the detection service (the wire: docs/wire-format.md).
+
+Frames go out as Foxglove protobuf images (``cdr=True``: ``sensor_msgs`` CDR), with their
+Zenoh encoding and the attachment (sequence, source timestamp, request id); replies come
+back as ``spherefast.v1.Keypoints`` (or CDR) and decode to a
+:class:`~spherefast_service.codec.KeypointsMessage`; error replies raise one typed
+:class:`ServiceError` subclass per code.
 
 Example:
     >>> from spherefast_service.client import DetectorClient
@@ -12,6 +18,7 @@ from __future__ import annotations
 import itertools
 import json
 import logging
+import queue
 import random
 import threading
 import time
@@ -25,12 +32,21 @@ import zenoh
 from .codec import (
     CodecError,
     KeypointsMessage,
+    WireAttachment,
     decode_error,
     decode_keypoints,
-    encode_compressed_frame,
-    encode_raw_frame,
+    encode_frame,
 )
-from .keys import camera_id_problem, key, liveliness_key
+from .codec.wire import frame_schema
+from .keys import (
+    camera_id_problem,
+    camera_liveliness_key,
+    instance_key,
+    key,
+    liveliness_key,
+    parse_camera_liveliness,
+)
+from .replicas import Dispatcher, DispatchTimeout, ReplicaSet, ReplicaUnavailable
 from .zenoh_config import MIN_RX_MESSAGE_BYTES, ZenohSettings
 
 log = logging.getLogger("spherefast.client")
@@ -171,6 +187,13 @@ class DetectorClient:
     finds no service is retried the same way while a service has been seen (it may be
     restarting), and fails at once with :class:`ServiceUnreachableError` if none has.
 
+    Replicas: the client follows which instances serve each camera (their liveliness
+    tokens) and sends each ``detect`` to one of them by its instance key, least in flight
+    first, round-robin among equals (two replicas get half each); a replica that dies,
+    refuses (``busy``) or does not answer within its share of the timeout hands the
+    request to another, within the caller's timeout, and the caller gets exactly one
+    answer (:mod:`spherefast_service.replicas`, docs/deployment.md#replicas).
+
     Raises:
         ConfigError: the Zenoh configuration is rejected.
         zenoh.ZError: the session cannot be opened.
@@ -214,6 +237,16 @@ class DetectorClient:
         # unit of fair share, docs/wire-format.md#clients); a querier gives the entity id.
         self._identity = self._session.declare_querier(key("*", "detect"))
         self._requests = itertools.count()
+        # The live replicas of every camera (per-camera tokens): a detect goes to one of
+        # them by instance key and fails over to another (docs/deployment.md#replicas).
+        self._replicas = ReplicaSet()
+        self._dispatcher: Dispatcher[zenoh.Sample] = Dispatcher(
+            self._replicas, backoff=lambda: Backoff().next
+        )
+        self._camera_tokens = self._session.liveliness().declare_subscriber(
+            camera_liveliness_key("*", "*"), self._on_camera_token, history=True
+        )
+        self._request_ids = itertools.count(1)
 
     def __enter__(self) -> DetectorClient:
         return self
@@ -234,6 +267,53 @@ class DetectorClient:
                 self._seen_service.set()
             else:
                 self._alive.discard(instance)
+
+    def _on_camera_token(self, sample: zenoh.Sample) -> None:
+        alive = sample.kind == zenoh.SampleKind.PUT
+        self._replicas.on_liveliness(parse_camera_liveliness(str(sample.key_expr)), alive)
+
+    def replicas(self, camera: str) -> tuple[str, ...]:
+        """The instances serving ``camera`` now (their liveliness tokens are up), sorted."""
+        return self._replicas.live(camera)
+
+    def _ask_replica(self, camera: str, params: dict[str, str], **get: Any) -> Any:
+        """The attempt function of :meth:`Dispatcher.call` for a detect of ``camera``:
+        one query to one replica's instance key, its outcome as the dispatcher wants it."""
+
+        def attempt(instance: str, deadline: float, gone: threading.Event) -> zenoh.Sample:
+            replies: queue.Queue[Any] = queue.Queue()
+            with self._seq_lock:
+                source = zenoh.SourceInfo(self._identity.id, next(self._requests))
+            self._session.get(
+                zenoh.Selector(instance_key(camera, "detect", instance), params),
+                zenoh.handlers.Callback(replies.put, lambda: replies.put(None)),
+                timeout=max(0.001, deadline - time.monotonic()),
+                source_info=source,
+                **get,
+            )
+            while True:  # the reply, the query's end, or the replica's token going
+                left = deadline - time.monotonic()
+                try:
+                    reply = replies.get(timeout=min(max(left, 0.0), 0.02))
+                except queue.Empty:
+                    if gone.is_set():
+                        raise ReplicaUnavailable(instance, "gone") from None
+                    if left <= 0:
+                        raise ReplicaUnavailable(instance, "timeout") from None
+                    continue
+                if reply is None:  # ended without a reply: it died, or the time is up
+                    why = "gone" if gone.is_set() else "timeout" if left <= 0.01 else "no_reply"
+                    raise ReplicaUnavailable(instance, why)
+                if reply.ok is not None:
+                    return reply.ok
+                error = error_from_reply(reply.err.payload.to_bytes())
+                if error.code in ("busy", "shutting_down"):
+                    raise ReplicaUnavailable(instance, error.code, error.message)
+                if error.code == "unknown":  # Zenoh's own "Timeout"
+                    raise ReplicaUnavailable(instance, "timeout", error.message)
+                raise error
+
+        return attempt
 
     def _where(self) -> str:
         return ", ".join(self.endpoints) or "the Zenoh network (no endpoint given)"
@@ -265,8 +345,8 @@ class DetectorClient:
             f"token {liveliness_key('*')} within {wait:g} s)"
         )
 
-    def _query(self, selector: Any, what: str, timeout: float, **get: Any) -> Any:
-        """The first ok reply's payload bytes for ``selector``; error replies raise their
+    def _query(self, selector: Any, what: str, timeout: float, **get: Any) -> zenoh.Sample:
+        """The first ok reply (a sample) for ``selector``; error replies raise their
         typed error, ``busy`` / ``shutting_down`` and no reply are retried with
         :class:`Backoff` until ``timeout`` (see the class docstring).
 
@@ -293,7 +373,7 @@ class DetectorClient:
             )
             for reply in replies:
                 if reply.ok is not None:
-                    return reply.ok.payload.to_bytes()
+                    return reply.ok
             errors = [error_from_reply(r.err.payload.to_bytes()) for r in replies]
             if errors:
                 last = errors[0]
@@ -337,19 +417,28 @@ class DetectorClient:
         self,
         image: np.ndarray | bytes,
         fmt: str,
-        sequence: int | None,
+        cdr: bool,
+        encoding: str | None,
         stamp_ns: int | None,
         frame_id: str,
-    ) -> tuple[bytes, int]:
+    ) -> tuple[bytes, str]:
+        """``(payload, Zenoh encoding)`` of an image, or of a pre-encoded message.
+
+        Raises:
+            CodecError: ``unsupported_encoding`` for bytes without a frame encoding, or an
+                image that cannot be encoded.
+        """
         if isinstance(image, (bytes, bytearray)):
-            return bytes(image), -1
-        seq = self._next_sequence() if sequence is None else int(sequence)
+            frame_schema(encoding or "")  # raises, naming the encodings a frame may have
+            return bytes(image), str(encoding)
         stamp = time.time_ns() if stamp_ns is None else int(stamp_ns)
-        if fmt == "raw":
-            return encode_raw_frame(image, frame_id=frame_id, sequence=seq, stamp_ns=stamp), seq
-        return encode_compressed_frame(
-            image, fmt, frame_id=frame_id, sequence=seq, stamp_ns=stamp
-        ), seq
+        return encode_frame(image, fmt, cdr=cdr, frame_id=frame_id, stamp_ns=stamp)
+
+    def _attachment(self, sequence: int | None, request_id: int = 0) -> tuple[bytes, int]:
+        """The attachment of a frame (:class:`~spherefast_service.codec.WireAttachment`)
+        and its sequence number (the client's counter unless given)."""
+        seq = self._next_sequence() if sequence is None else int(sequence)
+        return WireAttachment(seq, time.time_ns(), request_id).encode(), seq
 
     def detect(
         self,
@@ -363,17 +452,29 @@ class DetectorClient:
         sequence: int | None = None,
         stamp_ns: int | None = None,
         frame_id: str = "",
+        cdr: bool = False,
+        encoding: str | None = None,
+        instance: str | None = None,
         **options: Any,
     ) -> KeypointsMessage:
         """Detect corners in one frame by request/reply.
 
         Args:
             camera: the camera id.
-            image: uint8 ``[H, W]`` / BGR ``[H, W, 3]`` array, or an encoded frame payload.
+            image: uint8 ``[H, W]`` / BGR ``[H, W, 3]`` array, or a serialised image
+                message (then ``encoding`` names it).
             timeout: seconds (default: the client's); retried while no service answers.
             threshold, n: per-request detector overrides.
             format: "raw", "png" or "jpeg" for array images.
             sequence, stamp_ns, frame_id: frame metadata (default: a counter, now, "").
+            cdr: send a ``sensor_msgs`` CDR image (the reply is then CDR too) rather than
+                a Foxglove protobuf one.
+            encoding: the Zenoh encoding of a pre-encoded ``image`` (one of
+                ``codec.FRAME_ENCODINGS``).
+            instance: ask this instance (replica) only
+                (``spherefast/v1/<camera>/instance/<instance>/detect``); default: one
+                live replica chosen by the client, another if it fails (see the class
+                docstring), or the camera's key while no replica has announced itself.
             options: any other per-frame detector option (``nonmax=False``,
                 ``max_keypoints=500``, ...: ``spherefast_warp.config.FRAME_KEYS``); the
                 service validates them (an unknown or build option is ``BadRequestError``).
@@ -392,14 +493,30 @@ class DetectorClient:
             CodecError: the image cannot be encoded, or the reply does not decode.
         """
         self._check_camera(camera)
-        payload, _ = self._payload(image, format, sequence, stamp_ns, frame_id)
+        payload, enc = self._payload(image, format, cdr, encoding, stamp_ns, frame_id)
         given = {"threshold": threshold, "n": n, **options}
         params = {k: _parameter(v) for k, v in given.items() if v is not None}
-        selector = zenoh.Selector(key(camera, "detect"), params)
+        where = (
+            key(camera, "detect") if instance is None else instance_key(camera, "detect", instance)
+        )
+        selector = zenoh.Selector(where, params)
         timeout = self.timeout if timeout is None else float(timeout)
         self._check_size(camera, payload, timeout)
-        data = self._query(selector, key(camera, "detect"), timeout, payload=payload)
-        return decode_keypoints(data)
+        with self._seq_lock:
+            request_id = next(self._request_ids)
+        attachment, _ = self._attachment(sequence, request_id)
+        get = {"payload": payload, "encoding": enc, "attachment": attachment}
+        if instance is None and self._replicas.live(camera):
+            attempt = self._ask_replica(camera, params, **get)
+            try:
+                sample = self._dispatcher.call(camera, attempt, timeout=timeout)
+            except DispatchTimeout as exc:
+                if exc.last_reason == "busy":
+                    raise BusyError(f"{exc} (still busy after {len(exc.attempts)} tries)") from exc
+                raise DetectTimeoutError(str(exc)) from exc
+        else:  # no replica announced (yet): the camera's key, Zenoh picks the queryable
+            sample = self._query(selector, where, timeout, **get)
+        return decode_keypoints(sample.payload.to_bytes(), str(sample.encoding))
 
     def publish(
         self,
@@ -410,25 +527,31 @@ class DetectorClient:
         sequence: int | None = None,
         stamp_ns: int | None = None,
         frame_id: str = "",
+        cdr: bool = False,
+        encoding: str | None = None,
     ) -> int:
-        """Publish a frame on ``spherefast/<camera>/image`` (the stream path).
+        """Publish a frame on ``spherefast/v1/<camera>/image`` (the stream path).
+
+        Arguments as :meth:`detect`'s.
 
         Returns:
-            The frame's sequence number (-1 for a pre-encoded payload).
+            The frame's sequence number (echoed in its keypoints).
 
         Raises:
             BadRequestError: ``camera`` is not a camera id.
+            CodecError: the image cannot be encoded (or ``encoding`` is not a frame's).
         """
         self._check_camera(camera)
-        payload, seq = self._payload(image, format, sequence, stamp_ns, frame_id)
+        payload, enc = self._payload(image, format, cdr, encoding, stamp_ns, frame_id)
+        attachment, seq = self._attachment(sequence)
         pub = self._publishers.get(camera)
         if pub is None:
             pub = self._publishers[camera] = self._session.declare_publisher(key(camera, "image"))
-        pub.put(payload)
+        pub.put(payload, encoding=enc, attachment=attachment)
         return seq
 
     def subscribe(self, camera: str, callback: Callable[[KeypointsMessage], None]) -> Subscription:
-        """Call ``callback(keypoints)`` for every result on ``spherefast/<camera>/keypoints``.
+        """Call ``callback(keypoints)`` for every result on ``spherefast/v1/<camera>/keypoints``.
 
         ``camera`` may be ``"*"`` for all cameras. The callback runs on a Zenoh thread:
         keep it short (hand work to a queue). Undecodable samples are logged and skipped.
@@ -436,7 +559,7 @@ class DetectorClient:
 
         def on_sample(sample: zenoh.Sample) -> None:
             try:
-                kps = decode_keypoints(sample.payload.to_bytes())
+                kps = decode_keypoints(sample.payload.to_bytes(), str(sample.encoding))
             except CodecError as exc:
                 log.warning("skipping a bad keypoints sample on %s: %s", sample.key_expr, exc)
                 return
@@ -444,8 +567,12 @@ class DetectorClient:
 
         return Subscription(self._session.declare_subscriber(key(camera, "keypoints"), on_sample))
 
-    def info(self, camera: str, *, timeout: float | None = None) -> dict[str, Any]:
-        """The camera's model, image size, detector settings, limits and counters.
+    def info(
+        self, camera: str, *, timeout: float | None = None, instance: str | None = None
+    ) -> dict[str, Any]:
+        """The camera's model, image size, detector settings (and their
+        ``settings_digest``), limits and counters, from one instance serving it (``instance``
+        names which; default: Zenoh's pick).
 
         Raises:
             UnknownCameraError, BadRequestError, DetectTimeoutError,
@@ -453,7 +580,8 @@ class DetectorClient:
         """
         self._check_camera(camera)
         timeout = self.timeout if timeout is None else float(timeout)
-        return json.loads(self._query(key(camera, "info"), key(camera, "info"), timeout))
+        where = key(camera, "info") if instance is None else instance_key(camera, "info", instance)
+        return json.loads(self._query(where, where, timeout).payload.to_bytes())
 
     def services(self, *, timeout: float = 1.0) -> list[str]:
         """Instance names of the services whose liveliness token is up (waiting up to the

@@ -5,6 +5,7 @@ Example ``service.toml``::
     device = "cuda:0"            # omit: CUDA when present, else CPU
     cpu_fallback = true          # device unusable at start: run on the CPU (default: exit)
     record = "out.mcap"          # optional; record_frames = true adds the images
+    foxglove_port = 8765         # optional: live view in the Foxglove app (docs/live-view.md)
 
     [zenoh]
     mode = "peer"                # peer | client | router
@@ -50,6 +51,7 @@ from spherefast_warp import DetectorConfig, ParameterError
 from spherefast_warp.config import OPTIONS
 
 from .keys import CAMERA_ID, camera_id_problem
+from .live_view import FOXGLOVE_HOST
 from .zenoh_config import DEFAULT_LISTEN, MODES, ConfigError, ZenohSettings
 
 __all__ = [
@@ -72,7 +74,7 @@ class CameraConfig:
     """One camera the service detects on.
 
     Attributes:
-        id: the camera's name, a single Zenoh key chunk (``spherefast/<id>/...``).
+        id: the camera's name, a single Zenoh key chunk (``spherefast/v1/<id>/...``).
         calibration: a calibration file (:func:`spherefast_warp.camera.load` reads it).
         detector: the camera's detector options, every layer of the configuration applied.
         mask: optional image file, non-zero where detection is allowed.
@@ -110,6 +112,9 @@ class ServiceConfig:
         instance: name of this service instance (default: the Zenoh session id).
         cpu_fallback: if the device cannot be used at start (no GPU, a failing one), run
             on the CPU instead of exiting.
+        foxglove_port, foxglove_host: the Foxglove live view's WebSocket server
+            (:class:`~spherefast_service.live_view.LiveView`); None: no live view, 0: any
+            free port.
     """
 
     cameras: tuple[CameraConfig, ...]
@@ -126,6 +131,8 @@ class ServiceConfig:
     max_frame_bytes: int | None = None
     instance: str | None = None
     cpu_fallback: bool = False
+    foxglove_port: int | None = None
+    foxglove_host: str = FOXGLOVE_HOST
 
 
 def _typed(value: Any, kind: type | tuple[type, ...], where: str) -> Any:
@@ -337,6 +344,13 @@ def _validate(
         if not 0 <= domain <= 232:
             raise ConfigError(f"ros_domain_id must be in 0..232 (ROS 2's range), got {domain}")
         updates["ros_domain_id"] = domain
+    if data.get("foxglove_port") is not None:
+        port = _typed(data["foxglove_port"], int, "foxglove_port")
+        if not 0 <= port <= 65535:
+            raise ConfigError(f"foxglove_port must be in 0..65535 (0: any free one), got {port}")
+        updates["foxglove_port"] = port
+    if data.get("foxglove_host") is not None:
+        updates["foxglove_host"] = _typed(data["foxglove_host"], str, "foxglove_host")
     if data.get("ros_node_name") is not None:
         updates["ros_node_name"] = _typed(data["ros_node_name"], str, "ros_node_name")
     for key in ("stream_queue", "request_queue", "max_pixels", "max_frame_bytes"):

@@ -1,21 +1,30 @@
 """The Zenoh side of the detection service: one session, its declarations, its threads.
 
-Key expressions (``<camera>`` is a configured camera id; built by :mod:`spherefast_service.keys`):
+Key expressions (``<camera>`` is a configured camera id; built by :mod:`spherefast_service.keys`;
+payloads, encodings and the attachment: docs/wire-format.md, :mod:`.codec.wire`):
 
-* ``spherefast/<camera>/image``: subscribed; frames to detect on (the stream path);
-* ``spherefast/<camera>/keypoints``: published, one result per processed stream frame;
-* ``spherefast/<camera>/detect``: queryable; payload a frame, reply its keypoints;
-  selector parameters override the detector's per-frame options for that request
-  (``threshold``, ``n``, ...: :data:`spherefast_warp.config.FRAME_KEYS`);
-* ``spherefast/<camera>/info``: queryable; JSON with the model, size, settings, counters;
-* ``spherefast/**/detect`` and ``spherefast/**/info``: non-complete catch-alls for the
-  queries no camera's queryable takes (Zenoh routes a query to a complete queryable when
-  one exists, so instances never answer for each other's cameras). A name that is not a
-  camera id (a ``/`` in it, empty) gets ``bad_request``; a camera nobody announces gets
-  ``unknown_camera``; a camera some instance announced earlier but none announces now
-  gets ``shutting_down`` (retry: its instance is stopping or restarting);
-* liveliness tokens ``spherefast/service/<instance>`` and, per camera,
-  ``spherefast/<camera>/service/<instance>``: who serves what.
+* ``spherefast/v1/<camera>/image``: subscribed; frames to detect on (the stream path):
+  Foxglove or ``sensor_msgs`` image messages, their Zenoh encoding set;
+* ``spherefast/v1/<camera>/keypoints``: published, one ``spherefast.v1.Keypoints`` per
+  processed stream frame (attachment echoed, HLC timestamp); ``.../annotations``: the
+  ``foxglove.ImageAnnotations`` overlay of each, while someone subscribes;
+* ``spherefast/v1/<camera>/detect``: queryable; payload a frame, reply its keypoints
+  (protobuf, or CDR for a CDR frame or ``reply=cdr``); selector parameters override the
+  detector's per-frame options for that request (``threshold``, ``n``, ...:
+  :data:`spherefast_warp.config.FRAME_KEYS`);
+* ``spherefast/v1/<camera>/info``: queryable; JSON with the model, size, settings,
+  ``settings_digest``, counters;
+* ``spherefast/v1/<camera>/instance/<instance>/detect`` and ``.../info``: the same
+  queryables, addressed to this instance only (replica selection);
+* ``spherefast/v1/**/detect`` and ``spherefast/v1/**/info``: non-complete catch-alls for
+  the queries no camera's queryable takes (Zenoh routes a query to a complete queryable
+  when one exists, so instances never answer for each other's cameras). A name that is
+  not a camera id (a ``/`` in it, empty) gets ``bad_request``; a camera nobody announces
+  gets ``unknown_camera``; a camera (or instance) some instance announced earlier but
+  none announces now gets ``shutting_down`` (retry: its instance is stopping or
+  restarting);
+* liveliness tokens ``spherefast/v1/service/<instance>`` and, per camera,
+  ``spherefast/v1/<camera>/service/<instance>``: who serves what.
 
 Every query gets a reply: callbacks never block and never call Zenoh, except that when
 the control queue is full a refusal (``busy``) is sent from the callback itself rather
@@ -25,9 +34,13 @@ payload is copied (``too_large``), and Zenoh's link limit
 service reassemble a message of more than a few frames' size.
 
 Two instances may serve the same camera id only with identical calibration, mask and
-detector settings (replicas: Zenoh routes each query to one of them, and they answer
-alike). An instance that finds the camera already served with other settings refuses to
-start (:class:`CameraClashError`).
+detector settings (replicas: they answer alike; a client sends each query to one of them,
+by instance key). An instance that finds the camera already served with other settings
+refuses to start (:class:`CameraClashError`). Replicas share a camera's stream: each
+processes the frames whose sequence falls to it over the sorted live replicas
+(:class:`~spherefast_service.replicas.StreamPartition`; ``stats.stream_other_replica``
+counts the others'), so each frame is processed once. A camera's token is declared once
+its queryables are, so a replica is announced when it can answer.
 """
 
 from __future__ import annotations
@@ -49,23 +62,44 @@ import numpy as np
 import zenoh
 
 from spherefast_warp import __version__
+from spherefast_warp.config import BUILD_KEYS
 from spherefast_warp.errors import DeviceError
 
-from .codec import CodecError, ErrorCode, decode_keypoints, encode_error
-from .codec.frames import FRAME_VERSION
-from .codec.keypoints import KEYPOINTS_VERSION
-from .codec.messages import encode_annotations_cdr, encode_keypoints_cdr
+from .codec import (
+    ANNOTATIONS_ENCODING,
+    FRAME_ENCODINGS,
+    JSON_ENCODING,
+    KEYPOINTS_CDR_ENCODING,
+    KEYPOINTS_ENCODING,
+    REPLY_PARAMETER,
+    CodecError,
+    ErrorCode,
+    KeypointsMessage,
+    WireAttachment,
+    encode_error,
+    encode_keypoints,
+)
+from .codec.messages import annotations_proto, encode_annotations_cdr, encode_keypoints_cdr
+from .codec.wire import ATTACHMENT_SIZE, PROTOBUF, reply_family
 from .config import DEFAULT_LISTEN, CameraConfig, ServiceConfig
 from .keys import (
+    VERSION,
     camera_id_problem,
     camera_liveliness_key,
+    instance_key,
     key,
     liveliness_key,
     parse_camera_liveliness,
+    parse_key,
 )
 from .pipeline import CameraPipeline, Job
+from .replicas import ReplicaSet, StreamPartition, frame_key
 from .ros2_zenoh import Ros2Node, Ros2ZenohError, frame_from_sample
 from .zenoh_config import MIN_RX_MESSAGE_BYTES, RX_MESSAGE_KEY
+
+#: Zenoh configuration the service sets unless its configuration says otherwise: HLC
+#: timestamps on every sample it publishes (replies get one explicitly).
+_TIMESTAMPING_KEY = "timestamping/enabled"
 
 log = logging.getLogger("spherefast.service")
 
@@ -141,10 +175,12 @@ class DetectionService:
         self.config = config
         self._factory = detector_factory or build_detector
         self._recorder = recorder
+        self._live_view: Any = None  # config.foxglove_port: a LiveView, fed like the recorder
         self._session: zenoh.Session | None = None
         self._declared: list[Any] = []
         self._tokens: list[Any] = []
         self._publishers: dict[str, zenoh.Publisher] = {}
+        self._annotation_publishers: dict[str, zenoh.Publisher] = {}
         self._ros: Ros2Node | None = None
         self._ros_publishers: dict[str, tuple[Any, Any]] = {}
         self.pipelines: dict[str, CameraPipeline] = {}
@@ -161,7 +197,12 @@ class DetectionService:
         self._announced: dict[str, set[str]] = collections.defaultdict(set)
         self._was_announced: dict[str, str] = {}
         self._announce_lock = threading.Lock()
+        # The replicas of our cameras (the same tokens), and per camera which stream
+        # frames are ours: each frame is processed by one replica (replicas.py).
+        self._replicas = ReplicaSet()
+        self._partitions: dict[str, StreamPartition] = {}
         self._oversize: collections.Counter[str] = collections.Counter()
+        self._bad_stream: collections.Counter[str] = collections.Counter()
         #: Catch-all error replies, by the camera name asked for (tests and debugging).
         self.unserved: collections.Counter[str] = collections.Counter()
         self._record_error: OSError | None = None
@@ -198,10 +239,17 @@ class DetectionService:
                     record_frames=self.config.record_frames,
                     profile=self.config.record_profile,
                 )
+            if self.config.foxglove_port is not None:
+                from .live_view import LiveView
+
+                self._live_view = LiveView(
+                    self.config.foxglove_port, host=self.config.foxglove_host
+                )
             rx_limit = max(MIN_RX_MESSAGE_BYTES, 2 * max(self.frame_limits.values()))
             self._session = zenoh.open(
                 self.config.zenoh.to_zenoh(
-                    default_listen=[DEFAULT_LISTEN], defaults={RX_MESSAGE_KEY: rx_limit}
+                    default_listen=[DEFAULT_LISTEN],
+                    defaults={RX_MESSAGE_KEY: rx_limit, _TIMESTAMPING_KEY: True},
                 )
             )
             self.instance = self.instance or str(self._session.zid())
@@ -215,6 +263,7 @@ class DetectionService:
                     request_queue=self.config.request_queue,
                     max_pixels=self.config.max_pixels,
                 )
+                self._partitions[cam_id] = StreamPartition(self._replicas, cam_id, self.instance)
             self._spawn(self._control_loop, "sf-control")
             if self._recorder is not None:
                 self._spawn(self._record_loop, "sf-record")
@@ -263,27 +312,44 @@ class DetectionService:
             live.declare_subscriber(camera_liveliness_key("*", "*"), self._on_token, history=True)
         )
         for cam_id in self.pipelines:
-            self._declared.append(
-                s.declare_queryable(key(cam_id, "info"), self._on_info(cam_id), complete=True)
-            )
+            for info_key in (key(cam_id, "info"), instance_key(cam_id, "info", self.instance)):
+                self._declared.append(
+                    s.declare_queryable(info_key, self._on_info(cam_id, info_key), complete=True)
+                )
         for leaf in ("detect", "info"):
             self._declared.append(
                 s.declare_queryable(key("**", leaf), self._on_other(leaf), complete=False)
             )
         self._tokens.append(live.declare_token(liveliness_key(self.instance)))
-        for cam_id in self.pipelines:
-            self._tokens.append(live.declare_token(camera_liveliness_key(cam_id, self.instance)))
 
     def _declare(self) -> None:
         s = self._session
         assert s is not None  # opened by start()
         for cam_id in self.pipelines:
-            self._publishers[cam_id] = s.declare_publisher(key(cam_id, "keypoints"))
-            self._declared += [
-                s.declare_subscriber(key(cam_id, "image"), self._on_image(cam_id)),
-                s.declare_queryable(key(cam_id, "detect"), self._on_detect(cam_id), complete=True),
-            ]
+            self._publishers[cam_id] = s.declare_publisher(
+                key(cam_id, "keypoints"), encoding=KEYPOINTS_ENCODING
+            )
+            self._annotation_publishers[cam_id] = s.declare_publisher(
+                key(cam_id, "annotations"), encoding=ANNOTATIONS_ENCODING
+            )
+            self._declared.append(
+                s.declare_subscriber(key(cam_id, "image"), self._on_image(cam_id))
+            )
+            for detect_key in (
+                key(cam_id, "detect"),
+                instance_key(cam_id, "detect", self.instance),
+            ):
+                self._declared.append(
+                    s.declare_queryable(
+                        detect_key, self._on_detect(cam_id, detect_key), complete=True
+                    )
+                )
         self._declare_ros2()
+        # Announce each camera once it is served: a client sends a request to a replica
+        # as soon as it sees its token (docs/deployment.md#replicas).
+        live = s.liveliness()
+        for cam_id in self.pipelines:
+            self._tokens.append(live.declare_token(camera_liveliness_key(cam_id, self.instance)))
 
     def _declare_ros2(self) -> None:
         """Cameras with a ``ros_topic``: subscribe to it and publish results as ROS 2 topics
@@ -314,11 +380,15 @@ class DetectionService:
 
         def callback(sample: zenoh.Sample) -> None:
             try:
-                frame = frame_from_sample(sample)
-            except (CodecError, Ros2ZenohError) as exc:
+                payload, encoding, att = frame_from_sample(sample)
+            except Ros2ZenohError as exc:
                 log.warning("camera %s: ROS 2 image on %s: %s", cam_id, sample.key_expr, exc)
                 return
-            pipe.submit_stream(Job("stream", frame))
+            if not self._partitions[cam_id].owns(frame_key(att.sequence)):
+                return  # another replica's frame
+            job = Job("stream", payload, encoding=encoding, sequence=att.sequence)
+            job.attachment = att.encode()
+            pipe.submit_stream(job)
 
         return callback
 
@@ -349,11 +419,14 @@ class DetectionService:
                     theirs = _identity_of(other)
                     who = str(other["instance"])
                     started = int(other.get("started_ns", 0))
+                    digest = str(other["settings_digest"])
                 except (ValueError, KeyError, TypeError):
                     continue
                 if who == self.instance:
                     continue
-                diff = _differences(theirs, mine)
+                diff = [] if digest == settings_digest(mine) else _differences(theirs, mine)
+                if not diff and digest != settings_digest(mine):
+                    diff = ["the settings digests differ"]
                 if not diff:
                     log.info("camera %s: replica of instance %s (same settings)", cam_id, who)
                     continue
@@ -406,7 +479,9 @@ class DetectionService:
                 self._recorder.close()
             except Exception as exc:  # raised below, once everything else is closed
                 record_failure = exc
-        for pub in self._publishers.values():
+        if self._live_view is not None:
+            _quietly(self._live_view.close)
+        for pub in [*self._publishers.values(), *self._annotation_publishers.values()]:
             _quietly(pub.undeclare)
         if self._session is not None:
             _quietly(self._session.close)
@@ -433,11 +508,21 @@ class DetectionService:
             if len(sample.payload) > limit:  # refused before its payload is copied
                 self._count_oversize(cam_id, len(sample.payload), limit)
                 return
-            pipe.submit_stream(Job("stream", sample.payload))
+            att = None if sample.attachment is None else sample.attachment.to_bytes()
+            try:
+                sequence = WireAttachment.decode(att).sequence
+            except CodecError as exc:
+                self._count_bad_stream(cam_id, f"image sample on {sample.key_expr}: {exc}")
+                return
+            if not self._partitions[cam_id].owns(frame_key(sequence)):
+                return  # another replica's frame: each is processed once (replicas.py)
+            job = Job("stream", sample.payload, encoding=str(sample.encoding), sequence=sequence)
+            job.attachment = att
+            pipe.submit_stream(job)
 
         return callback
 
-    def _on_detect(self, cam_id: str) -> Callable[[zenoh.Query], None]:
+    def _on_detect(self, cam_id: str, detect_key: str) -> Callable[[zenoh.Query], None]:
         pipe = self.pipelines[cam_id]
         limit = self.frame_limits[cam_id]
 
@@ -457,16 +542,33 @@ class DetectionService:
                 return
             # zenoh-python's stub types Parameters.__iter__ as returning a list; it iterates pairs.
             params = dict(cast("Iterable[tuple[str, str]]", query.parameters))
-            job = Job("request", payload, query, params, client=_client_of(query))
+            encoding = str(query.encoding) if query.encoding is not None else ""
+            att = None if query.attachment is None else query.attachment.to_bytes()
+            try:
+                sequence = WireAttachment.decode(att).sequence
+                family = reply_family(params.pop(REPLY_PARAMETER, None), encoding)
+            except CodecError as exc:
+                self._to_control(query, exc.code, exc.message)
+                return
+            job = Job(
+                "request",
+                payload,
+                query,
+                params,
+                client=_client_of(query),
+                encoding=encoding,
+                sequence=sequence,
+            )
+            job.reply, job.attachment = (detect_key, family), att
             refused = pipe.submit_request(job)
             if refused is not None:
                 self._to_control(query, refused, job.refusal or f"refused: {refused.value}")
 
         return callback
 
-    def _on_info(self, cam_id: str) -> Callable[[zenoh.Query], None]:
+    def _on_info(self, cam_id: str, info_key: str) -> Callable[[zenoh.Query], None]:
         def callback(query: zenoh.Query) -> None:
-            self._to_control(query, None, cam_id)
+            self._to_control(query, None, cam_id, info_key)
 
         return callback
 
@@ -476,12 +578,18 @@ class DetectionService:
 
         def callback(query: zenoh.Query) -> None:
             selector = str(query.key_expr)
-            parts = selector.split("/")
-            name = "/".join(parts[1:-1]) if parts[-1] == leaf else selector
+            parsed = parse_key(selector)
+            if parsed is not None and parsed[2] == leaf:
+                name, instance = parsed[0], parsed[1]
+            else:  # not a camera id: everything between the version and the leaf
+                parts = selector.split("/")
+                name, instance = "/".join(parts[2:-1]) if parts[-1] == leaf else selector, None
             wildcard = "*" in selector or "$" in selector
             with self._announce_lock:
                 known = set(self.pipelines) | {c for c, who in self._announced.items() if who}
-                served_by = sorted(self._announced.get(name, ()))
+                served_by = set(self._announced.get(name, ()))
+                if name in self.pipelines:
+                    served_by.add(self.instance)
                 was = self._was_announced.get(name)
             if wildcard:
                 expr = zenoh.KeyExpr(selector)
@@ -489,11 +597,18 @@ class DetectionService:
                     query.drop()  # the complete queryables of those cameras answer
                     return
                 code, text = ErrorCode.UNKNOWN_CAMERA, f"no camera matches {selector!r}"
-            elif name in self.pipelines or served_by:
+            elif served_by and (instance is None or instance in served_by):
                 query.drop()  # its (complete) queryable answers; we only saw it too
                 return
             elif (problem := camera_id_problem(name)) is not None:
                 code, text = ErrorCode.BAD_REQUEST, f"camera name {name!r} {problem}"
+            elif instance is not None and (served_by or was is not None):
+                code, text = (
+                    ErrorCode.SHUTTING_DOWN,
+                    f"instance {instance!r} does not serve camera {name!r} now (served by "
+                    f"{sorted(served_by) or 'none'}): it is stopping, restarting or gone; "
+                    f"retry, or ask {key(name, leaf)}",
+                )
             elif was is not None:
                 code, text = (
                     ErrorCode.SHUTTING_DOWN,
@@ -519,10 +634,15 @@ class DetectionService:
                 self._was_announced[camera] = instance
             else:
                 self._announced[camera].discard(instance)
+        self._replicas.update(camera, instance, sample.kind == zenoh.SampleKind.PUT)
 
-    def _to_control(self, query: zenoh.Query, code: ErrorCode | None, text: str) -> None:
+    def _to_control(
+        self, query: zenoh.Query, code: ErrorCode | None, text: str, reply_key: str = ""
+    ) -> None:
+        """Queue a reply for the control thread: ``info`` of camera ``text`` on
+        ``reply_key`` (``code`` None), or an error reply."""
         try:
-            self._control.put_nowait((query, code, text))
+            self._control.put_nowait((query, code, text, reply_key))
         except queue.Full:
             # Never silence: a refusal straight from the callback. It is small, and rare
             # (the control thread is behind by _CONTROL_QUEUE replies).
@@ -533,7 +653,8 @@ class DetectionService:
                             ErrorCode.BUSY,
                             f"the service is behind ({_CONTROL_QUEUE} replies "
                             "waiting); retry later",
-                        )
+                        ),
+                        encoding=JSON_ENCODING,
                     )
             except Exception as exc:  # the querier may be gone
                 log.debug("busy reply to %s failed: %s", query.key_expr, exc)
@@ -553,14 +674,19 @@ class DetectionService:
 
     def _control_loop(self) -> None:
         while (item := self._control.get()) is not None:
-            query, code, text = item
+            query, code, text, reply_key = item
             try:
                 with query:
                     if code is None:
-                        query.reply(key(text, "info"), json.dumps(self.camera_info(text)).encode())
+                        query.reply(
+                            reply_key,
+                            json.dumps(self.camera_info(text)).encode(),
+                            encoding=JSON_ENCODING,
+                            timestamp=self._timestamp(),
+                        )
                     else:
                         log.warning("%s: %s: %s", query.key_expr, code.value, text)
-                        query.reply_err(encode_error(code, text))
+                        query.reply_err(encode_error(code, text), encoding=JSON_ENCODING)
             except Exception:
                 log.exception("replying to %s failed", query.key_expr)
 
@@ -592,15 +718,38 @@ class DetectionService:
                         exc,
                     )
 
-    def deliver(self, camera: str, job: Job, payload: bytes) -> None:
-        """Pipeline sink: reply or publish the keypoints, then queue them for recording."""
+    def _timestamp(self) -> zenoh.Timestamp | None:
+        """A new HLC timestamp of the session (replies are not stamped by Zenoh itself)."""
+        return None if self._session is None else self._session.new_timestamp()
+
+    def deliver(self, camera: str, job: Job, msg: KeypointsMessage) -> None:
+        """Pipeline sink: reply or publish the keypoints, then queue them for recording.
+
+        A reply goes on the key the query reached (the camera's or this instance's), in
+        the family asked for, with the request's attachment echoed; a stream result is
+        published as ``spherefast.v1.Keypoints`` with the frame's attachment, and its
+        overlay only while someone subscribes to it.
+        """
         if job.kind == "request":
+            reply_key, family = job.reply
+            payload, encoding = encode_keypoints(msg, family)
             with job.token as query:
-                query.reply(key(camera, "detect"), payload)
+                query.reply(
+                    reply_key,
+                    payload,
+                    encoding=encoding,
+                    attachment=job.attachment,
+                    timestamp=self._timestamp(),
+                )
         else:
-            self._publishers[camera].put(payload)
+            payload, _ = encode_keypoints(msg, PROTOBUF)
+            self._publishers[camera].put(payload, attachment=job.attachment)
+            ann = self._annotation_publishers.get(camera)
+            # zenoh-python's stub types matching_status as bool; it is a MatchingStatus.
+            if ann is not None and cast(Any, ann.matching_status).matching:
+                overlay = annotations_proto(msg.xy, msg.stamp_ns).SerializeToString()
+                ann.put(overlay, attachment=job.attachment)
             if camera in self._ros_publishers:
-                msg = decode_keypoints(payload)
                 kp_pub, ann_pub = self._ros_publishers[camera]
                 kp_pub.publish(encode_keypoints_cdr(msg))
                 ann_pub.publish(encode_annotations_cdr(msg.xy, msg.stamp_ns))
@@ -608,20 +757,28 @@ class DetectionService:
             if self._record_error is not None:
                 self._unrecorded += 1
             else:
-                self._record_q.put((camera, job.frame, payload, job.kps, time.time_ns()))
+                self._record_q.put((camera, job.frame, msg, job.kps, time.time_ns()))
+        if self._live_view is not None:  # never waits: drops its oldest frame when behind
+            self._live_view.write(camera, job.frame, msg, job.kps, time.time_ns())
 
     def fail(self, camera: str, job: Job, code: ErrorCode, message: str) -> None:
         """Pipeline sink: an error reply for a request, a log line for a stream frame."""
         log.warning("camera %s: %s %s: %s", camera, job.kind, code.value, message)
         if job.kind == "request":
             with job.token as query:
-                query.reply_err(encode_error(code, message))
+                query.reply_err(encode_error(code, message), encoding=JSON_ENCODING)
+
+    def _count_bad_stream(self, cam_id: str, message: str) -> None:
+        """A stream sample refused before the pipeline (a bad attachment)."""
+        self._bad_stream[cam_id] += 1
+        if self._bad_stream[cam_id] in (1, 10, 100) or self._bad_stream[cam_id] % 1000 == 0:
+            log.warning("camera %s: %s (%d so far)", cam_id, message, self._bad_stream[cam_id])
 
     def camera_info(self, cam_id: str) -> dict[str, Any]:
-        """What ``spherefast/<camera>/info`` returns (JSON-serialisable)."""
+        """What ``spherefast/v1/<camera>/info`` returns (JSON-serialisable)."""
         pipe = self.pipelines[cam_id]
         det = pipe.detector
-        return {
+        info = {
             "camera": cam_id,
             "instance": self.instance,
             "version": __version__,
@@ -640,8 +797,15 @@ class DetectionService:
                 "stream_queue": self.config.stream_queue,
                 "request_queue": self.config.request_queue,
             },
-            "wire": {"frame_version": FRAME_VERSION, "keypoints_version": KEYPOINTS_VERSION},
+            "wire": {
+                "version": VERSION,
+                "frames": list(FRAME_ENCODINGS),
+                "replies": [KEYPOINTS_ENCODING, KEYPOINTS_CDR_ENCODING],
+                "attachment_bytes": ATTACHMENT_SIZE,
+            },
         }
+        info["settings_digest"] = settings_digest(_identity_of(info))
+        return info
 
     def _stats(self, cam_id: str) -> dict[str, Any]:
         stats: dict[str, Any] = self.pipelines[cam_id].stats()
@@ -649,6 +813,8 @@ class DetectionService:
             stats["errors.too_large"] = stats.get("errors.too_large", 0) + self._oversize[cam_id]
         if self._recorder is not None:
             stats["unrecorded"] = self._unrecorded
+        if cam_id in self._partitions:  # stream frames left to another replica
+            stats["stream_other_replica"] = self._partitions[cam_id].others
         return stats
 
 
@@ -659,6 +825,13 @@ def _client_of(query: zenoh.Query) -> str:
         return "" if info is None else str(info.source_id.zid)
     except Exception:  # an older zenoh-python, or no source info
         return ""
+
+
+def settings_digest(identity: dict[str, Any]) -> str:
+    """SHA-256 of what replicas must share (:func:`_identity_of`: calibration, image size,
+    mask and detector settings), as canonical JSON: equal digests, equal answers."""
+    text = json.dumps(identity, sort_keys=True, separators=(",", ":"), default=str)
+    return hashlib.sha256(text.encode()).hexdigest()
 
 
 def _digest(path: Path | None) -> str | None:
@@ -681,9 +854,11 @@ def _identity_of(info: dict[str, Any]) -> dict[str, Any]:
 
 
 def _differences(theirs: dict[str, Any], mine: dict[str, Any]) -> list[str]:
-    """``"threshold: 20 there, 25 here"`` for each differing entry (a few at most)."""
+    """``"threshold: 20 there, 25 here"`` for each differing entry (a few at most; the
+    calibration and the build options first: a ring differs in the options it resolves)."""
     out = []
-    for k in sorted(set(theirs) | set(mine)):
+    first = {"model", *(f"detector.{k}" for k in BUILD_KEYS)}
+    for k in sorted(set(theirs) | set(mine), key=lambda k: (k not in first, k)):
         if theirs.get(k) != mine.get(k):
             name = k.removeprefix("detector.")
             there, here = theirs.get(k), mine.get(k)

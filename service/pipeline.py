@@ -22,12 +22,13 @@ waits for a batch to fill: a lone request is detected as soon as it is decoded. 
 request still gets its own result, byte for byte what ``detect`` gives, or its own error.
 
 **Frame memory.** The decoded image is a read-only view of the payload's ``bytes`` where
-the encoding allows (mono8, bgr8 of packed rows; :mod:`.codec.frames`); ``bytes`` never
+the image encoding allows (mono8, bgr8 of packed rows; :mod:`.codec.frames`); ``bytes`` never
 change, so the view is safe for as long as anything holds it (the recorder, after the
 reply). The detector copies it into its pinned staging buffer (CUDA) or reads it in
 place (CPU) inside ``detect``/``detect_batch``, before they return.
 
-The pipeline knows nothing of Zenoh: results and errors go to a :class:`Sink`.
+The pipeline knows nothing of Zenoh: results (:class:`~.codec.KeypointsMessage` values;
+the sink encodes them for its wire) and errors go to a :class:`Sink`.
 """
 
 from __future__ import annotations
@@ -41,16 +42,30 @@ from collections.abc import Hashable
 from dataclasses import dataclass, field
 from typing import Any, Protocol
 
-from spherefast_warp import DetectorConfig
+from spherefast_warp import DetectorConfig, SphereFast
 from spherefast_warp.config import BUILD_KEYS, FRAME_KEYS
 from spherefast_warp.errors import ImageShapeError, ParameterError
+from spherefast_warp.features import describe as describe_keypoints
 
-from .codec import CodecError, ErrorCode, Frame, decode_frame, encode_keypoints
+from .codec import (
+    RAW_ENCODING,
+    CodecError,
+    ErrorCode,
+    Frame,
+    KeypointsMessage,
+    decode_frame,
+    keypoints_message,
+)
 from .request_queue import FairRequestQueue
 
 log = logging.getLogger("spherefast.service")
 
 _STOP = object()
+#: Selector parameter asking for sphere descriptors with the keypoints (``describe=true``):
+#: the result's ``scales``, ``angles``, ``descriptors`` and ``descriptor`` are filled, and
+#: keypoints whose patch leaves the field of view are left out (the descriptor's rim rule).
+DESCRIBE_PARAMETER = "describe"
+_TRUE, _FALSE = ("", "true", "1", "yes", "on"), ("false", "0", "no", "off")
 #: Frames one ``detect_batch`` call takes at most (and decoded frames kept ready for it).
 DEFAULT_BATCH_MAX = 8
 
@@ -61,7 +76,8 @@ class Job:
 
     Attributes:
         kind: ``"request"`` (a query waiting for its reply) or ``"stream"``.
-        payload: the frame payload (bytes, or anything with ``to_bytes()``).
+        payload: the frame payload (bytes, or anything with ``to_bytes()``): an image
+            message (:mod:`.codec.frames`).
         token: opaque to the pipeline (the node's Zenoh query); handed back to the sink.
         params: selector parameters as strings: per-frame detector overrides
             (``threshold``, ``n``, ...: ``spherefast_warp.config.FRAME_KEYS``).
@@ -69,6 +85,11 @@ class Job:
             the unit of the fair share (:mod:`.request_queue`).
         received: ``time.perf_counter()`` when the callback queued it.
         refusal: why :meth:`CameraPipeline.submit_request` refused it (for the reply).
+        encoding: the payload's Zenoh encoding (one of ``codec.FRAME_ENCODINGS``).
+        sequence: the sender's frame counter (from the attachment), echoed in the result.
+        attachment: opaque to the pipeline: the frame's attachment (the node echoes it).
+        reply: opaque to the pipeline: how the sink answers a request (the node's reply
+            key and encoding).
     """
 
     kind: str
@@ -82,6 +103,11 @@ class Job:
     overrides: dict[str, Any] = field(default_factory=dict)
     kps: Any = None
     timing: dict[str, float] = field(default_factory=dict)
+    encoding: str = RAW_ENCODING
+    sequence: int = 0
+    attachment: bytes | None = None
+    reply: Any = None
+    describe: bool = False
 
     def batch_key(self) -> tuple:
         """Jobs with equal keys may share one ``detect_batch`` call."""
@@ -91,7 +117,7 @@ class Job:
 class Sink(Protocol):
     """Where finished jobs go (implemented by the Zenoh node)."""
 
-    def deliver(self, camera: str, job: Job, payload: bytes) -> None:
+    def deliver(self, camera: str, job: Job, msg: KeypointsMessage) -> None:
         """Send a result (reply to the query, or publish it) and record it."""
 
     def fail(self, camera: str, job: Job, code: ErrorCode, message: str) -> None:
@@ -303,8 +329,11 @@ class CameraPipeline:
             # Zenoh's ZBytes (and its shared-memory ZShm) exposes no buffer to view in
             # zenoh-python 1.10: this is the one host copy of the frame before the detector.
             payload = payload.to_bytes()
+        job.describe = _describe_flag(job.params)
         job.overrides = self._parse_params(job.params)
-        job.frame = decode_frame(payload, max_pixels=self.max_pixels)
+        job.frame = decode_frame(
+            payload, job.encoding, sequence=job.sequence, max_pixels=self.max_pixels
+        )
         h, w = job.frame.image.shape[:2]
         if (h, w) != self.size_hw:
             raise CodecError(
@@ -321,7 +350,9 @@ class CameraPipeline:
         Raises:
             CodecError: ``bad_request`` for an unknown or build option or a bad value.
         """
-        given = {k: v for k, v in params.items() if not k.startswith("_")}  # not Zenoh's own
+        given = {  # not Zenoh's own, nor the describe flag
+            k: v for k, v in params.items() if not k.startswith("_") and k != DESCRIBE_PARAMETER
+        }
         try:
             if set(given) & set(BUILD_KEYS):
                 DetectorConfig().with_frame(**given)  # raises, saying why they cannot change
@@ -415,16 +446,27 @@ class CameraPipeline:
                 settings = self._settings_for(job.overrides)
                 job.timing["total_s"] = time.perf_counter() - job.received
                 frame = job.frame
-                payload = encode_keypoints(
-                    job.kps,
+                kps = job.kps
+                if job.describe:
+                    if not isinstance(self.detector, SphereFast):
+                        self._fail(job, ErrorCode.BAD_REQUEST, "this detector cannot describe")
+                        continue
+                    kps = describe_keypoints(self.detector, frame.image, kps)
+                msg = keypoints_message(
+                    kps,
                     frame_id=frame.frame_id,
                     sequence=frame.sequence,
                     stamp_ns=frame.stamp_ns,
                     settings=settings,
                     timing=job.timing,
                 )
-                self.sink.deliver(self.camera, job, payload)
+                # Counted before it leaves: whoever receives a result finds it counted.
                 self._count("processed")
+                try:
+                    self.sink.deliver(self.camera, job, msg)
+                except Exception:
+                    self._count("processed", -1)
+                    raise
                 self._release(job)
             except Exception as exc:
                 log.exception("camera %s: sending a result failed", self.camera)
@@ -467,3 +509,20 @@ def _image(job: Job) -> Any:
     """The decoded image of a job past the prepare stage."""
     assert job.frame is not None, "a job reaches detection only after decoding"
     return job.frame.image
+
+
+def _describe_flag(params: dict[str, str]) -> bool:
+    """The ``describe`` selector parameter as a bool (absent: False; bare ``describe``: True).
+
+    Raises:
+        CodecError: ``bad_request`` for a value that is not a boolean word.
+    """
+    value = params.get(DESCRIBE_PARAMETER)
+    if value is None:
+        return False
+    word = str(value).strip().lower()
+    if word in _TRUE:
+        return True
+    if word in _FALSE:
+        return False
+    raise CodecError(ErrorCode.BAD_REQUEST, f"describe must be true or false, got {value!r}")

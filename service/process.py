@@ -44,6 +44,7 @@ import numpy as np
 
 from spherefast_warp import DetectorConfig, SphereFast, SphereFastError
 from spherefast_warp.camera import load
+from spherefast_warp.features import describe as describe_keypoints
 from spherefast_warp.masks import load_mask
 from spherefast_warp.overlay import draw_keypoints
 from spherefast_warp.region_tracker import ValidRegionTracker
@@ -85,6 +86,8 @@ class ProcessOptions:
     copy_input: bool = False
     overlay: str | None = None
     queue_size: int = 8
+    #: fill each result's sphere descriptors (``spherefast_warp.features.describe``)
+    describe: bool = False
 
 
 @dataclass
@@ -410,8 +413,9 @@ def run_process(
             if opts.copy_input:
                 q_out.put(("copy", msg.schema, msg.channel, msg.record))
             kps = _detect_one(
-                msg, detector_factory, summary, frame_index, q_out, decode_s, queued_at, regions
-            )
+                msg, detector_factory, summary, frame_index, q_out, decode_s, queued_at, regions,
+                describe=opts.describe,
+            )  # fmt: skip
             if kps is not None and opts.overlay and summary.frames == 1 and msg.image is not None:
                 _write_overlay(opts.overlay, msg.image, kps, msg.topic)
             if kps is not None and summary.frames == 1:
@@ -507,8 +511,14 @@ def _detect_one(
     decode_s: float,
     queued_at: float,
     regions: dict[str, Any] | None,
+    *,
+    describe: bool = False,
 ) -> Any:
     """Detect in one frame and queue its outputs; returns the keypoints, or None if skipped.
+
+    With ``describe`` the keypoints are described (sphere descriptors, those the rim rule
+    keeps): the result is a :class:`spherefast_warp.features.Features`, which reads like
+    keypoints, and the message carries its angles and descriptors.
 
     ``regions`` (without ``--mask``, unless ``--no-auto-mask``): one valid-region tracker
     per topic, fitted to that topic's frames as they come (the same detector may serve
@@ -537,6 +547,8 @@ def _detect_one(
     t0 = time.perf_counter()
     try:
         kps = det.detect(msg.image, mask=mask)
+        if describe and isinstance(det, SphereFast):
+            kps = describe_keypoints(det, msg.image, kps)
     except SphereFastError:
         summary.skipped["detector-error"] += 1
         return None
@@ -657,6 +669,11 @@ def add_process_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--force", action="store_true", help="replace an existing output file")
     p.add_argument("--overlay", metavar="PNG", help="also save the first frame with its corners")
     p.add_argument("--quiet", action="store_true", help="no progress bar, no summary")
+    p.add_argument(
+        "--describe",
+        action="store_true",
+        help="also write sphere descriptors (angles, 256-bit descriptors) with the keypoints",
+    )
     DetectorConfig.add_arguments(p)
 
 
@@ -676,6 +693,7 @@ def process_main(args: argparse.Namespace) -> int:
             force=args.force,
             copy_input=args.copy_input,
             overlay=args.overlay,
+            describe=args.describe,
         )
         summary = run_process(opts, log=log)
     except (ProcessError, RecorderError, SphereFastError) as exc:

@@ -53,7 +53,7 @@ from mcap.records import Channel, Message, Schema
 from mcap.writer import Writer
 from mcap_protobuf.schema import register_schema
 
-from .codec import COMPRESSED_SCHEMA, RAW_SCHEMA, KeypointsMessage, decode_keypoints
+from .codec import COMPRESSED_SCHEMA, RAW_SCHEMA, KeypointsMessage
 from .codec.messages import (
     ANNOTATION_COLOR,
     FOXGLOVE_PIXEL_OFFSET,
@@ -249,8 +249,7 @@ def _ros2_frame(schema: str, message: bytes) -> bytes:
 def _keypoints_value(keypoints: KeypointsMessage | bytes) -> KeypointsMessage:
     if isinstance(keypoints, KeypointsMessage):
         return keypoints
-    data = bytes(keypoints)
-    return decode_keypoints(data) if data[:4] == b"SFKP" else decode_keypoints_proto(data)
+    return decode_keypoints_proto(bytes(keypoints))
 
 
 class KeypointRecorder:
@@ -386,7 +385,7 @@ class KeypointRecorder:
                 ``sequence``, ``stamp_ns``).
             keypoints: the frame's :class:`~spherefast_service.codec.KeypointsMessage`
                 (:func:`spherefast_service.codec.messages.keypoints_message`), or its
-                bytes: an ``SFKP`` payload or a serialised ``spherefast.v1.Keypoints``.
+                bytes: a serialised ``spherefast.v1.Keypoints``.
             kps: the :class:`spherefast_warp.Keypoints` for the annotation points (None:
                 the keypoints' own positions).
             log_time_ns: MCAP log time of the messages (the input frame's, offline).

@@ -1,29 +1,32 @@
 """``spherefast-service replay``: publish a recording's frames to a running service.
 
-Each image message becomes a frame payload (:mod:`spherefast_service.codec`) on
-``spherefast/<camera>/image``, at its original timing scaled by ``--rate`` (or as fast as
+Each image message becomes a frame (:mod:`spherefast_service.codec.frames`) on
+``spherefast/v1/<camera>/image``, with its Zenoh encoding and the attachment (sequence,
+source timestamp), at its original timing scaled by ``--rate`` (or as fast as
 possible with ``--max-rate``). A service started with ``--record`` then logs its
 results to MCAP: the "frames from MCAP recordings" path of the service.
 
 The stream path keeps only the newest frames when the service falls behind, so replay
-listens on ``spherefast/<camera>/keypoints`` and says how many of the frames it sent came
+listens on ``spherefast/v1/<camera>/keypoints`` and says how many of the frames it sent came
 back as results and how many the service dropped. With ``--wait`` it sends each frame
 only once the result of the previous one is back: nothing is dropped, at the service's
 pace (and no faster than ``--rate``).
 
-Frames travel as compactly as they were recorded: Foxglove protobuf images byte for
-byte; ROS 2 JPEG/PNG ``CompressedImage`` as a ``foxglove.CompressedImage`` around the
-same bytes; everything else as a ``foxglove.RawImage`` of the decoded pixels (mono8/bgr8).
+Frames travel as they were recorded: Foxglove protobuf images and ROS 2 CDR
+``sensor_msgs`` images byte for byte; other JPEG/PNG images (Foxglove JSON, ...) as a
+``foxglove.CompressedImage`` around the same bytes; everything else as a
+``foxglove.RawImage`` of the decoded pixels (mono8/bgr8).
 """
 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import re
 import sys
 import threading
 import time
-from collections import Counter, defaultdict
+from collections import Counter, OrderedDict, defaultdict
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any, TextIO
@@ -32,15 +35,22 @@ import zenoh
 from foxglove_schemas_protobuf.CompressedImage_pb2 import CompressedImage
 
 from .codec import (
+    COMPRESSED_ENCODING,
     COMPRESSED_SCHEMA,
+    RAW_ENCODING,
     RAW_SCHEMA,
+    ROS_COMPRESSED_ENCODING,
+    ROS_RAW_ENCODING,
     CodecError,
+    Frame,
+    WireAttachment,
     decode_keypoints,
     encode_raw_frame,
-    wrap_frame_message,
 )
 from .keys import camera_id_problem, key
+from .live_view import FOXGLOVE_HOST, LiveViewError, add_foxglove_arguments
 from .mcap_input import ImageMessage, McapImageReader, McapInputError
+from .msgs import COMPRESSED_IMAGE_TYPE, IMAGE_TYPE
 from .zenoh_config import ConfigError, ZenohSettings
 
 _SUFFIXES = {
@@ -76,22 +86,31 @@ def camera_name(topic: str) -> str:
     return name if name[0] not in ".-" else "_" + name[1:]
 
 
-def frame_payload(msg: ImageMessage, sequence: int) -> bytes:
-    """The service frame payload for a decoded image message (see the module docstring)."""
+#: (channel message encoding, schema name) -> the Zenoh encoding of records sent as they are.
+_AS_RECORDED = {
+    ("protobuf", RAW_SCHEMA): RAW_ENCODING,
+    ("protobuf", COMPRESSED_SCHEMA): COMPRESSED_ENCODING,
+    ("cdr", IMAGE_TYPE): ROS_RAW_ENCODING,
+    ("cdr", COMPRESSED_IMAGE_TYPE): ROS_COMPRESSED_ENCODING,
+}
+
+
+def frame_payload(msg: ImageMessage) -> tuple[bytes, str]:
+    """``(payload, Zenoh encoding)`` of the frame for a decoded image message (see the
+    module docstring)."""
     schema = msg.schema.name if msg.schema else ""
-    if msg.channel.message_encoding == "protobuf" and schema in (RAW_SCHEMA, COMPRESSED_SCHEMA):
-        return wrap_frame_message(schema, msg.record.data, sequence=sequence)
-    if msg.compressed is not None:
+    encoding = _AS_RECORDED.get((msg.channel.message_encoding, schema))
+    if encoding is not None:
+        return bytes(msg.record.data), encoding
+    if msg.compressed is not None:  # JPEG/PNG stays compressed: the same bytes, re-wrapped
         low = msg.compressed[0].lower()
         fmt = "jpeg" if "jpeg" in low or "jpg" in low else "png" if "png" in low else None
         if fmt is not None:
             out = CompressedImage(frame_id=msg.frame_id, format=fmt, data=msg.compressed[1])
             out.timestamp.FromNanoseconds(msg.stamp_ns)
-            return wrap_frame_message(COMPRESSED_SCHEMA, out.SerializeToString(), sequence=sequence)
+            return out.SerializeToString(), COMPRESSED_ENCODING
     assert msg.image is not None
-    return encode_raw_frame(
-        msg.image, frame_id=msg.frame_id, sequence=sequence, stamp_ns=msg.stamp_ns
-    )
+    return encode_raw_frame(msg.image, frame_id=msg.frame_id, stamp_ns=msg.stamp_ns), RAW_ENCODING
 
 
 @dataclass
@@ -137,7 +156,7 @@ class ReplaySummary:
         elif not self.answered:
             out.append(
                 "no result came back: is the service running, and may this session "
-                "subscribe to spherefast/<camera>/keypoints?"
+                "subscribe to spherefast/v1/<camera>/keypoints?"
             )
         else:
             by_cam = ", ".join(f"{c}: {n}" for c, n in sorted(lost.items()))
@@ -150,24 +169,64 @@ class ReplaySummary:
         return out
 
 
-class _Results:
-    """Sequences of the keypoints that came back, by camera (Zenoh callbacks fill it)."""
+#: Frames kept per camera for the live view until their result is back (older ones were
+#: dropped by the service's stream queue).
+_LIVE_VIEW_FRAMES = 64
 
-    def __init__(self) -> None:
+
+def _live_view_frame(msg: ImageMessage, payload: bytes, encoding: str, sequence: int) -> Frame:
+    """The sent frame for the live view: its Foxglove message as sent, or (a ROS 2 frame,
+    sent as CDR) the decoded pixels, which the live view sends as a ``RawImage``."""
+    schema = {RAW_ENCODING: RAW_SCHEMA, COMPRESSED_ENCODING: COMPRESSED_SCHEMA}.get(encoding)
+    assert msg.image is not None
+    return Frame(
+        msg.image,
+        msg.frame_id,
+        sequence,
+        msg.stamp_ns,
+        schema or RAW_SCHEMA,
+        "",
+        payload if schema else b"",
+    )
+
+
+class _Results:
+    """Sequences of the keypoints that came back, by camera (Zenoh callbacks fill it).
+
+    With a live view, each result is shown with the frame it answers (see :meth:`sent`).
+    """
+
+    def __init__(self, live_view: Any = None) -> None:
         self._cond = threading.Condition()
         self._seen: dict[str, set[int]] = defaultdict(set)
         self._last = time.monotonic()
+        self._live_view = live_view
+        self._frames: dict[str, OrderedDict[int, Frame]] = defaultdict(OrderedDict)
+
+    def sent(self, camera: str, frame: Frame) -> None:
+        """Keep ``frame`` until its result comes back (the newest few per camera)."""
+        if self._live_view is None:
+            return
+        with self._cond:
+            frames = self._frames[camera]
+            frames[frame.sequence] = frame
+            while len(frames) > _LIVE_VIEW_FRAMES:
+                frames.popitem(last=False)
 
     def callback(self, camera: str) -> Callable[[Any], None]:
         def on_sample(sample: Any) -> None:
             try:
-                seq = decode_keypoints(sample.payload.to_bytes()).sequence
+                kps = decode_keypoints(sample.payload.to_bytes(), str(sample.encoding))
+                seq = kps.sequence
             except CodecError:
                 return
             with self._cond:
                 self._seen[camera].add(seq)
                 self._last = time.monotonic()
                 self._cond.notify_all()
+                frame = self._frames[camera].pop(seq, None)
+            if frame is not None:  # a live view: LiveView.write never waits
+                self._live_view.write(camera, frame, kps, None, time.time_ns())
 
         return on_sample
 
@@ -209,8 +268,9 @@ def run_replay(
     clock: Callable[[], float] = time.monotonic,
     sleep: Callable[[float], None] = time.sleep,
     log: TextIO | None = sys.stderr,
+    live_view: Any = None,
 ) -> ReplaySummary:
-    """Publish every image message of ``path`` on ``spherefast/<camera>/image``.
+    """Publish every image message of ``path`` on ``spherefast/v1/<camera>/image``.
 
     Args:
         path: the MCAP recording (damaged files: everything readable is sent).
@@ -228,6 +288,8 @@ def run_replay(
         track_results: listen for results at all (``summary.answered``).
         clock, sleep: time sources (injectable for tests).
         log: where to say what is sent (None: silent).
+        live_view: a :class:`~spherefast_service.live_view.LiveView`: each frame whose
+            result comes back is shown there with its keypoints (needs ``track_results``).
 
     Raises:
         ReplayError: not an MCAP file, a non-positive rate, a camera name that is not a
@@ -245,7 +307,7 @@ def run_replay(
     cameras = dict(cameras or {})
     pubs: dict[str, Any] = {}
     subs: list[Any] = []
-    results = _Results()
+    results = _Results(live_view)
     owner: dict[str, str] = {}
     summary = ReplaySummary(tracked=track_results)
     seq: Counter = Counter()
@@ -278,7 +340,11 @@ def run_replay(
                 delay = t0_wall + (msg.log_time_ns - t0_log) / 1e9 / rate - clock()
                 if delay > 0:
                     sleep(delay)
-            pubs[cam].put(frame_payload(msg, seq[cam]))
+            payload, encoding = frame_payload(msg)
+            attachment = WireAttachment(seq[cam], time.time_ns()).encode()
+            if live_view is not None:  # before the put: its result may come back at once
+                results.sent(cam, _live_view_frame(msg, payload, encoding, seq[cam]))
+            pubs[cam].put(payload, encoding=encoding, attachment=attachment)
             if wait_results and track_results:
                 if not results.wait_for(cam, seq[cam], result_timeout_s) and not warned:
                     warned = True
@@ -371,6 +437,16 @@ def add_replay_arguments(p: argparse.ArgumentParser) -> None:
         help="seconds to wait for the service to subscribe (default 5)",
     )
     p.add_argument("--quiet", action="store_true", help="print nothing but errors")
+    add_foxglove_arguments(p)
+
+
+def _live_view(args: argparse.Namespace) -> Any:
+    """``--foxglove``'s live view (a context manager), or a null context without it."""
+    if args.foxglove is None:
+        return contextlib.nullcontext()
+    from .live_view import LiveView
+
+    return LiveView(args.foxglove, host=args.foxglove_host or FOXGLOVE_HOST)
 
 
 def replay_main(args: argparse.Namespace) -> int:
@@ -385,7 +461,7 @@ def replay_main(args: argparse.Namespace) -> int:
         settings = ZenohSettings(
             mode="peer", connect=connect, config_file=args.zenoh_config, multicast_scouting=False
         )
-        with zenoh.open(settings.to_zenoh()) as session:
+        with zenoh.open(settings.to_zenoh()) as session, _live_view(args) as live:
             summary = run_replay(
                 args.input,
                 session,
@@ -396,8 +472,9 @@ def replay_main(args: argparse.Namespace) -> int:
                 wait_results=args.wait,
                 result_timeout_s=args.result_timeout,
                 log=log,
+                live_view=live,
             )
-    except (ReplayError, ConfigError, zenoh.ZError) as exc:
+    except (ReplayError, ConfigError, zenoh.ZError, LiveViewError) as exc:
         print(f"spherefast-service replay: error: {exc}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:

@@ -53,18 +53,15 @@ from typing import Any
 
 import numpy as np
 import zenoh
-from foxglove_schemas_protobuf.CompressedImage_pb2 import CompressedImage as PbCompressedImage
-from foxglove_schemas_protobuf.RawImage_pb2 import RawImage as PbRawImage
 
 from .codec import (
-    COMPRESSED_SCHEMA,
-    RAW_SCHEMA,
+    ROS_COMPRESSED_ENCODING,
+    ROS_RAW_ENCODING,
     CodecError,
-    ErrorCode,
+    WireAttachment,
     decode_compressed_image,
     decode_raw_image,
 )
-from .codec.frames import wrap_frame_message
 from .codec.messages import decode_compressed_image_cdr, decode_image_cdr
 from .msgs import COMPRESSED_IMAGE_TYPE, IMAGE_TYPE, dds_type_name, type_hash
 
@@ -346,42 +343,24 @@ def image_from_sample(sample: zenoh.Sample) -> Ros2Image:
     raise Ros2ZenohError(f"{type_name} on {topic} is not an image type")
 
 
-def frame_from_sample(sample: zenoh.Sample) -> bytes:
-    """A ROS 2 image sample as the service's frame payload (``SFFR`` + Foxglove message).
+def frame_from_sample(sample: zenoh.Sample) -> tuple[bytes, str, WireAttachment]:
+    """A ROS 2 image sample as a frame of the service: ``(payload, Zenoh encoding,
+    attachment)``.
 
-    The pixels (or compressed bytes) are carried over unchanged, so the service's own
-    decoder handles every encoding; the attachment's sequence number becomes the frame's.
+    The CDR payload is carried over unchanged (the service's frame decoder reads
+    ``sensor_msgs`` images), its encoding named by the key's type; rmw_zenoh's attachment
+    (sequence number, source timestamp) becomes the service's.
 
     Raises:
-        Ros2ZenohError, CodecError: see :func:`image_from_sample`.
+        Ros2ZenohError: the key is not an image topic's.
     """
     _, topic, type_name, _ = parse_topic_key(str(sample.key_expr))
-    payload = sample.payload.to_bytes()
+    encodings = {IMAGE_TYPE: ROS_RAW_ENCODING, COMPRESSED_IMAGE_TYPE: ROS_COMPRESSED_ENCODING}
+    if type_name not in encodings:
+        raise Ros2ZenohError(f"{type_name} on {topic} is not an image type")
     att = _attachment(sample)
-    seq = max(att.sequence, 0) if att else 0
-    if type_name == IMAGE_TYPE:
-        m = decode_image_cdr(payload)
-        if m.is_bigendian:
-            raise CodecError(
-                ErrorCode.UNSUPPORTED_ENCODING,
-                f"{topic}: big-endian images are not carried by frames",
-            )
-        raw = PbRawImage(
-            frame_id=m.frame_id,
-            width=m.width,
-            height=m.height,
-            encoding=m.encoding,
-            step=m.step,
-            data=bytes(m.data),
-        )
-        raw.timestamp.FromNanoseconds(m.stamp_ns)
-        return wrap_frame_message(RAW_SCHEMA, raw.SerializeToString(), sequence=seq)
-    if type_name == COMPRESSED_IMAGE_TYPE:
-        c = decode_compressed_image_cdr(payload)
-        comp = PbCompressedImage(frame_id=c.frame_id, format=c.format, data=bytes(c.data))
-        comp.timestamp.FromNanoseconds(c.stamp_ns)
-        return wrap_frame_message(COMPRESSED_SCHEMA, comp.SerializeToString(), sequence=seq)
-    raise Ros2ZenohError(f"{type_name} on {topic} is not an image type")
+    wire = WireAttachment(max(att.sequence, 0), max(att.timestamp_ns, 0)) if att else None
+    return sample.payload.to_bytes(), encodings[type_name], wire or WireAttachment()
 
 
 # Node, publishers, subscriptions ----------------------------------------------------------

@@ -245,6 +245,14 @@ COMMANDS: dict[str, Subcommand] = {
     "eval": Subcommand(
         "measure detection quality: ours vs planar FAST", "spherefast_warp.evaluation.cli"
     ),
+    "eval-spread": Subcommand(
+        "coverage and repeatability of each spread mode (top, grid, sphere)",
+        "spherefast_warp.evaluation.spread_eval",
+    ),
+    "eval-match": Subcommand(
+        "descriptor matching under rotation and translation: sphere vs ORB (raw, cube map)",
+        "spherefast_warp.evaluation.matching",
+    ),
     "bench": Subcommand("speed and LUT memory against OpenCV FAST", "spherefast_warp.bench"),
     "cache": Subcommand("the LUT disk cache: info, clear", "spherefast_warp.ring.cache_cli"),
 }

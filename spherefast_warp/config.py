@@ -10,7 +10,7 @@ The options fall in two halves:
   table; together with the detection mask it is the only input of the LUT build and its
   cache key (:meth:`DetectorConfig.ring_spec`);
 * the **per-frame** half (:data:`FRAME_KEYS`: threshold, n, nonmax, apex_shift, merge,
-  max_keypoints) may change on every call (``detect(image, threshold=30)``,
+  edge, max_keypoints, spread, spread_cells) may change on every call (``detect(image, threshold=30)``,
   ``config.replace(n=12)``); it reaches the kernels as device scalars, never as keys of
   compiled or captured objects.
 
@@ -42,6 +42,13 @@ DEFAULT_RC = 3.0
 DEFAULT_APEX_SHIFT = 0.7
 #: Merge radius in ring radii (rc) of every ring but "planar".
 DEFAULT_MERGE = 1.3
+#: Edge-response rejection of every ring but "planar": the smallest eigenvalue ratio
+#: (small / large) of the gradient tensor on the ring's patch of the sphere that a corner
+#: keeps (:mod:`spherefast_warp.kernels.edge`). 0.05 is an ideal corner of 155 degrees
+#: (``tan(12.5 deg)^2``, FAST-9 itself takes up to 157.5), and above what blurred curved
+#: edges of 6 px radius or more give; on the evaluation's scenes it drops only false
+#: detections (docs/evaluation.md, "Edge-response rejection"). Not tuned further.
+DEFAULT_EDGE = 0.05
 
 
 def auto_ring(n: int) -> tuple[str, float]:
@@ -186,6 +193,17 @@ OPTIONS: dict[str, Option] = {
             nullable=True,
         ),
         Option(
+            "edge",
+            float,
+            None,
+            "reject edge responses: drop a corner whose gradient tensor on its ring's "
+            "patch of the sphere has an eigenvalue ratio (small / large) below this "
+            f"(default: 0 = off for planar, else {DEFAULT_EDGE}; 0 = off)",
+            lo=0.0,
+            hi=1.0,
+            nullable=True,
+        ),
+        Option(
             "max_keypoints",
             int,
             20000,
@@ -193,12 +211,38 @@ OPTIONS: dict[str, Option] = {
             lo=1,
             hi=10_000_000,
         ),
+        Option(
+            "spread",
+            str,
+            "top",
+            "how max_keypoints picks: top (best score first), grid (best per pixel cell), "
+            "sphere (best per cell of equal solid angle on the unit sphere)",
+            choices=("top", "grid", "sphere"),
+        ),
+        Option(
+            "spread_cells",
+            int,
+            0,
+            "number of cells for spread grid / sphere (0: auto from max_keypoints)",
+            lo=0,
+            hi=1_000_000,
+        ),
     )
 }
 #: Options that decide the ring table (a change needs a new LUT, hence a new detector).
 BUILD_KEYS = ("ring", "rc", "k", "layout")
 #: Options that may change on every call.
-FRAME_KEYS = ("threshold", "n", "nonmax", "apex_shift", "merge", "max_keypoints")
+FRAME_KEYS = (
+    "threshold",
+    "n",
+    "nonmax",
+    "apex_shift",
+    "merge",
+    "edge",
+    "max_keypoints",
+    "spread",
+    "spread_cells",
+)
 
 
 @dataclass(frozen=True)
@@ -216,7 +260,7 @@ class RingSpec:
 class DetectorConfig:
     """Every option of :class:`~spherefast_warp.SphereFast`, validated on construction.
 
-    None in ``rc``, ``k``, ``apex_shift`` and ``merge`` means the ring's own default,
+    None in ``rc``, ``k``, ``apex_shift``, ``merge`` and ``edge`` means the ring's own default,
     resolved by :meth:`resolved` (``"auto"`` likewise). The values given are kept, so
     ``replace(n=12)`` on ``ring="auto"`` re-resolves the ring for the new ``n``.
 
@@ -241,7 +285,10 @@ class DetectorConfig:
     nonmax: bool = OPTIONS["nonmax"].default
     apex_shift: float | None = OPTIONS["apex_shift"].default
     merge: float | None = OPTIONS["merge"].default
+    edge: float | None = OPTIONS["edge"].default
     max_keypoints: int = OPTIONS["max_keypoints"].default
+    spread: str = OPTIONS["spread"].default
+    spread_cells: int = OPTIONS["spread_cells"].default
 
     def __post_init__(self) -> None:
         for name, opt in OPTIONS.items():
@@ -280,8 +327,11 @@ class DetectorConfig:
             (0.0 if planar else DEFAULT_APEX_SHIFT) if self.apex_shift is None else self.apex_shift
         )
         merge = (0.0 if planar else DEFAULT_MERGE) if self.merge is None else self.merge
+        edge = (0.0 if planar else DEFAULT_EDGE) if self.edge is None else self.edge
         k = RING_MODES[ring].default_k if self.k is None else self.k
-        return dataclasses.replace(self, ring=ring, rc=rc, k=k, apex_shift=apex, merge=merge)
+        return dataclasses.replace(
+            self, ring=ring, rc=rc, k=k, apex_shift=apex, merge=merge, edge=edge
+        )
 
     def ring_spec(self) -> RingSpec:
         """The build half, resolved for this ``n``: the LUT's inputs besides model and mask."""

@@ -2,7 +2,8 @@
 
 One detection runs entirely on the detector's Warp device, CPU or CUDA, from one kernel
 source: the segment test and score (:mod:`~spherefast_warp.kernels.fast`), 3x3 NMS with
-the apex shift (:mod:`~spherefast_warp.kernels.nms`), the merge of duplicates
+the apex shift (:mod:`~spherefast_warp.kernels.nms`) and the edge-response test
+(:mod:`~spherefast_warp.kernels.edge`), the merge of duplicates
 (:mod:`~spherefast_warp.kernels.merge`), the deterministic order, truncation, clipping
 and bearings (:mod:`~spherefast_warp.kernels.order`). The host receives only the final
 keypoints. On CUDA a detection is one captured graph (upload, kernels, the count's
@@ -48,12 +49,17 @@ from .kernels import (
     score_kernel,
 )
 from .kernels.corner_list import clear_scores, corner_nms_kernel
+from .kernels.edge import edge_k
 from .kernels.fast import candidate_score_kernel
+from .kernels.spread import KERNELS as SPREAD_KERNELS
+from .kernels.spread import cell_fill as spread_cell_fill
+from .kernels.spread import cells_kernel, spread_classes, spread_levels, spread_select
 from .keypoints import Keypoints
 from .masks import check_mask
 from .prefilter import RingPrefilter, ring_floor_bounds
 from .region_tracker import ValidRegionTracker
 from .ring import RingLUT, build_lut
+from .spread import SpreadField, SpreadPlan
 from .valid_region import ValidRegion, ring_reach_px
 from .workspace import CpuCandidates, RingStage, Workspace
 
@@ -217,8 +223,12 @@ class SphereFast:
         self._region_u8: np.ndarray | None = None
         self._bearing = _device_bearing(model, self.device)
         self._output = output_kernel(self._bearing[0])
-        for kernel in (cell_count, cell_fill, merge, bin_fill, self._output):
+        self._spread_cells = cells_kernel(self._bearing[0])
+        post = (cell_count, cell_fill, merge, bin_fill, self._output, self._spread_cells)
+        for kernel in (*post, *SPREAD_KERNELS):
             ensure_loaded(kernel, self.device)
+        self._spread_fields: dict[int, SpreadField] = {}
+        self._spread_lock = threading.Lock()
         self._local = threading.local()
         self._frame_cache: dict[tuple, tuple[DetectorConfig, int]] = {}
         self._default = self._frame(())
@@ -277,7 +287,7 @@ class SphereFast:
             mask: optional ``[H, W]`` array for this call only, non-zero where detection is
                 allowed (on top of the detector's own mask).
             overrides: per-call values of the per-frame options (threshold, n, nonmax,
-                apex_shift, merge, max_keypoints; see
+                apex_shift, merge, max_keypoints, spread, spread_cells; see
                 :class:`~spherefast_warp.config.DetectorConfig`). With ``ring="auto"`` a
                 per-call ``n`` uses the ring that ``ring="auto"`` gives for that ``n``.
 
@@ -374,6 +384,49 @@ class SphereFast:
         p["threshold"], p["n"], p["nonmax"] = cfg.threshold, cfg.n, int(cfg.nonmax)
         p["max_keypoints"], p["merge_r2"], p["merge_reach"] = cfg.max_keypoints, r2, reach
         p["use_frame_mask"], p["apex_shift"] = int(fmask), cfg.apex_shift
+        p["edge_k"] = edge_k(cfg.edge)  # type: ignore[arg-type]
+
+    def spread_plan(self, **overrides: Any) -> SpreadPlan:
+        """The cells that ``spread`` uses with these per-frame options (see
+        :mod:`spherefast_warp.spread`): what :meth:`detect` with the same overrides uses.
+
+        Raises:
+            ParameterError: as :meth:`detect`; ``spread="sphere"`` with a model that has
+                no device unprojection (a class :func:`~spherefast_warp.kernels.device_model`
+                does not know, subclasses included).
+        """
+        return self._spread_plan(*self._frame(tuple(sorted(overrides.items()))))
+
+    def _spread_plan(self, cfg: DetectorConfig, stage: int) -> SpreadPlan:
+        if cfg.spread == "sphere" and self._bearing[0] is None:
+            raise ParameterError(
+                f'spread="sphere" needs a camera model with a device unprojection; '
+                f"{type(self.model).__name__} has none (use spread='grid' or 'top')"
+            )
+        if cfg.spread == "top":
+            return SpreadPlan("top", 0)
+        return self._spread_field(stage).plan(cfg.spread, cfg.spread_cells, cfg.max_keypoints)
+
+    def spread_field(self, **overrides: Any) -> SpreadField:
+        """The valid field of view that ``spread`` divides into cells (the ring table's
+        mask for these per-frame options; built on first use)."""
+        return self._spread_field(self._frame(tuple(sorted(overrides.items())))[1])
+
+    def _spread_field(self, stage: int) -> SpreadField:
+        with self._spread_lock:
+            field = self._spread_fields.get(stage)
+            if field is None:
+                field = SpreadField(self.model, self._stages[stage].lut.mask)
+                self._spread_fields[stage] = field
+        return field
+
+    def _write_spread(self, ws: Workspace, target: Any, plan: SpreadPlan) -> None:
+        """The frame's spread params into ``target`` (device or staging), after growing
+        the workspace's cell buffers to ``plan.ncells`` (call it where the gate allows)."""
+        ws.ensure_spread(plan.ncells)
+        p = target.numpy()
+        p["mode"], p["nside"], p["ncells"] = plan.mode_index, plan.nside, plan.ncells
+        p["grid_px"], p["grid_w"] = plan.grid_px, plan.grid_w
 
     @property
     def valid_region(self) -> ValidRegion | None:
@@ -478,6 +531,7 @@ class SphereFast:
             dim=1,
             device="cpu",
             inputs=[
+                img,
                 sp.scores,
                 sp.corners[b],
                 found,
@@ -523,6 +577,7 @@ class SphereFast:
             device=dev,
             stream=stream,
             inputs=[
+                img,
                 ws.scores,
                 ws.arcs,
                 stage.ring,
@@ -537,23 +592,34 @@ class SphereFast:
             ],
         )
 
-    def _launch_post(self, ws: Workspace, threads: int, stream: Any = None) -> None:
-        """Merge, order, truncate and write the output rows (any number of candidates:
-        each of ``threads`` threads walks them by stride).
+    def _launch_post(
+        self, ws: Workspace, threads: int, stream: Any = None, *, spread: bool = True
+    ) -> None:
+        """Merge, order, spread, truncate and write the output rows (any number of
+        candidates: each of ``threads`` threads walks them by stride).
 
         On the CPU (one thread walking every candidate) the launches are recorded once
         per workspace and replayed: Warp's per-launch argument packing would otherwise
-        be a third of the post-processing time."""
+        be a third of the post-processing time. ``spread=False`` leaves out the spread
+        kernels (the CPU with ``spread="top"``; on CUDA the graph holds them all and
+        they return at once unless the frame spreads)."""
         if self.device == "cpu" and threads == 1:
-            if ws.post is None:
-                ws.post = self._post_steps(ws, 1, None, record=True)
-            for step in ws.post:
+            steps = ws.post_spread if spread else ws.post
+            if steps is None:
+                steps = self._post_steps(ws, 1, None, record=True, spread=spread)
+                if spread:
+                    ws.post_spread = steps
+                else:
+                    ws.post = steps
+            for step in steps:
                 step()
             return
-        for step in self._post_steps(ws, threads, stream, record=False):
+        for step in self._post_steps(ws, threads, stream, record=False, spread=spread):
             step()
 
-    def _post_steps(self, ws: Workspace, threads: int, stream: Any, *, record: bool) -> list:
+    def _post_steps(
+        self, ws: Workspace, threads: int, stream: Any, *, record: bool, spread: bool = True
+    ) -> list:
         """The post-processing as a list of callables (launches and scans), in order."""
         steps: list[Any] = []
 
@@ -641,6 +707,9 @@ class SphereFast:
                 ws.bin_items,
             ],
         )
+        if spread:
+            steps.append(ws.spread_counters.zero_)  # on the current (captured) stream
+            self._spread_steps(ws, threads, launch, scan)
         launch(
             self._output,
             **common,
@@ -652,6 +721,10 @@ class SphereFast:
                 ws.bins,
                 ws.bin_start,
                 ws.bin_items,
+                ws.spread,
+                ws.total,
+                ws.sel,
+                ws.sel_start,
                 size,
                 self._bearing[1],
                 threads,
@@ -659,6 +732,84 @@ class SphereFast:
             ],
         )
         return steps
+
+    def _spread_steps(self, ws: Workspace, threads: int, launch: Any, scan: Any) -> None:
+        """The spread kernels (:mod:`~spherefast_warp.kernels.spread`), between the score
+        bins and the output; they return at once unless the frame spreads."""
+        h, w = self.model.size_hw
+        common = {"dim": threads, "device": self.device}
+        live = [ws.params, ws.spread, ws.base, ws.count, ws.keep, ws.total]
+        launch(
+            self._spread_cells,
+            **common,
+            inputs=[
+                ws.params,
+                ws.spread,
+                ws.base,
+                ws.count,
+                ws.keep,
+                ws.merged_xy,
+                ws.total,
+                wp.vec2i(w, h),
+                self._bearing[1],
+                threads,
+                ws.cell_of,
+                ws.spread_cells,
+                ws.spread_scalars,
+            ],
+        )
+        scan(ws.spread_cells, ws.spread_cell_start)
+        launch(
+            spread_cell_fill,
+            **common,
+            inputs=[
+                *live,
+                ws.cell_of,
+                ws.spread_cell_start,
+                threads,
+                ws.spread_cursor,
+                ws.spread_items,
+            ],
+        )
+        launch(
+            spread_levels,
+            **common,
+            inputs=[
+                *live,
+                ws.cand_pix,
+                ws.cell_of,
+                ws.spread_cells,
+                ws.spread_cell_start,
+                ws.spread_items,
+                threads,
+                ws.level,
+                ws.spread_scalars,
+            ],
+        )
+        launch(
+            spread_classes,
+            **common,
+            inputs=[*live, ws.cand_pix, ws.level, ws.spread_scalars, threads, ws.last_bins],
+        )
+        scan(ws.last_bins, ws.last_start)
+        launch(
+            spread_select,
+            **common,
+            inputs=[
+                *live,
+                ws.cand_pix,
+                ws.level,
+                ws.spread_scalars,
+                ws.bins,
+                ws.bin_start,
+                ws.bin_items,
+                ws.last_start,
+                threads,
+                ws.sel,
+                ws.sel_bins,
+            ],
+        )
+        scan(ws.sel_bins, ws.sel_start)
 
     def _run_cpu(
         self,
@@ -673,6 +824,8 @@ class SphereFast:
         post-processing kernels over exactly the candidates found."""
         ws.ensure_rows(cfg.max_keypoints)
         self._write_params(ws.params, cfg, stage, fmask is not None)
+        plan = self._spread_plan(cfg, stage)
+        self._write_spread(ws, ws.spread, plan)
         ws.counters.zero_()
         bands = range(len(self._bands))
         sp: CpuCandidates | None = None
@@ -706,7 +859,7 @@ class SphereFast:
                 )
         found = int(ws.count.numpy().sum())
         if found:
-            self._launch_post(ws, 1)
+            self._launch_post(ws, 1, spread=plan.mode != "top")
         total = int(ws.total.numpy()[0])
         return self._keypoints(ws.rows.numpy(), total, cfg)
 
@@ -741,6 +894,7 @@ class SphereFast:
         if copies:
             wp.copy(ws.image, ws.host_image, stream=st)
             wp.copy(ws.params, ws.host_params, stream=st)
+            wp.copy(ws.spread, ws.host_spread, stream=st)
         ws.counters.zero_()
         self._launch_band(ws, ws.image, ws.frame_mask, self._stages[stage], 0, stream=st)
         self._launch_post(ws, CUDA_POST_THREADS, stream=st)
@@ -755,13 +909,16 @@ class SphereFast:
         cfg: DetectorConfig,
         stage: int,
     ) -> None:
+        plan = self._spread_plan(cfg, stage)
         with _gate(self.device).use():
             ws.ensure_rows(cfg.max_keypoints)
+            ws.ensure_spread(plan.ncells)
         graph = self._graph(ws, stage)
         with _gate(self.device).use():
             wp.synchronize_stream(ws.stream)  # the staging buffers may still be uploading
             np.copyto(ws.host_image.numpy(), gray)
             self._write_params(ws.host_params, cfg, stage, fmask is not None)
+            self._write_spread(ws, ws.host_spread, plan)
             if fmask is not None:
                 mask: wp.array = wp.array(fmask, dtype=wp.uint8, device="cpu")
                 wp.copy(ws.frame_mask, mask, stream=ws.stream)

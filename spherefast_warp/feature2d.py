@@ -1,9 +1,11 @@
 """OpenCV's ``Feature2D`` interface over :class:`~spherefast_warp.detector.SphereFast`.
 
 The detector gives ``cv2.KeyPoint``; any OpenCV descriptor extractor (ORB by default,
-SIFT, ...) describes them, so spherefast drops into an OpenCV matching pipeline in place
-of ``cv2.FastFeatureDetector`` (Rosten & Drummond 2006; rings after the 2010 ETH ASL
-report on FAST in omnidirectional images).
+SIFT, ...) or ``descriptor="sphere"``, the rotation-invariant binary descriptor sampled on
+the sphere through the lens (:mod:`spherefast_warp.descriptor`), describes them, so
+spherefast drops into an OpenCV matching pipeline in place of
+``cv2.FastFeatureDetector`` (Rosten & Drummond 2006; rings after the 2010 ETH ASL report
+on FAST in omnidirectional images).
 """
 
 from __future__ import annotations
@@ -13,6 +15,7 @@ from typing import Any
 import cv2
 import numpy as np
 
+from .descriptor import DESCRIPTOR_BYTES, DESCRIPTOR_NAME
 from .detector import SphereFast
 from .errors import ParameterError
 from .images import to_gray_u8
@@ -48,9 +51,12 @@ class SphereFastFeature2D:
         detector: the :class:`~spherefast_warp.detector.SphereFast` that finds the corners.
         descriptor: any OpenCV descriptor extractor, i.e. an object with
             ``compute(image, keypoints) -> (keypoints, descriptors)``; None:
-            ``cv2.ORB.create()``. It is given the detector's uint8 gray image. ORB drops
-            keypoints closer than its ``edgeThreshold`` (31 px) to the border: ``compute``
-            returns only the kept ones, in the same order as their descriptor rows.
+            ``cv2.ORB.create()``; ``"sphere"``: the sphere descriptor (256 bits, Hamming,
+            like ORB's), which gives each kept keypoint its ``angle`` and drops those whose
+            patch leaves the field of view (:mod:`spherefast_warp.descriptor`'s rim rule).
+            It is given the detector's uint8 gray image. ORB drops keypoints closer than
+            its ``edgeThreshold`` (31 px) to the border: ``compute`` returns only the kept
+            ones, in the same order as their descriptor rows.
 
     Raises:
         ParameterError: ``detector`` is not a SphereFast, or ``descriptor`` has no
@@ -82,6 +88,13 @@ class SphereFastFeature2D:
             raise ParameterError(f"detector must be a SphereFast, got {type(detector).__name__}")
         if descriptor is None:
             descriptor = cv2.ORB.create()
+        elif isinstance(descriptor, str):
+            if descriptor != "sphere":
+                raise ParameterError(
+                    'descriptor must be "sphere", None (ORB) or an OpenCV descriptor extractor '
+                    f"with compute(image, keypoints); got str {descriptor!r}"
+                )
+            descriptor = _SphereExtractor(detector)
         if not callable(getattr(descriptor, "compute", None)):
             raise ParameterError(
                 f"descriptor must be an OpenCV descriptor extractor with compute(image, "
@@ -185,3 +198,49 @@ class SphereFastFeature2D:
         r = self.detector.lut.radius_px[y, x].astype(np.float64)  # computed once per table
         r[r <= 0] = float(self.detector.lut.rc)  # "radial": no stored ring
         return FAST_KEYPOINT_SIZE * r / _PLANAR_RADIUS_PX
+
+
+class _SphereExtractor:
+    """The sphere descriptor behind OpenCV's ``compute(image, keypoints)`` interface.
+
+    Keypoints are lifted to bearings with the host's ``model.unproject`` (any
+    ``cv2.KeyPoint``, ours or not) at scale 1; the kept ones come back as copies with their
+    image ``angle``, ``class_id`` unchanged.
+    """
+
+    def __init__(self, detector: SphereFast) -> None:
+        from .features import descriptor_for  # features imports this module's neighbours
+
+        self._describer = descriptor_for(detector)
+
+    def compute(
+        self, image: np.ndarray, keypoints: list[cv2.KeyPoint]
+    ) -> tuple[list[cv2.KeyPoint], np.ndarray | None]:
+        if not keypoints:
+            return [], None
+        xy = np.array([k.pt for k in keypoints], dtype=np.float64)
+        bearings, ok = self._describer.model.unproject(xy)
+        bearings[~ok] = (0.0, 0.0, -1.0)  # outside the field of view: dropped by the rim rule
+        out = self._describer.compute(image, bearings.astype(np.float32))
+        kept = np.flatnonzero(out.keep)
+        if kept.size == 0:
+            return [], None
+        moved = []
+        for i in kept.tolist():
+            k = keypoints[i]
+            angle = float(out.image_angles[i])
+            moved.append(cv2.KeyPoint(k.pt[0], k.pt[1], k.size, angle, k.response, k.octave,
+                                      k.class_id))  # fmt: skip
+        return moved, out.descriptors[kept]
+
+    def defaultNorm(self) -> int:
+        return int(cv2.NORM_HAMMING)
+
+    def descriptorSize(self) -> int:
+        return DESCRIPTOR_BYTES
+
+    def descriptorType(self) -> int:
+        return int(cv2.CV_8U)
+
+    def getDefaultName(self) -> str:
+        return DESCRIPTOR_NAME

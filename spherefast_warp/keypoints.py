@@ -36,6 +36,9 @@ class Keypoints:
         truncated: True when more corners passed NMS than ``max_keypoints``.
         total: number of corners that passed NMS before truncation.
         image_size_hw: size of the image they were found in.
+        scales: ``[N]`` float32 scale of each keypoint: the pyramid level's pixel size in
+            pixels of ``image_size_hw`` (1 for a single-scale detection, the default;
+            :class:`~spherefast_warp.pyramid.SphereFastPyramid` sets it).
 
     :meth:`to_cv2` gives them as ``cv2.KeyPoint``; :meth:`top` and :meth:`select` subsets.
     """
@@ -47,10 +50,17 @@ class Keypoints:
     truncated: bool
     total: int
     image_size_hw: tuple[int, int]
+    scales: np.ndarray | None = None
 
     def __post_init__(self) -> None:
         for name in ("xy", "bearings", "scores", "pixels"):
             object.__setattr__(self, name, _frozen(getattr(self, name)))
+        n = int(self.scores.shape[0])
+        scales = np.ones(n, np.float32) if self.scales is None else self.scales
+        scales = np.asarray(scales, dtype=np.float32).reshape(-1)
+        if scales.shape != (n,):
+            raise ParameterError(f"scales must be [N] = [{n}] numbers, got shape {scales.shape}")
+        object.__setattr__(self, "scales", _frozen(scales))
 
     def __len__(self) -> int:
         return int(self.scores.shape[0])
@@ -77,6 +87,7 @@ class Keypoints:
             self.truncated or k < len(self),
             self.total,
             self.image_size_hw,
+            self.scales[:k],  # type: ignore[index]
         )
 
     def select(self, index: Any) -> Keypoints:
@@ -95,9 +106,10 @@ class Keypoints:
             self.truncated,
             self.total,
             self.image_size_hw,
+            self.scales[idx],  # type: ignore[index]
         )
 
-    def to_cv2(self, size: Any = FAST_KEYPOINT_SIZE) -> list[cv2.KeyPoint]:
+    def to_cv2(self, size: Any = FAST_KEYPOINT_SIZE, angles: Any = None) -> list[cv2.KeyPoint]:
         """These keypoints as OpenCV's ``cv2.KeyPoint``, best score first.
 
         Each gets ``pt`` = :attr:`xy` (pixels), ``response`` = its score, ``angle`` = -1
@@ -107,11 +119,15 @@ class Keypoints:
         (:meth:`select`).
 
         Args:
-            size: ``cv2.KeyPoint.size``, the diameter of the neighbourhood in pixels: one
-                number for all, or ``[N]`` numbers. The default, 7, is what OpenCV's
-                ``FastFeatureDetector`` reports for its radius-3 circle;
-                :class:`~spherefast_warp.feature2d.SphereFastFeature2D` passes each
-                keypoint's own ring diameter.
+            size: ``cv2.KeyPoint.size``, the diameter of the neighbourhood in pixels of
+                the keypoint's own scale: one number for all, or ``[N]`` numbers; each is
+                multiplied by the keypoint's :attr:`scales` (pixels of this image). The
+                default, 7, is what OpenCV's ``FastFeatureDetector`` reports for its
+                radius-3 circle; :class:`~spherefast_warp.feature2d.SphereFastFeature2D`
+                passes each keypoint's own ring diameter.
+            angles: ``[N]`` ``cv2.KeyPoint.angle`` values, degrees in [0, 360) (x right, y
+                down, OpenCV's convention), e.g. ``Features.image_angles``
+                (:mod:`spherefast_warp.features`); None: -1 for all (unknown).
 
         Raises:
             ParameterError: ``size`` is neither one number nor ``[N]`` numbers, or one of
@@ -139,8 +155,17 @@ class Keypoints:
         bad = ~(np.isfinite(sizes) & (sizes > 0))
         if bad.any():
             raise ParameterError(f"size must be positive pixels, got {sizes[bad][0]:g}")
+        sizes = sizes * self.scales  # type: ignore[operator]
+        if angles is None:
+            ang = np.full(len(self), -1.0)
+        else:
+            ang = np.asarray(angles, dtype=np.float64).reshape(-1)
+            if ang.shape != (len(self),) or not np.all(np.isfinite(ang)):
+                raise ParameterError(
+                    f"angles must be [N] = [{len(self)}] finite degrees, got shape {ang.shape}"
+                )
         xy, scores = self.xy.tolist(), self.scores.tolist()
         return [
-            cv2.KeyPoint(x, y, s, -1.0, r, 0, i)
-            for i, ((x, y), s, r) in enumerate(zip(xy, sizes.tolist(), scores))
+            cv2.KeyPoint(x, y, s, a, r, 0, i)
+            for i, ((x, y), s, a, r) in enumerate(zip(xy, sizes.tolist(), ang.tolist(), scores))
         ]

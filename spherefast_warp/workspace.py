@@ -15,6 +15,7 @@ import warp as wp
 
 from .config import RingSpec
 from .kernels import ROW, SCORE_BINS, FrameParams, RingTable
+from .kernels.spread import SCALARS, SpreadParams
 from .prefilter import RingPrefilter, Scratch
 from .ring import RingLUT
 
@@ -80,7 +81,17 @@ class Workspace:
         self.no_mask = wp.zeros((1, 1), dtype=wp.uint8, device=dev)
         self.graphs: dict[int, Any] = {}
         self.post: list[Any] | None = None  # recorded CPU post-processing launches
+        self.post_spread: list[Any] | None = None  # the same with the spread kernels
         self.rows_cap = 0
+        # spread="grid" / "sphere" (kernels/spread.py): per candidate, then per cell
+        self.cell_of = wp.empty(cap, dtype=wp.int32, device=dev)
+        self.level = wp.empty(cap, dtype=wp.int32, device=dev)
+        self.sel = wp.empty(cap, dtype=wp.int32, device=dev)
+        self.spread_items = wp.empty(cap, dtype=wp.int32, device=dev)
+        self.last_start = wp.zeros(SCORE_BINS, dtype=wp.int32, device=dev)
+        self.sel_start = wp.zeros(SCORE_BINS, dtype=wp.int32, device=dev)
+        self.spread = wp.zeros(1, dtype=SpreadParams, device=dev)
+        self.spread_cap = 0
         if self.cuda:
             pin = {"device": "cpu", "pinned": True}
             self.stream = wp.Stream(dev)
@@ -89,7 +100,9 @@ class Workspace:
             self.host_image: Any = wp.zeros((h, w), dtype=wp.uint8, **pin)
             self.host_params: Any = wp.zeros(1, dtype=FrameParams, **pin)
             self.host_total: Any = wp.zeros(1, dtype=wp.int32, **pin)
+            self.host_spread: Any = wp.zeros(1, dtype=SpreadParams, **pin)
         self.ensure_rows(max_keypoints)
+        self.ensure_spread(SPREAD_CELLS_MIN)
 
     def ensure_rows(self, max_keypoints: int) -> None:
         """Output rows for ``max_keypoints`` (at most one per pixel); growing them drops
@@ -103,7 +116,29 @@ class Workspace:
         if self.cuda:
             self.host_rows: Any = wp.zeros((need, ROW), dtype=wp.float32, device="cpu", pinned=True)
         self.graphs.clear()
-        self.post = None
+        self.post = self.post_spread = None
+
+    def ensure_spread(self, ncells: int) -> None:
+        """Spread buffers for ``ncells`` cells (counters zeroed by one memset per frame);
+        growing them drops the captured graphs, as :meth:`ensure_rows` does."""
+        if ncells <= self.spread_cap:
+            return
+        need = max(int(ncells), 2 * self.spread_cap)
+        self.spread_cap = need
+        dev = self.device
+        sizes = [SCALARS, SCORE_BINS, SCORE_BINS, need, need]
+        self.spread_counters = wp.zeros(sum(sizes), dtype=wp.int32, device=dev)
+        edges = np.cumsum([0, *sizes]).tolist()
+        views = [self.spread_counters[a:b] for a, b in zip(edges[:-1], edges[1:])]
+        self.spread_scalars, self.last_bins, self.sel_bins = views[:3]
+        self.spread_cells, self.spread_cursor = views[3:]
+        self.spread_cell_start = wp.zeros(need, dtype=wp.int32, device=dev)
+        self.graphs.clear()
+        self.post = self.post_spread = None
+
+
+#: Spread cells a workspace holds from the start (grown on demand by ensure_spread).
+SPREAD_CELLS_MIN = 4096
 
 
 class CpuCandidates:

@@ -103,6 +103,75 @@ def fast_scores(img: np.ndarray, lut: RingLUT, threshold: int, n: int):
     return scores, arcs
 
 
+def _clamped_bilinear(img: np.ndarray, x: int, y: int, dx: int, dy: int) -> int:
+    """Bilinear sample (1/256 units) at (x, y) + (dx, dy) / 256, reads clamped to the image."""
+    h, w = img.shape
+    x0, y0 = x + dx // 256, y + dy // 256
+    fx, fy = dx % 256, dy % 256
+    xa, xb = min(max(x0, 0), w - 1), min(max(x0 + 1, 0), w - 1)
+    ya, yb = min(max(y0, 0), h - 1), min(max(y0 + 1, 0), h - 1)
+    i = img.astype(np.int64)
+    acc = (
+        (256 - fx) * (256 - fy) * i[ya, xa]
+        + fx * (256 - fy) * i[ya, xb]
+        + (256 - fx) * fy * i[yb, xa]
+        + fx * fy * i[yb, xb]
+    )
+    return int((acc + 128) // 256)
+
+
+def edge_tensor(img: np.ndarray, lut: RingLUT, x: int, y: int, arc: int) -> tuple[int, int, int]:
+    """The edge test's tensor ``(A, B, C)`` at corner (x, y) whose longest passing run is
+    ``arc`` (``2 * start + length - 1``, -1 for none), as spherefast_warp.kernels.edge
+    defines it: a 4 x 4 grid at ``c + (u e1 + v e2) / 4``, u, v in {-3, -1, 1, 3}, with
+    ``e1 = (p4 - p12) / 2``, ``e2 = (p0 - p8) / 2`` and ``c`` 3/4 of the arc's middle point,
+    all in 1/256 px and floored; samples in 1/4 grey level; gradients of the 2 x 2 cells."""
+    h, w = img.shape
+    q = ring_offsets(lut)
+    p = q[0] if lut.uniform else q[y * w + x]
+    p = [(int(a), int(b)) for a, b in p]
+    c = (0, 0)
+    if arc >= 0:
+        k0 = (arc // 2) % 16
+        k1 = (k0 + 1) % 16 if arc % 2 else k0
+        c = (3 * (p[k0][0] + p[k1][0]), 3 * (p[k0][1] + p[k1][1]))
+    e1 = (p[4][0] - p[12][0], p[4][1] - p[12][1])
+    e2 = (p[0][0] - p[8][0], p[0][1] - p[8][1])
+    s = np.zeros((4, 4), dtype=np.int64)
+    for j, v in enumerate((-3, -1, 1, 3)):
+        for i, u in enumerate((-3, -1, 1, 3)):
+            dx = (c[0] + e1[0] * u + e2[0] * v) // 8
+            dy = (c[1] + e1[1] * u + e2[1] * v) // 8
+            s[j, i] = _clamped_bilinear(img, x, y, dx, dy) // 64
+    a = b = cc = 0
+    for j in range(3):
+        for i in range(3):
+            gu = int(s[j, i + 1] - s[j, i] + s[j + 1, i + 1] - s[j + 1, i])
+            gv = int(s[j + 1, i] - s[j, i] + s[j + 1, i + 1] - s[j, i + 1])
+            a, b, cc = a + gu * gu, b + gu * gv, cc + gv * gv
+    return a, b, cc
+
+
+def edge_ratio(tensor: tuple[int, int, int]) -> float:
+    """Eigenvalue ratio ``l_min / l_max`` of a tensor ``(A, B, C)`` (1 when it is 0)."""
+    a, b, c = tensor
+    tr = a + c
+    if tr == 0:
+        return 1.0
+    disc = np.sqrt(max((a - c) ** 2 + 4 * b * b, 0))
+    return float((tr - disc) / (tr + disc))
+
+
+def edge_keeps(img: np.ndarray, lut: RingLUT, x: int, y: int, arc: int, edge: float) -> bool:
+    """The edge test's decision: ``4 * 1024 * det >= K * trace^2`` with ``K`` the ratio
+    ``edge`` as ``round(1024 * 4 edge / (1 + edge)^2)`` (Python integers: no overflow)."""
+    k = int(round(1024 * 4 * edge / (1 + edge) ** 2))
+    if k == 0:
+        return True
+    a, b, c = edge_tensor(img, lut, x, y, arc)
+    return 4 * 1024 * (a * c - b * b) >= k * (a + c) ** 2
+
+
 def detect(
     img: np.ndarray,
     lut: RingLUT,
@@ -110,8 +179,12 @@ def detect(
     n: int,
     nonmax: bool = True,
     apex_shift: float = 0.0,
+    edge: float = 0.0,
 ):
-    """Reference keypoints: ``(pixels [N, 2] int, xy [N, 2] float, score_fp [N])``, sorted."""
+    """Reference keypoints: ``(pixels [N, 2] int, xy [N, 2] float, score_fp [N])``, sorted.
+
+    ``edge`` > 0 drops the NMS survivors that fail the edge test (:func:`edge_keeps`).
+    """
     scores, arcs = fast_scores(img, lut, threshold, n)
     h, w = img.shape
     keep = []
@@ -122,6 +195,8 @@ def detect(
             nb[y - max(y - 1, 0), x - max(x - 1, 0)] = -1
             if (nb >= s).any():
                 continue
+        if edge and not edge_keeps(img, lut, int(x), int(y), int(arcs[y, x]), edge):
+            continue
         keep.append((x, y, s))
     keep.sort(key=lambda r: (-r[2], r[1], r[0]))
     q = ring_offsets(lut) / 256.0

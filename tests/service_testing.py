@@ -7,19 +7,15 @@ multicast scouting off, so tests never see each other or the network.
 from __future__ import annotations
 
 import queue
-import shutil
-import signal
-import subprocess
-import sys
 import threading
 import time
-from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 from loopback import (  # noqa: F401  (re-exported for the test modules)
     DEMO_CAMERAS_HW,
+    ServiceProcess,
     endpoint,
     free_port,
     router_session,
@@ -106,92 +102,6 @@ def wait_for(predicate: Any, timeout: float = 10.0, what: str = "condition") -> 
             return value
         time.sleep(0.02)
     raise AssertionError(f"timed out after {timeout} s waiting for {what}")
-
-
-class ServiceProcess:
-    """``spherefast-service ARGS`` in a subprocess, its output pumped into :attr:`lines`
-    (None at EOF) and kept in :attr:`output`; a context manager (killed on the way out).
-
-    ``preexec_fn`` runs in the child before exec (e.g. to ignore SIGXFSZ).
-    """
-
-    def __init__(self, args: list[str], *, preexec_fn: Callable[[], None] | None = None):
-        exe = shutil.which("spherefast-service", path=str(Path(sys.executable).parent))
-        command = [exe] if exe else [sys.executable, "-m", "spherefast_service.cli"]
-        self.proc = subprocess.Popen(
-            [*command, *args],
-            stdout=subprocess.PIPE,
-            stderr=subprocess.STDOUT,
-            text=True,
-            preexec_fn=preexec_fn,
-        )
-        self.lines: queue.Queue[str | None] = queue.Queue()
-        self.output: list[str] = []
-        threading.Thread(target=self._pump, daemon=True).start()
-
-    def _pump(self) -> None:
-        for line in self.proc.stdout:
-            self.output.append(line)
-            self.lines.put(line)
-        self.lines.put(None)
-
-    @property
-    def pid(self) -> int:
-        return self.proc.pid
-
-    def wait_for_line(self, text: str, timeout: float = 60.0) -> str:
-        """The first line (from now on) containing ``text``.
-
-        Raises:
-            AssertionError: the process ended, or ``timeout`` passed without one.
-        """
-        deadline = time.monotonic() + timeout
-        while True:
-            try:
-                line = self.lines.get(timeout=max(0.01, deadline - time.monotonic()))
-            except queue.Empty:
-                raise AssertionError(
-                    f"no line with {text!r} after {timeout} s:\n" + "".join(self.output)
-                ) from None
-            if line is None:
-                raise AssertionError(
-                    f"exited ({self.proc.wait()}) before a line with "
-                    f"{text!r}:\n" + "".join(self.output)
-                )
-            if text in line:
-                return line
-
-    def wait_ready(self, timeout: float = 60.0) -> None:
-        self.wait_for_line("ready", timeout)
-
-    def stop(self, sig: int = signal.SIGTERM, timeout: float = 30.0) -> int:
-        """Send ``sig``, wait for the exit status (SIGKILL if it does not come), drain."""
-        if self.proc.poll() is None:
-            self.proc.send_signal(sig)
-            try:
-                self.proc.wait(timeout)
-            except subprocess.TimeoutExpired:
-                self.proc.kill()
-        code = self.proc.wait(timeout)
-        while self.lines.get(timeout=10) is not None:
-            pass
-        return code
-
-    def status(self, field: str) -> int:
-        """A ``/proc/<pid>/status`` memory field in bytes (``VmRSS``, ``VmHWM``: peak)."""
-        with open(f"/proc/{self.pid}/status") as fh:
-            for line in fh:
-                if line.startswith(field + ":"):
-                    return int(line.split()[1]) * 1024
-        raise AssertionError(f"no {field} for process {self.pid}")
-
-    def __enter__(self) -> ServiceProcess:
-        return self
-
-    def __exit__(self, *exc: object) -> None:
-        if self.proc.poll() is None:
-            self.proc.kill()
-            self.proc.wait(30)
 
 
 def serve_args(

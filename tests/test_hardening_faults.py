@@ -63,7 +63,7 @@ def serve(calibs, port, *extra, log_level="ERROR"):
     args = load_test.serve_args(
         {"front": calibs["front"]}, port, "cpu", *extra, log_level=log_level
     )
-    return load_test.ServeProcess(args)
+    return load_test.ServiceProcess(args)
 
 
 def recovered_sequences(path: Path) -> list[int]:
@@ -173,7 +173,7 @@ def test_sigkill_and_restart_mid_run(calibs, reference, tmp_path):
 CHILD = textwrap.dedent(
     """
     import sys, time, zenoh, json
-    from spherefast_service.codec import encode_raw_frame
+    from spherefast_service.codec import RAW_ENCODING, encode_raw_frame
     import numpy as np
     conf = zenoh.Config()
     conf.insert_json5("mode", '"peer"')
@@ -181,7 +181,7 @@ CHILD = textwrap.dedent(
     conf.insert_json5("scouting/multicast/enabled", "false")
     s = zenoh.open(conf)
     frame = encode_raw_frame(np.zeros((240, 320), np.uint8))
-    pending = [s.get("spherefast/front/detect", payload=frame, timeout=600) for _ in range(4)]
+    pending = [s.get("spherefast/v1/front/detect", payload=frame, encoding=RAW_ENCODING, timeout=600) for _ in range(4)]
     print("sent", flush=True)
     time.sleep(600)
     """

@@ -1,11 +1,12 @@
 """Hostile input: every decoder ends in its typed error or a valid result.
 
 Decoders fuzzed (hypothesis, seeded with ``derandomize`` so CI runs the same inputs):
-frames (``decode_frame``), keypoints (``decode_keypoints``), error replies
+frames (``decode_frame``, all four image encodings), keypoints (``decode_keypoints``,
+protobuf and CDR), the attachment (``WireAttachment.decode``), error replies
 (``decode_error``), calibration files (``spherefast_warp.camera.load``: OCamCalib text, model JSON,
 YAML), MCAP inputs (``McapImageReader``) and service config files (``load_config``).
 Inputs are random bytes, truncations, bit flips, headers whose fields are overwritten with
-extreme values (a frame claiming 100000 x 100000 pixels, a keypoint count of 2^32 - 1, an
+extreme values (a frame claiming 100000 x 100000 pixels, a CDR array count of 2^32 - 1, an
 MCAP record length of 2^64 - 1) and structured messages with wrong types. Every call runs
 under ``tracemalloc``: its peak Python/NumPy allocation must stay under :data:`ALLOC_LIMIT`
 (the largest valid input here decodes into well under 1 MB), so a size taken from a header
@@ -40,18 +41,23 @@ from mcap_ros2.writer import Writer as Ros2Writer
 from service_testing import write_calibrations
 
 from spherefast_service.codec import (
+    COMPRESSED_ENCODING,
     COMPRESSED_SCHEMA,
+    FRAME_ENCODINGS,
+    KEYPOINTS_CDR_ENCODING,
+    KEYPOINTS_ENCODING,
+    RAW_ENCODING,
     RAW_SCHEMA,
     CodecError,
     ImageDecodeError,
+    WireAttachment,
     decode_compressed_image,
     decode_error,
     decode_frame,
     decode_keypoints,
-    encode_compressed_frame,
+    encode_frame,
     encode_keypoints,
-    encode_raw_frame,
-    wrap_frame_message,
+    keypoints_message,
 )
 from spherefast_service.config import ConfigError, load_config
 from spherefast_service.mcap_input import ImageMessage, McapImageReader, McapInputError, RawMessage
@@ -134,17 +140,21 @@ def _flip(seed: bytes, flips: list[tuple[int, int]]) -> bytes:
 
 IMG = (np.arange(12 * 16, dtype=np.uint8).reshape(12, 16) * 7) % 251
 FRAME_SEEDS = [
-    encode_raw_frame(IMG, frame_id="cam", sequence=3, stamp_ns=10),
-    encode_raw_frame(np.dstack([IMG] * 3)),
-    encode_raw_frame(IMG.astype(np.uint16) << 8),
-    encode_compressed_frame(IMG, "png"),
-    encode_compressed_frame(IMG, "jpeg"),
+    encode_frame(image, fmt, cdr=cdr, frame_id="cam", stamp_ns=10)
+    for cdr in (False, True)
+    for image, fmt in (
+        (IMG, "raw"),
+        (np.dstack([IMG] * 3), "raw"),
+        (IMG.astype(np.uint16) << 8, "raw"),
+        (IMG, "png"),
+        (IMG, "jpeg"),
+    )
 ]
 
 
-def check_frame(payload: bytes) -> None:
+def check_frame(payload: bytes, encoding: str = RAW_ENCODING) -> None:
     try:
-        frame = bounded("frames", decode_frame, payload, max_pixels=1 << 20)
+        frame = bounded("frames", decode_frame, payload, encoding, max_pixels=1 << 20)
     except CodecError as exc:
         assert exc.code.value in {"bad_frame", "unsupported_encoding", "too_large"}
         return
@@ -154,16 +164,16 @@ def check_frame(payload: bytes) -> None:
 
 
 @FUZZ
-@given(st.binary(max_size=256))
-def test_frames_random_bytes(payload):
-    check_frame(payload)
-    check_frame(b"SFFR\x01\x00\x01\x00" + bytes(8) + payload)  # a valid envelope, junk inside
+@given(st.binary(max_size=256), st.sampled_from(FRAME_ENCODINGS))
+def test_frames_random_bytes(payload, encoding):
+    check_frame(payload, encoding)
+    check_frame(b"\x00\x01\x00\x00" + payload, encoding)  # a CDR header, junk after it
 
 
 @FUZZ
-@given(st.sampled_from(FRAME_SEEDS).flatmap(mutations))
-def test_frames_mutated(payload):
-    check_frame(payload)
+@given(st.sampled_from(FRAME_SEEDS).flatmap(lambda s: st.tuples(mutations(s[0]), st.just(s[1]))))
+def test_frames_mutated(case):
+    check_frame(*case)
 
 
 RAW_FIELDS = st.fixed_dictionaries(
@@ -196,7 +206,7 @@ RAW_FIELDS = st.fixed_dictionaries(
 @FUZZ
 @given(RAW_FIELDS)
 def test_frames_structured_raw(fields):
-    check_frame(wrap_frame_message(RAW_SCHEMA, RawImage(**fields).SerializeToString()))
+    check_frame(RawImage(**fields).SerializeToString())
 
 
 def png_claiming(width: int, height: int) -> bytes:
@@ -214,11 +224,11 @@ def test_header_claiming_100000_squared_is_refused_before_decoding(fmt):
     data = png_claiming(100000, 60000) if fmt == "png" else jpeg_claiming(65000, 60000)
     msg = CompressedImage(format=fmt, data=data).SerializeToString()
     with pytest.raises(CodecError, match="x60000, more than 67108864 pixels") as info:
-        bounded("frames", decode_frame, wrap_frame_message(COMPRESSED_SCHEMA, msg))
+        bounded("frames", decode_frame, msg, COMPRESSED_ENCODING)
     assert info.value.code.value == "too_large"
     raw = RawImage(width=100000, height=100000, encoding="mono8", step=100000, data=b"x")
     with pytest.raises(CodecError, match="100000x100000, more than"):
-        bounded("frames", decode_frame, wrap_frame_message(RAW_SCHEMA, raw.SerializeToString()))
+        bounded("frames", decode_frame, raw.SerializeToString())
 
 
 @FUZZ
@@ -234,7 +244,7 @@ def test_frames_compressed_headers(fmt, width, height, tail):
     else:
         data = jpeg_claiming(width & 0xFFFF, height) + tail
     msg = CompressedImage(format=fmt, data=data).SerializeToString()
-    check_frame(wrap_frame_message(COMPRESSED_SCHEMA, msg))
+    check_frame(msg, COMPRESSED_ENCODING)
 
 
 # Keypoints -------------------------------------------------------------------------------
@@ -247,61 +257,70 @@ class _Kps:
         self.scores, self.truncated, self.image_size_hw = rng.random(n), n % 2 == 1, (9, 11)
 
 
+KP_ENCODINGS = (KEYPOINTS_ENCODING, KEYPOINTS_CDR_ENCODING)
 KP_SEEDS = [
-    encode_keypoints(_Kps(n), frame_id="f" * n, sequence=n, settings={"threshold": 20})
+    (
+        encode_keypoints(
+            keypoints_message(_Kps(n), frame_id="f" * n, sequence=n, settings={"threshold": 20}),
+            family,
+        )[0],
+        encoding,
+    )
     for n in (0, 1, 5)
+    for family, encoding in (
+        ("application/protobuf", KP_ENCODINGS[0]),
+        ("application/cdr", KP_ENCODINGS[1]),
+    )
 ]
 
 
-def check_keypoints(payload: bytes) -> None:
+def check_keypoints(payload: bytes, encoding: str) -> None:
     try:
-        kps = bounded("keypoints", decode_keypoints, payload)
+        kps = bounded("keypoints", decode_keypoints, payload, encoding)
     except CodecError as exc:
         assert exc.code.value == "bad_keypoints"
         return
     n = len(kps)
     assert kps.xy.shape == (n, 2) and kps.bearings.shape == (n, 3) and kps.scores.shape == (n,)
+    assert kps.scales.size in (0, n) and kps.angles.size in (0, n)
+    assert kps.descriptors.size == 0 or kps.descriptors.shape[0] == n
     assert isinstance(kps.settings, dict) and isinstance(kps.frame_id, str)
     assert 24 * n <= len(payload)
 
 
 @FUZZ
-@given(st.binary(max_size=256))
-def test_keypoints_random_bytes(payload):
-    check_keypoints(payload)
-    check_keypoints(b"SFKP\x01\x00" + payload)
+@given(st.binary(max_size=256), st.sampled_from(KP_ENCODINGS))
+def test_keypoints_random_bytes(payload, encoding):
+    check_keypoints(payload, encoding)
+    check_keypoints(b"\x00\x01\x00\x00" + payload, encoding)
 
 
 @FUZZ
-@given(st.sampled_from(KP_SEEDS).flatmap(mutations))
-def test_keypoints_mutated(payload):
-    check_keypoints(payload)
+@given(st.sampled_from(KP_SEEDS).flatmap(lambda s: st.tuples(mutations(s[0]), st.just(s[1]))))
+def test_keypoints_mutated(case):
+    check_keypoints(*case)
 
 
 @FUZZ
 @given(st.lists(st.integers(0, 2**32 - 1), min_size=4, max_size=4), st.binary(max_size=128))
-def test_keypoints_header_fields(values, tail):
-    n, fid_len, settings_len, offset = values
-    header = struct.pack(
-        "<4sHHIIIQqIIIIHHII",
-        b"SFKP",
-        1,
-        0,
-        n,
-        1,
-        1,
-        0,
-        0,
-        0,
-        0,
-        0,
-        0,
-        fid_len & 0xFFFF,
-        0,
-        settings_len,
-        offset,
-    )
-    check_keypoints(header + tail)
+def test_keypoints_cdr_counts(values, tail):
+    """A CDR message whose string length and array counts claim up to 2^32 - 1 items."""
+    fid_len, n_pos, n_bear, n_scores = values
+    head = b"\x00\x01\x00\x00" + struct.pack("<iI", 0, 0) + struct.pack("<I", fid_len)
+    body = struct.pack("<IIQ?xxx", 1, 1, 0, False) + struct.pack("<III", n_pos, n_bear, n_scores)
+    check_keypoints(head + body + tail, KEYPOINTS_CDR_ENCODING)
+    check_keypoints(head + b"f\0\0\0" + body + tail, KEYPOINTS_CDR_ENCODING)
+
+
+@FUZZ
+@given(st.binary(max_size=64))
+def test_attachments(data):
+    try:
+        att = bounded("attachments", WireAttachment.decode, data)
+    except CodecError as exc:
+        assert exc.code.value == "bad_request" and len(data) < 24
+        return
+    assert att.encode() == data[:24]
 
 
 @FUZZ
@@ -739,7 +758,7 @@ def test_png_chunk_claiming_2_gib_is_refused_before_opencv_sees_it():
     bomb = png.tobytes()[:33] + struct.pack(">I4s", 1 << 31, b"IEND") + bytes(16)
     msg = CompressedImage(format="png", data=bomb).SerializeToString()
     with pytest.raises(CodecError, match="PNG chunk b'IEND' at byte 33 claims 2147483648 bytes"):
-        bounded("frames", decode_frame, wrap_frame_message(COMPRESSED_SCHEMA, msg))
+        bounded("frames", decode_frame, msg, COMPRESSED_ENCODING)
     with pytest.raises(ImageDecodeError, match="claims 2147483648 bytes") as info:
         decode_compressed_image(bomb, "png")[0]
     assert info.value.reason == "undecodable"

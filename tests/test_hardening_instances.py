@@ -32,8 +32,9 @@ from spherefast_service.client import (
     ServiceError,
     UnknownCameraError,
 )
-from spherefast_service.codec import decode_error, encode_raw_frame
+from spherefast_service.codec import RAW_ENCODING, decode_error, encode_raw_frame
 from spherefast_service.config import load_config
+from spherefast_service.keys import instance_key, key
 from spherefast_service.node import CameraClashError
 from spherefast_warp import SphereFast
 from spherefast_warp.camera import load as load_camera
@@ -71,7 +72,9 @@ def instance(calibs, router_port: int, name: str, *cams: str, **overrides):
 
 def raw_error(c: DetectorClient, camera: str) -> tuple[str, str]:
     frame = encode_raw_frame(noise_image(REAR_HW, 0))
-    replies = list(c._session.get(f"spherefast/{camera}/detect", payload=frame, timeout=10))
+    replies = list(
+        c._session.get(key(camera, "detect"), payload=frame, encoding=RAW_ENCODING, timeout=10)
+    )
     assert len(replies) == 1 and replies[0].err is not None, replies
     return decode_error(replies[0].err.payload.to_bytes())
 
@@ -158,3 +161,86 @@ def test_replicas_with_identical_settings_are_allowed(calibs, router):
             assert list(c.cameras()) == ["front"]
         served = [p.pipelines["front"].stats().get("processed", 0) for p in (a, b)]
         assert sum(served) >= 6
+
+
+def test_one_replica_answers_a_plain_query_and_instance_keys_address_one(calibs, router):
+    """What docs/wire-format.md tells a non-Python client: a get on the camera's key with
+    Zenoh's default target (BEST_MATCHING) reaches exactly one replica, even with no
+    consolidation; QueryTarget.ALL reaches both; an instance key reaches that instance."""
+    import zenoh
+
+    img = noise_image(SIZE_HW, 6)
+    frame = encode_raw_frame(img)
+    with (
+        instance(calibs, router, "gpu0", "front") as a,
+        instance(calibs, router, "gpu1", "front") as b,
+        DetectorClient(endpoint(router), mode="client") as c,
+    ):
+        wait_for(lambda: c.services() == ["gpu0", "gpu1"], what="both replicas")
+        s = c._session
+
+        def processed() -> list[int]:
+            return [p.pipelines["front"].stats().get("processed", 0) for p in (a, b)]
+
+        for target, replies_each in ((zenoh.QueryTarget.BEST_MATCHING, 1), (None, 1)):
+            for _ in range(8):
+                extra = {} if target is None else {"target": target}
+                replies = list(
+                    s.get(
+                        key("front", "detect"),
+                        payload=frame,
+                        encoding=RAW_ENCODING,
+                        consolidation=zenoh.ConsolidationMode.NONE,
+                        timeout=10,
+                        **extra,
+                    )
+                )
+                assert [r.ok is not None for r in replies] == [True] * replies_each
+        assert sum(processed()) == 16  # each query detected once, not once per replica
+        before = processed()
+        both = list(
+            s.get(
+                key("front", "detect"),
+                payload=frame,
+                encoding=RAW_ENCODING,
+                target=zenoh.QueryTarget.ALL,
+                consolidation=zenoh.ConsolidationMode.NONE,
+                timeout=10,
+            )
+        )
+        assert [r.ok is not None for r in both] == [True, True]
+        assert [x - y for x, y in zip(processed(), before, strict=True)] == [1, 1]
+        for name, svc in (("gpu0", a), ("gpu1", b)):
+            before = processed()
+            got = c.detect("front", img, instance=name, timeout=10)
+            assert_same_keypoints(got, SphereFast(load_camera(calibs["front"])).detect(img))
+            delta = [x - y for x, y in zip(processed(), before, strict=True)]
+            assert delta == ([1, 0] if svc is a else [0, 1])
+            assert c.info("front", instance=name)["instance"] == name
+        digests = {c.info("front", instance=n)["settings_digest"] for n in ("gpu0", "gpu1")}
+        assert len(digests) == 1 and len(digests.pop()) == 64
+        tokens = list(s.liveliness().get("spherefast/v1/front/service/*", timeout=5))
+        from spherefast_service.keys import parse_camera_liveliness
+
+        assert sorted(parse_camera_liveliness(str(t.ok.key_expr)) for t in tokens) == [
+            ("front", "gpu0"),
+            ("front", "gpu1"),
+        ]
+        assert instance_key("front", "detect", "gpu0") == "spherefast/v1/front/instance/gpu0/detect"
+    # An instance that has gone: its key gets an error reply, not silence.
+    with (
+        instance(calibs, router, "gpu0", "front"),
+        DetectorClient(endpoint(router), mode="client") as c,
+    ):
+        wait_for(lambda: c.services() == ["gpu0"], what="gpu0 alone")
+        replies = list(
+            c._session.get(
+                instance_key("front", "detect", "gpu1"),
+                payload=frame,
+                encoding=RAW_ENCODING,
+                timeout=10,
+            )
+        )
+        assert len(replies) == 1 and replies[0].err is not None
+        code, message = decode_error(replies[0].err.payload.to_bytes())
+        assert code == "shutting_down" and "instance 'gpu1'" in message, message

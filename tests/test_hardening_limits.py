@@ -36,7 +36,7 @@ from service_testing import (
 
 from spherefast_service import node as node_mod
 from spherefast_service.client import TooLargeError
-from spherefast_service.codec import decode_error, encode_raw_frame
+from spherefast_service.codec import RAW_ENCODING, decode_error, encode_raw_frame
 from spherefast_service.node import frame_limit
 from spherefast_service.zenoh_config import MIN_RX_MESSAGE_BYTES
 from spherefast_warp import SphereFast
@@ -88,20 +88,20 @@ def test_huge_queries_leave_the_service_bounded_and_get_too_large(calibs):
         with raw_session(port) as s:
             huge = bytes(64 << 20)
             for _ in range(3):  # dropped by the link: no reply, only Zenoh's own timeout
-                replies = list(s.get("spherefast/front/detect", payload=huge, timeout=3))
+                replies = list(s.get("spherefast/v1/front/detect", payload=huge, timeout=3))
                 assert [r.ok for r in replies if r.ok is not None] == []
                 assert error_codes(replies) == ["unknown"]  # the "Timeout" of the get
-            s.put("spherefast/front/image", huge)
+            s.put("spherefast/v1/front/image", huge)
             big = bytes(3 << 20)  # under the link limit, over the camera's
-            replies = list(s.get("spherefast/front/detect", payload=big, timeout=10))
+            replies = list(s.get("spherefast/v1/front/detect", payload=big, timeout=10))
             assert error_codes(replies) == ["too_large"]
             assert (
                 f"more than the {limit} camera 'front' accepts"
                 in (decode_error(replies[0].err.payload.to_bytes())[1])
             )
-            s.put("spherefast/front/image", big)
+            s.put("spherefast/v1/front/image", big)
         with pytest.raises(TooLargeError, match=r"\(not sent\)"):
-            c.detect("front", huge, timeout=30)
+            c.detect("front", huge, encoding=RAW_ENCODING, timeout=30)
         grown = svc.status("VmHWM") - peak_before
         assert grown < 24 << 20, f"peak RSS grew by {grown / 2**20:.0f} MiB"
         assert len(c.detect("front", img, timeout=30)) == len(reference.detect(img))
@@ -139,14 +139,20 @@ def test_a_burst_past_the_control_queue_gets_a_reply_for_every_query(calibs, sma
         det.gate.clear()
         frame = encode_raw_frame(noise_image(SIZE_HW, 0))
         try:
-            first = s.get("spherefast/front/detect", payload=frame, timeout=60)
+            first = s.get(
+                "spherefast/v1/front/detect", payload=frame, encoding=RAW_ENCODING, timeout=60
+            )
             det.entered.get(timeout=10)  # the one request slot is taken
-            handles = [s.get("spherefast/front/info", timeout=60) for _ in range(40)]
+            handles = [s.get("spherefast/v1/front/info", timeout=60) for _ in range(40)]
             handles += [
-                s.get("spherefast/front/detect", payload=frame, timeout=60) for _ in range(40)
+                s.get(
+                    "spherefast/v1/front/detect", payload=frame, encoding=RAW_ENCODING, timeout=60
+                )
+                for _ in range(40)
             ]
             handles += [
-                s.get("spherefast/nope/detect", payload=frame, timeout=60) for _ in range(20)
+                s.get("spherefast/v1/nope/detect", payload=frame, encoding=RAW_ENCODING, timeout=60)
+                for _ in range(20)
             ]
         finally:
             release.set()
@@ -176,7 +182,13 @@ def test_bursts_of_3000_queries_all_get_replies(calibs):
     with DetectionService(cfg), raw_session(port) as s:
         for leaf, payload in (("info", None), ("detect", frame)):
             handles = [
-                s.get(f"spherefast/front/{leaf}", payload=payload, timeout=120) for _ in range(3000)
+                s.get(
+                    f"spherefast/v1/front/{leaf}",
+                    payload=payload,
+                    encoding=RAW_ENCODING,
+                    timeout=120,
+                )
+                for _ in range(3000)
             ]
             replies = [list(h) for h in handles]
             got = collections.Counter(

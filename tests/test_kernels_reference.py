@@ -1,4 +1,5 @@
-"""The Warp kernels reproduce the naive NumPy reference exactly, for every ring and n."""
+"""The Warp kernels reproduce the naive NumPy reference exactly, for every ring and n
+(with each ring's default edge-response test)."""
 
 from __future__ import annotations
 
@@ -27,7 +28,8 @@ def luts(small_lens):
 
 def _check_equal(det: SphereFast, img: np.ndarray, lut, t: int, n: int, shift: float) -> int:
     kps = det.detect(img, threshold=t, n=n)
-    pix, xy, score_fp = reference.detect(img, lut, t, n, nonmax=True, apex_shift=shift)
+    edge = det.config.resolved().edge  # the ring's default edge test (0 for planar)
+    pix, xy, score_fp = reference.detect(img, lut, t, n, nonmax=True, apex_shift=shift, edge=edge)
     np.testing.assert_array_equal(kps.pixels, pix)
     np.testing.assert_array_equal(kps.scores, (score_fp / 256.0 - 1.0).astype(np.float32))
     np.testing.assert_allclose(kps.xy, np.clip(xy, 0, None), atol=1e-4)
@@ -57,7 +59,9 @@ def test_arc_lengths_13_to_16_match_reference(small_lens, luts, device):
 
 def test_without_nonmax_every_corner_is_reported(small_lens, luts, device):
     lut = luts["circle"]
-    det = SphereFast(small_lens, ring="circle", nonmax=False, lut=lut, device=device, merge=0.0)
+    det = SphereFast(
+        small_lens, ring="circle", nonmax=False, lut=lut, device=device, merge=0.0, edge=0.0
+    )
     img = smooth_noise(small_lens.size_hw, 3)
     kps = det.detect(img)
     scores, _ = reference.fast_scores(img, lut, 20, 9)
@@ -111,7 +115,8 @@ def test_merge_matches_the_reference_filtered_by_brute_force(ring, small_lens, l
     )
     img = smooth_noise(small_lens.size_hw, 11)
     kps = det.detect(img)
-    pix, xy, _ = reference.detect(img, lut, 12, 9, nonmax=True, apex_shift=0.7)
+    edge = det.config.resolved().edge
+    pix, xy, _ = reference.detect(img, lut, 12, 9, nonmax=True, apex_shift=0.7, edge=edge)
     r = np.rint(np.clip(xy, 0, None))
     d = np.linalg.norm(r[:, None] - r[None], axis=2)
     better = np.tril(np.ones((len(xy), len(xy)), bool), -1)

@@ -14,11 +14,11 @@ from mcap.reader import make_reader
 from test_mcap_fixtures import frames
 
 from spherefast_service.codec import (
+    COMPRESSED_SCHEMA,
     Frame,
     encode_compressed_frame,
     encode_keypoints,
 )
-from spherefast_service.codec.frames import split_frame
 from spherefast_service.codec.messages import decode_keypoints_proto, keypoints_message
 from spherefast_service.recorder import KeypointRecorder, RecorderError
 from spherefast_warp import Keypoints
@@ -61,14 +61,8 @@ def test_writes_keypoints_annotations_and_metadata(tmp_path: Path) -> None:
                     kps, frame_id="cam", sequence=i, stamp_ns=1000 + i, settings={"threshold": 20}
                 )
             )
-            # the SFKP payload the service publishes is accepted too (frame 1)
-            payload = (
-                encode_keypoints(
-                    kps, frame_id="cam", sequence=i, stamp_ns=1000 + i, settings={"threshold": 20}
-                )
-                if i == 1
-                else sent[-1]
-            )
+            # the spherefast.v1.Keypoints bytes the service publishes are accepted too (frame 1)
+            payload = encode_keypoints(sent[-1])[0] if i == 1 else sent[-1]
             rec.write("cam0", _frame(i), payload, kps, log_time_ns=5000 + i)
         rec.add_metadata("spherefast.detector", {"threshold": 20, "ring": "circle"})
     msgs = _messages(out)
@@ -108,7 +102,7 @@ def test_writes_keypoints_annotations_and_metadata(tmp_path: Path) -> None:
 def test_record_frames_keeps_the_received_message(tmp_path: Path) -> None:
     out = tmp_path / "rec.mcap"
     img = frames(1)[0]
-    schema_name, _, message = split_frame(encode_compressed_frame(img, "png", stamp_ns=9))
+    schema_name, message = COMPRESSED_SCHEMA, encode_compressed_frame(img, "png", stamp_ns=9)
     kps = _kps(2)
     with KeypointRecorder(out, record_frames=True) as rec:
         rec.write(
@@ -192,7 +186,7 @@ def test_ros2_profile_records_a_bag_with_frames_as_sensor_msgs(tmp_path: Path) -
 
     out = tmp_path / "rec.mcap"
     img = frames(1)[0]
-    schema_name, _, png = split_frame(encode_compressed_frame(img, "png", stamp_ns=9))
+    schema_name, png = COMPRESSED_SCHEMA, encode_compressed_frame(img, "png", stamp_ns=9)
     kps = _kps(3)
     with KeypointRecorder(out, record_frames=True, profile="ros2") as rec:
         rec.write(

@@ -14,7 +14,7 @@ from loopback import free_port
 from mcap_ros2.writer import Writer as Ros2Writer
 from test_mcap_fixtures import KINDS, PERIOD, T0, frames, write_kind, write_ros2
 
-from spherefast_service.codec import decode_frame, split_frame
+from spherefast_service.codec import WireAttachment, decode_frame
 from spherefast_service.mcap_input import McapImageReader
 from spherefast_service.replay import ReplayError, camera_name, frame_payload, run_replay
 from spherefast_service.ros_images import ROS_IMAGE_MSGDEF, array_to_ros_image
@@ -40,15 +40,19 @@ def test_frame_payload_decodes_to_the_recorded_image(tmp_path: Path, kind: str) 
     imgs = frames(2)
     src = write_kind(kind, tmp_path / "in.mcap", imgs)
     for i, msg in enumerate(McapImageReader(src)):
-        payload = frame_payload(msg, sequence=10 + i)
-        frame = decode_frame(payload)
+        payload, encoding = frame_payload(msg)
+        frame = decode_frame(payload, encoding)
         np.testing.assert_array_equal(frame.image, imgs[i])
-        assert (frame.sequence, frame.stamp_ns, frame.frame_id) == (10 + i, msg.stamp_ns, "cam")
-        schema, _, body = split_frame(payload)
-        if kind.endswith("pb"):  # Foxglove protobuf travels byte for byte
-            assert body == msg.record.data
-        if "png" in kind:  # compressed stays compressed, never re-encoded
-            assert schema == "foxglove.CompressedImage"
+        assert (frame.stamp_ns, frame.frame_id) == (msg.stamp_ns, "cam")
+        as_recorded = (
+            kind.endswith("pb")
+            or msg.channel.message_encoding == "cdr"
+            and (msg.schema.name.startswith("sensor_msgs/"))
+        )
+        if as_recorded:  # Foxglove protobuf and sensor_msgs CDR travel byte for byte
+            assert payload == msg.record.data
+        if "png" in kind or "compressed" in kind:  # compressed stays compressed
+            assert frame.schema.endswith("CompressedImage"), (kind, frame.schema)
 
 
 class _Publisher:
@@ -56,8 +60,8 @@ class _Publisher:
         self.sent, self.clock = sent, clock
         self.matching_status = type("S", (), {"matching": True})()
 
-    def put(self, payload: bytes) -> None:
-        self.sent.append((self.clock[0], payload))
+    def put(self, payload: bytes, *, encoding: str, attachment: bytes) -> None:
+        self.sent.append((self.clock[0], payload, encoding, attachment))
 
     def undeclare(self) -> None:
         pass
@@ -89,12 +93,13 @@ def test_original_timing_scaled_by_rate(tmp_path: Path, rate: float | None) -> N
     summary = run_replay(
         str(src), session, rate=rate, clock=lambda: clock[0], sleep=sleep, drain_s=0.0, log=None
     )
-    assert session.keys == ["spherefast/cam/image"]
+    assert session.keys == ["spherefast/v1/cam/image"]
     assert summary.published == {"cam": 4} and summary.complete
-    times = np.array([t for t, _ in session.sent]) - 100.0
+    times = np.array([t for t, *_ in session.sent]) - 100.0
     expected = np.arange(4) * PERIOD / 1e9 / rate if rate else np.zeros(4)
     np.testing.assert_allclose(times, expected, atol=1e-9)
-    assert [decode_frame(p).sequence for _, p in session.sent] == [0, 1, 2, 3]
+    assert [WireAttachment.decode(a).sequence for *_, a in session.sent] == [0, 1, 2, 3]
+    assert {e for _, _, e, _ in session.sent} == {"application/cdr;sensor_msgs/msg/Image"}
 
 
 def test_replay_errors(tmp_path: Path) -> None:
@@ -143,16 +148,18 @@ def test_replay_over_zenoh_loopback(tmp_path: Path) -> None:
     got: queue.Queue = queue.Queue()
     with zenoh.open(_config(listen=endpoint)) as service_side:
         sub = service_side.declare_subscriber(
-            "spherefast/*/image", lambda s: got.put((str(s.key_expr), s.payload.to_bytes()))
+            "spherefast/v1/*/image",
+            lambda s: got.put((str(s.key_expr), s.payload.to_bytes(), str(s.encoding))),
         )
         with zenoh.open(_config(connect=endpoint)) as replayer:
             summary = run_replay(str(src), replayer, rate=None, wait_s=10.0, drain_s=0.0, log=None)
         received = [got.get(timeout=10.0) for _ in range(3)]
         sub.undeclare()
     assert summary.published == {"cam": 3}
-    assert {k for k, _ in received} == {"spherefast/cam/image"}
-    for i, (_, payload) in enumerate(received):
-        frame = decode_frame(payload)
+    assert {k for k, _, _ in received} == {"spherefast/v1/cam/image"}
+    for i, (_, payload, encoding) in enumerate(received):
+        assert encoding == "application/protobuf;foxglove.CompressedImage"
+        frame = decode_frame(payload, encoding)
         np.testing.assert_array_equal(frame.image, imgs[i])
         assert frame.stamp_ns == T0 + i * PERIOD + 7
 
@@ -187,8 +194,8 @@ class _CountingSession:
         pub, outer = self._session.declare_publisher(key), self
 
         class Counting:
-            def put(self, payload: bytes) -> None:
-                pub.put(payload)
+            def put(self, payload: bytes, **kwargs) -> None:
+                pub.put(payload, **kwargs)
                 outer._left -= 1
                 if outer._left == 0:
                     outer.sent_all.set()
@@ -230,7 +237,7 @@ def test_max_rate_replay_says_how_many_frames_the_service_dropped(front_recordin
     # Every frame not answered was dropped by the service's stream queue, or (under load)
     # by Zenoh's congestion control before it reached the service.
     lost_on_the_way = 30 - stats["stream_frames"]
-    assert summary.unanswered == {"front": stats["stream_dropped"] + lost_on_the_way}
+    assert summary.unanswered == {"front": stats.get("stream_dropped", 0) + lost_on_the_way}
     last = summary.lines()[-1]
     assert f"{summary.unanswered['front']} frames got no result (front: " in last
     assert "replay --wait" in last

@@ -151,12 +151,17 @@ def test_keypoints_proto_reads_as_the_generated_class_reads_it() -> None:
 
 def test_every_encoding_of_one_detection_decodes_to_the_same_value() -> None:
     kps = _kps(11, seed=3)
-    sfkp = decode_keypoints(
-        encode_keypoints(kps, frame_id="f", sequence=5, stamp_ns=STAMP, settings=SETTINGS)
-    )
+    kps.angles = np.linspace(-3, 3, 11, dtype=np.float32)
+    kps.descriptors, kps.descriptor = np.full((11, 32), 7, np.uint8), "orb"
     msg = keypoints_message(kps, frame_id="f", sequence=5, stamp_ns=STAMP, settings=SETTINGS)
-    _assert_same(decode_keypoints_cdr(encode_keypoints_cdr(msg)), sfkp)
-    _assert_same(decode_keypoints_proto(encode_keypoints_proto(msg)), sfkp)
+    cdr = decode_keypoints(*encode_keypoints(msg, "application/cdr"))
+    _assert_same(cdr, msg)
+    _assert_same(decode_keypoints(*encode_keypoints(msg, "application/protobuf")), msg)
+    _assert_same(decode_keypoints_cdr(encode_keypoints_cdr(msg)), cdr)
+    _assert_same(decode_keypoints_proto(encode_keypoints_proto(msg)), cdr)
+    np.testing.assert_array_equal(cdr.angles, kps.angles)
+    np.testing.assert_array_equal(cdr.descriptors, kps.descriptors)
+    assert (cdr.scales.size, cdr.descriptor) == (0, "orb")
 
 
 @pytest.mark.parametrize("n", [0, 3])

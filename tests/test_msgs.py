@@ -157,7 +157,7 @@ def test_proto_descriptor_matches_the_committed_proto() -> None:
     """Every field line of the .proto (label, type, name, number) is in the generated module."""
     text = (REPO / "service/msgs/proto/spherefast/v1/keypoints.proto").read_text()
     declared = re.findall(r"^\s*(repeated\s+)?([\w.]+)\s+(\w+)\s*=\s*(\d+);", text, re.M)
-    scalar = {"float": 2, "uint32": 13, "uint64": 4, "bool": 8, "string": 9}
+    scalar = {"float": 2, "uint32": 13, "uint64": 4, "bool": 8, "string": 9, "bytes": 12}
     fields = KeypointsProto.DESCRIPTOR.fields_by_name
     assert sorted(n for *_, n, _ in declared) == sorted(fields)
     for repeated, typ, name, number in declared:

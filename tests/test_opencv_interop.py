@@ -146,8 +146,12 @@ def test_orb_compute_returns_only_the_kept_keypoints(lens, frames):
 
 @pytest.mark.parametrize(
     ("descriptor", "norm", "width"),
-    [(None, cv2.NORM_HAMMING, 32), (cv2.SIFT_create(), cv2.NORM_L2, 128)],
-    ids=["orb", "sift"],
+    [
+        (None, cv2.NORM_HAMMING, 32),
+        (cv2.SIFT_create(), cv2.NORM_L2, 128),
+        ("sphere", cv2.NORM_HAMMING, 32),
+    ],
+    ids=["orb", "sift", "sphere"],
 )
 def test_two_shifted_frames_match(lens, frames, descriptor, norm, width):
     f2d = SphereFastFeature2D(SphereFast(lens, device="cpu"), descriptor)
@@ -173,6 +177,31 @@ def test_describe_maps_descriptors_back_to_bearings(lens, frames):
     index = [k.class_id for k in kp_cv]
     np.testing.assert_array_equal(kps.bearings, full.bearings[index])
     assert list(kps.scores) == sorted(kps.scores, reverse=True)
+
+
+def test_sphere_descriptor_in_the_adapter(lens, frames):
+    det = SphereFast(lens, device="cpu")
+    f2d = SphereFastFeature2D(det, "sphere")
+    assert f2d.getDefaultName() == "Feature2D.SphereFast+sphere-brief-256"
+    assert f2d.descriptorType() == cv2.CV_8U and f2d.defaultNorm() == cv2.NORM_HAMMING
+    kps, des = f2d.describe(frames[0])
+    kp_cv, des_cv = f2d.detectAndCompute(frames[0])
+    np.testing.assert_array_equal(des, des_cv)
+    assert des.shape == (len(kps), 32) and len(kps) > 100
+    assert all(0.0 <= k.angle < 360.0 for k in kp_cv)  # oriented, unlike FAST's -1
+    # compute() takes any cv2.KeyPoint, and drops one outside the image
+    extra = [*kp_cv[:3], cv2.KeyPoint(-50.0, -50.0, 7.0)]
+    kept, d3 = f2d.compute(frames[0], extra)
+    assert len(kept) == 3 and d3.shape == (3, 32)
+    np.testing.assert_array_equal(d3, des_cv[:3])
+    assert f2d.compute(frames[0], []) == ([], None)
+
+
+def test_to_cv2_takes_angles():
+    kps = _keypoints(3)
+    assert [k.angle for k in kps.to_cv2(angles=[10.0, 20.0, 350.0])] == [10.0, 20.0, 350.0]
+    with pytest.raises(ParameterError, match="angles must be"):
+        kps.to_cv2(angles=[1.0])
 
 
 def test_keypoint_size_is_the_ring_diameter_at_its_pixel(lens, frames):

@@ -89,9 +89,12 @@ def test_crafted_ties_match_the_numpy_merge(seed, lens):
 def test_detections_match_the_reference_pipeline(ring, merge, shift, lens, device):
     lut = build_lut(lens, ring=ring)
     det = SphereFast(lens, ring=ring, lut=lut, merge=merge, apex_shift=shift, device=device)
+    edge = det.config.resolved().edge  # the ring's default edge test (0 for planar)
     for seed, t, n in ((1, 10, 9), (2, 14, 12)):
         img = smooth_noise(lens.size_hw, seed, blur=1.2)
-        pix, xy, score_fp = reference.detect(img, lut, t, n, nonmax=True, apex_shift=shift)
+        pix, xy, score_fp = reference.detect(
+            img, lut, t, n, nonmax=True, apex_shift=shift, edge=edge
+        )
         kps = det.detect(img, threshold=t, n=n, max_keypoints=400)
         ref_pix, ref_xy, ref_s, total = _reference(
             pix, xy, score_fp, merge * lut.rc, lens.size_hw, 400
@@ -122,7 +125,9 @@ def test_option_sweeps_compile_nothing_and_keep_caches_bounded(lens, device):
     factories = (score_kernel, nms_kernel, output_kernel)
     kernels = [f.cache_info().currsize for f in factories]
     for t in range(1, 255, 3):
-        det.detect(img, threshold=t, n=9 + t % 8, merge=(t % 5) / 2, nonmax=t % 2 == 0)
+        det.detect(
+            img, threshold=t, n=9 + t % 8, merge=(t % 5) / 2, nonmax=t % 2 == 0, edge=t / 255
+        )
     assert [f.cache_info().currsize for f in factories] == kernels, "a call made a kernel"
     assert len(det._stages) == len(DetectorConfig().ring_specs()) == 2
     assert len(det._frame_cache) <= 256

@@ -242,7 +242,11 @@ def test_subscriber_decodes_an_rmw_zenoh_image(network, store) -> None:
     )
     assert image.attachment is not None
     assert (image.attachment.sequence, image.attachment.gid) == (7, ros.gid)
-    frame = decode_frame(frame_from_sample(sample))  # the service's own frame payload
+    payload, encoding, att = frame_from_sample(sample)  # a frame of the service, as is
+    assert payload == sample.payload.to_bytes()
+    assert encoding == "application/cdr;sensor_msgs/msg/Image"
+    assert att.stamp_ns == image.attachment.timestamp_ns
+    frame = decode_frame(payload, encoding, sequence=att.sequence)
     np.testing.assert_array_equal(frame.image, img)
     assert (frame.sequence, frame.stamp_ns, frame.frame_id) == (
         7,

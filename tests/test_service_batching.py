@@ -17,7 +17,7 @@ from conftest import smooth_noise
 from service_testing import wait_for
 
 from spherefast_service import pipeline as pipeline_module
-from spherefast_service.codec import ErrorCode, decode_keypoints, encode_raw_frame
+from spherefast_service.codec import ErrorCode, encode_raw_frame
 from spherefast_service.pipeline import CameraPipeline, Job
 from spherefast_warp import EquidistantModel, SphereFast
 from spherefast_warp.errors import ImageShapeError
@@ -53,8 +53,8 @@ class QueueSink:
     def __init__(self) -> None:
         self.out: queue.Queue = queue.Queue()
 
-    def deliver(self, camera, job, payload):
-        self.out.put((job.token, "ok", decode_keypoints(payload)))
+    def deliver(self, camera, job, msg):
+        self.out.put((job.token, "ok", msg))
 
     def fail(self, camera, job, code, message):
         self.out.put((job.token, "err", code))
@@ -75,8 +75,8 @@ def run(pipe: CameraPipeline, det: Gated, jobs: list[Job]) -> dict[Any, list]:
     return {token: rest for token, *rest in results}
 
 
-def frame(image: np.ndarray, seq: int) -> bytes:
-    return encode_raw_frame(image, sequence=seq, frame_id="lens")
+def frame(image: np.ndarray) -> bytes:
+    return encode_raw_frame(image, frame_id="lens")
 
 
 @pytest.fixture(scope="module")
@@ -92,7 +92,7 @@ def test_batched_results_are_the_unbatched_ones(detector):
         pipe = CameraPipeline("lens", det, QueueSink(), request_queue=16, batch_max=batch_max)
         try:
             jobs = [
-                Job("request", frame(im, i), token=i, params={"threshold": "25"})
+                Job("request", frame(im), sequence=i, token=i, params={"threshold": "25"})
                 for i, im in enumerate(images)
             ]
             got[batch_max] = run(pipe, det, jobs)
@@ -150,7 +150,7 @@ def test_order_overrides_and_errors_stay_per_request():
     values = [1, 2, 13, 4, 5, 6]
     params = [{}, {"threshold": "30"}, {}, {}, {"threshold": "30"}, {}]
     jobs = [
-        Job("request", frame(np.full(LENS.size_hw, v, np.uint8), i), token=i, params=p)
+        Job("request", frame(np.full(LENS.size_hw, v, np.uint8)), sequence=i, token=i, params=p)
         for i, (v, p) in enumerate(zip(values, params))
     ]
     try:
@@ -194,7 +194,7 @@ def test_a_lone_request_is_detected_without_waiting_for_a_batch(monkeypatch):
         for i in range(3):  # one at a time: each waits alone
             assert (
                 pipe.submit_request(
-                    Job("request", frame(np.full(LENS.size_hw, 1, np.uint8), i), token=i)
+                    Job("request", frame(np.full(LENS.size_hw, 1, np.uint8)), sequence=i, token=i)
                 )
                 is None
             )

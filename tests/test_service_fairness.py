@@ -29,6 +29,7 @@ from service_testing import (
 
 from spherefast_service.client import BadRequestError, DetectorClient
 from spherefast_service.codec import (
+    RAW_ENCODING,
     ErrorCode,
     decode_error,
     decode_keypoints,
@@ -62,13 +63,18 @@ class Client:
             source = zenoh.SourceInfo(self.identity.id, next(self._sn))
         replies = list(
             self.session.get(
-                key("front", "detect"), payload=payload, timeout=30, source_info=source
+                key("front", "detect"),
+                payload=payload,
+                encoding=RAW_ENCODING,
+                timeout=30,
+                source_info=source,
             )
         )
         if not replies:
             return "silence", None
         if replies[0].ok is not None:
-            return "ok", decode_keypoints(replies[0].ok.payload.to_bytes())
+            ok = replies[0].ok
+            return "ok", decode_keypoints(ok.payload.to_bytes(), str(ok.encoding))
         return decode_error(replies[0].err.payload.to_bytes())
 
     def close(self) -> None:

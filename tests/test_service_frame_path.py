@@ -1,8 +1,7 @@
 """The frame's path without host copies: the frames codec views the pixels of a payload.
 
-The reference here is the decoder as it was before (commit 086dbef): the envelope, the
-protobuf message and its ``data`` field each copied (``bytes(payload[16:])``, the protobuf
-runtime's parse). The zero-copy decoder must give the same pixels, bit for bit, and the
+The reference here is the decoder as it was before (commit 086dbef): the protobuf message
+and its ``data`` field each copied (``bytes(payload)``, the protobuf runtime's parse). The zero-copy decoder must give the same pixels, bit for bit, and the
 same error codes, for every encoding the codec accepts; and it must only ever view
 immutable ``bytes``, so that no decoded frame outlives a buffer its owner reuses.
 """
@@ -19,7 +18,9 @@ from hypothesis import strategies as st
 from test_service_raw_image import CASES, H, W, _rows
 
 from spherefast_service.codec import (
+    COMPRESSED_ENCODING,
     COMPRESSED_SCHEMA,
+    RAW_ENCODING,
     RAW_SCHEMA,
     CodecError,
     ErrorCode,
@@ -28,8 +29,6 @@ from spherefast_service.codec import (
     decode_raw_image,
     encode_compressed_frame,
     encode_raw_frame,
-    split_frame,
-    wrap_frame_message,
 )
 from spherefast_service.codec.frames import decode_image_message
 from spherefast_service.codec.protobuf_view import split_bytes_field
@@ -39,10 +38,10 @@ GRAY = RNG.integers(0, 256, (H, W), dtype=np.uint8)
 BGR = RNG.integers(0, 256, (H, W, 3), dtype=np.uint8)
 
 
-def copying_decode(payload: bytes, max_pixels: int = 1 << 26) -> tuple:
+def copying_decode(payload: bytes, encoding: str, max_pixels: int = 1 << 26) -> tuple:
     """The decoder before views (every step copies): (pixels, dtype, shape, metadata)."""
-    schema, sequence, _ = split_frame(payload)  # the envelope checks did not change
-    message = bytes(payload[16:])
+    schema, sequence = encoding.split(";")[1], 0
+    message = bytes(payload)
     try:
         msg = (RawImage if schema == RAW_SCHEMA else CompressedImage).FromString(message)
     except DecodeError as exc:
@@ -65,12 +64,12 @@ def copying_decode(payload: bytes, max_pixels: int = 1 << 26) -> tuple:
     return image.tobytes(), image.dtype, image.shape, meta, message
 
 
-def outcome(decode, payload: bytes, **kw) -> tuple:
+def outcome(decode, payload: bytes, encoding: str = RAW_ENCODING, **kw) -> tuple:
     """What a decoder makes of ``payload``: its result, or the error code it raises."""
     try:
         if decode is copying_decode:
-            return ("ok", *copying_decode(payload, **kw))
-        f = decode_frame(payload, **kw)
+            return ("ok", *copying_decode(payload, encoding, **kw))
+        f = decode_frame(payload, encoding, **kw)
         meta = (f.frame_id, f.sequence, f.stamp_ns, f.schema, f.encoding)
         return ("ok", f.image.tobytes(), f.image.dtype, f.image.shape, meta, bytes(f.message))
     except CodecError as exc:
@@ -82,7 +81,7 @@ def raw_message(encoding: str, pad: int, **fields) -> bytes:
     data, step = _rows(buffer, False, pad)
     msg = RawImage(width=W, height=H, encoding=encoding, step=step, data=data, **fields)
     msg.timestamp.FromNanoseconds(1_700_000_000_123_456_789)
-    return wrap_frame_message(RAW_SCHEMA, msg.SerializeToString(), sequence=77)
+    return msg.SerializeToString()
 
 
 @pytest.mark.parametrize("encoding", sorted(CASES))
@@ -95,17 +94,18 @@ def test_every_encoding_decodes_bit_for_bit_as_before(encoding, pad):
 
 @pytest.mark.parametrize("fmt", ["png", "jpeg"])
 def test_compressed_frames_decode_as_before(fmt):
-    payload = encode_compressed_frame(BGR, fmt, frame_id="c", sequence=3, stamp_ns=9)
-    got, want = outcome(decode_frame, payload), outcome(copying_decode, payload)
+    payload = encode_compressed_frame(BGR, fmt, frame_id="c", stamp_ns=9)
+    enc = COMPRESSED_ENCODING
+    got, want = outcome(decode_frame, payload, enc), outcome(copying_decode, payload, enc)
     assert got[0] == "ok" and got == want
 
 
-def _seeds() -> list[bytes]:
+def _seeds() -> list[tuple[bytes, str]]:
     return [
-        raw_message("mono8", 0, frame_id="f"),
-        raw_message("bgr8", 3),
-        raw_message("mono16", 0),
-        encode_compressed_frame(GRAY, "png", frame_id="p", stamp_ns=5),
+        (raw_message("mono8", 0, frame_id="f"), RAW_ENCODING),
+        (raw_message("bgr8", 3), RAW_ENCODING),
+        (raw_message("mono16", 0), RAW_ENCODING),
+        (encode_compressed_frame(GRAY, "png", frame_id="p", stamp_ns=5), COMPRESSED_ENCODING),
     ]
 
 
@@ -118,12 +118,15 @@ def _seeds() -> list[bytes]:
 )
 def test_damaged_payloads_get_the_same_verdict_as_before(seed, flips, cut, tail):
     """Bytes flipped in the protobuf framing, truncation, junk fields appended."""
-    payload = bytearray(_seeds()[seed])
+    seeded, encoding = _seeds()[seed]
+    payload = bytearray(seeded)
     for pos, value in flips:
         payload[pos % len(payload)] = value
     payload = bytes(payload[: max(16, cut % (len(payload) + 1))]) + tail
     kw = {"max_pixels": 1 << 20}
-    assert outcome(decode_frame, payload, **kw) == outcome(copying_decode, payload, **kw)
+    assert outcome(decode_frame, payload, encoding, **kw) == outcome(
+        copying_decode, payload, encoding, **kw
+    )
 
 
 def test_a_repeated_data_field_is_read_as_the_runtime_reads_it():
@@ -132,14 +135,14 @@ def test_a_repeated_data_field_is_read_as_the_runtime_reads_it():
     second = RawImage(data=GRAY.tobytes()).SerializeToString()
     group = bytes([0x5B, 0x08, 0x01, 0x5C])  # field 11 as a group (start, varint, end)
     for message in (first + second, first + group + second):
-        payload = wrap_frame_message(RAW_SCHEMA, message)
+        payload = message
         assert outcome(decode_frame, payload) == outcome(copying_decode, payload)
         np.testing.assert_array_equal(decode_frame(payload).image, GRAY)
     assert split_bytes_field(memoryview(first + group), 6) is None  # handed to the runtime
 
 
 def copying_encode(image: np.ndarray, **meta) -> bytes:
-    """encode_raw_frame before: tobytes, the field, the serialised message, the envelope."""
+    """encode_raw_frame before: tobytes, the field, the serialised message."""
     enc = meta.pop("encoding")
     data = np.ascontiguousarray(image, dtype="<" + image.dtype.str[1:])
     msg = RawImage(
@@ -151,15 +154,15 @@ def copying_encode(image: np.ndarray, **meta) -> bytes:
         data=data.tobytes(),
     )
     msg.timestamp.FromNanoseconds(meta["stamp_ns"])
-    return wrap_frame_message(RAW_SCHEMA, msg.SerializeToString(), sequence=meta["sequence"])
+    return msg.SerializeToString()
 
 
 @pytest.mark.parametrize("encoding", sorted(CASES))
 @pytest.mark.parametrize(
     "meta",
     [
-        {"frame_id": "", "sequence": 0, "stamp_ns": 0},
-        {"frame_id": "cam0/optical", "sequence": 2**64 - 1, "stamp_ns": 1_700_000_000_000_000_001},
+        {"frame_id": "", "stamp_ns": 0},
+        {"frame_id": "cam0/optical", "stamp_ns": 1_700_000_000_000_000_001},
     ],
 )
 def test_the_encoder_writes_the_runtimes_bytes_with_one_copy(encoding, meta):
@@ -170,10 +173,8 @@ def test_the_encoder_writes_the_runtimes_bytes_with_one_copy(encoding, meta):
 
 def test_a_large_frame_has_a_multi_byte_length_and_round_trips():
     image = RNG.integers(0, 256, (2048, 2048), dtype=np.uint8)
-    payload = encode_raw_frame(image, frame_id="big", sequence=1, stamp_ns=2)
-    assert payload == copying_encode(
-        image, encoding="mono8", frame_id="big", sequence=1, stamp_ns=2
-    )
+    payload = encode_raw_frame(image, frame_id="big", stamp_ns=2)
+    assert payload == copying_encode(image, encoding="mono8", frame_id="big", stamp_ns=2)
     np.testing.assert_array_equal(decode_frame(payload).image, image)
 
 
@@ -187,7 +188,7 @@ def test_packed_mono8_and_bgr8_are_views_of_the_payload_bytes(image, encoding):
     np.testing.assert_array_equal(frame.image, image)
     assert np.shares_memory(frame.image, np.frombuffer(payload, np.uint8))  # no copy
     assert not frame.image.flags.writeable and frame.image.flags.c_contiguous
-    assert frame.message.obj is payload and frame.message.readonly
+    assert frame.message is payload  # the message bytes themselves, not a copy
 
 
 @pytest.mark.parametrize("wrap", [bytearray, lambda b: memoryview(bytearray(b))])
@@ -206,7 +207,7 @@ def test_a_view_of_bytes_is_viewed_not_copied():
     assert np.shares_memory(frame.image, np.frombuffer(payload, np.uint8))
 
 
-def test_an_mcap_record_decodes_without_the_envelope_and_without_a_copy():
+def test_an_mcap_record_decodes_without_a_copy():
     record = RawImage(
         frame_id="cam", width=W, height=H, encoding="mono8", step=W, data=GRAY.tobytes()
     ).SerializeToString()
@@ -233,9 +234,9 @@ def test_zenoh_shared_memory_offers_no_buffer_to_view():
     except zenoh.ZError as exc:  # no shared memory on this machine
         pytest.skip(f"no Zenoh shared memory here: {exc}")
     shm = provider.alloc(4096)
-    shm[0:4] = b"SFFR"
+    shm[0:4] = b"\x00\x01\x00\x00"
     payload = zenoh.ZBytes(shm)
-    assert payload.as_shm() is not None and payload.to_bytes()[:4] == b"SFFR"
+    assert payload.as_shm() is not None and payload.to_bytes()[:4] == b"\x00\x01\x00\x00"
     for obj in (payload, payload.as_shm()):
         with pytest.raises(TypeError):
             memoryview(obj)

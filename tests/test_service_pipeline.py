@@ -9,7 +9,7 @@ from types import SimpleNamespace
 
 import numpy as np
 
-from spherefast_service.codec import ErrorCode, decode_keypoints, encode_raw_frame
+from spherefast_service.codec import ErrorCode, encode_raw_frame
 from spherefast_service.pipeline import CameraPipeline, Job
 from spherefast_service.request_queue import FairRequestQueue
 
@@ -43,15 +43,15 @@ class QueueSink:
     def __init__(self) -> None:
         self.out: queue.Queue = queue.Queue()
 
-    def deliver(self, camera, job, payload):
-        self.out.put(("ok", job.token, decode_keypoints(payload)))
+    def deliver(self, camera, job, msg):
+        self.out.put(("ok", job.token, msg))
 
     def fail(self, camera, job, code, message):
         self.out.put(("err", job.token, code))
 
 
-def frame(value: int, seq: int) -> bytes:
-    return encode_raw_frame(np.full(SIZE_HW, value, np.uint8), sequence=seq)
+def frame(value: int) -> bytes:
+    return encode_raw_frame(np.full(SIZE_HW, value, np.uint8))
 
 
 def test_close_answers_everything_queued_then_refuses():
@@ -59,7 +59,7 @@ def test_close_answers_everything_queued_then_refuses():
     pipe = CameraPipeline("cam", det, sink, request_queue=8)
     det.gate.clear()
     for i in range(5):
-        assert pipe.submit_request(Job("request", frame(i, i), token=i)) is None
+        assert pipe.submit_request(Job("request", frame(i), sequence=i, token=i)) is None
     det.entered.get(timeout=10)
     closer = threading.Thread(target=pipe.close)
     closer.start()
@@ -67,7 +67,10 @@ def test_close_answers_everything_queued_then_refuses():
     closer.join(10)
     results = [sink.out.get(timeout=5) for _ in range(5)]
     assert [(kind, tok, k.sequence) for kind, tok, k in results] == [("ok", i, i) for i in range(5)]
-    assert pipe.submit_request(Job("request", frame(0, 0), token=9)) is ErrorCode.SHUTTING_DOWN
+    assert (
+        pipe.submit_request(Job("request", frame(0), sequence=0, token=9))
+        is ErrorCode.SHUTTING_DOWN
+    )
     assert pipe.stats()["processed"] == 5 and pipe.stats()["requests_in_flight"] == 0
 
 
@@ -75,7 +78,9 @@ def test_overrides_and_errors_release_their_slot():
     det, sink = FakeDetector(), QueueSink()
     pipe = CameraPipeline("cam", det, sink, request_queue=1)
     try:
-        pipe.submit_request(Job("request", frame(7, 1), token="a", params={"threshold": "33"}))
+        pipe.submit_request(
+            Job("request", frame(7), sequence=1, token="a", params={"threshold": "33"})
+        )
         kind, _, kps = sink.out.get(timeout=10)
         assert (kind, kps.settings["threshold"], float(kps.scores[0])) == ("ok", 33, 33.0)
         pipe.submit_request(Job("request", b"junk", token="b"))
@@ -83,7 +88,9 @@ def test_overrides_and_errors_release_their_slot():
         big = encode_raw_frame(np.zeros((9, 10), np.uint8))
         pipe.submit_request(Job("request", big, token="c"))
         assert sink.out.get(timeout=10) == ("err", "c", ErrorCode.SIZE_MISMATCH)
-        assert pipe.submit_request(Job("request", frame(1, 2), token="d")) is None  # slot free
+        assert (
+            pipe.submit_request(Job("request", frame(1), sequence=2, token="d")) is None
+        )  # slot free
         assert sink.out.get(timeout=10)[0] == "ok"
         stats = pipe.stats()
         assert (stats["errors.bad_frame"], stats["errors.size_mismatch"]) == (1, 1)
@@ -95,11 +102,11 @@ def test_requests_and_stream_alternate_when_both_wait():
     det, sink = FakeDetector(), QueueSink()
     pipe = CameraPipeline("cam", det, sink, stream_queue=4, request_queue=8)
     det.gate.clear()
-    pipe.submit_request(Job("request", frame(0, 0), token="r0"))
+    pipe.submit_request(Job("request", frame(0), sequence=0, token="r0"))
     det.entered.get(timeout=10)  # r0 holds the detector
     for i in (1, 2, 3):
-        pipe.submit_request(Job("request", frame(0, i), token=f"r{i}"))
-        pipe.submit_stream(Job("stream", frame(0, 10 + i), token=f"s{i}"))
+        pipe.submit_request(Job("request", frame(0), sequence=i, token=f"r{i}"))
+        pipe.submit_stream(Job("stream", frame(0), sequence=10 + i, token=f"s{i}"))
     det.gate.set()
     order = [sink.out.get(timeout=10)[1] for _ in range(7)]
     pipe.close()
@@ -134,18 +141,18 @@ def test_a_greedy_client_gives_its_newest_slot_to_a_polite_one():
     pipe = CameraPipeline("cam", det, sink, request_queue=4)
     det.gate.clear()
     try:
-        greedy = [Job("request", frame(i, i), token=f"g{i}", client="g") for i in range(5)]
+        greedy = [Job("request", frame(i), sequence=i, token=f"g{i}", client="g") for i in range(5)]
         assert pipe.submit_request(greedy[0]) is None
         det.entered.get(timeout=10)  # g0 holds the detector
         assert [pipe.submit_request(j) for j in greedy[1:4]] == [None] * 3  # the queue is full
         assert pipe.submit_request(greedy[4]) is ErrorCode.BUSY  # alone: nothing to take
-        polite = Job("request", frame(9, 9), token="p", client="p")
+        polite = Job("request", frame(9), sequence=9, token="p", client="p")
         assert pipe.submit_request(polite) is None  # takes g3's slot: g3 is answered busy
         assert sink.out.get(timeout=10) == ("err", "g3", ErrorCode.BUSY)
-        second = Job("request", frame(8, 8), token="p2", client="p")
+        second = Job("request", frame(8), sequence=8, token="p2", client="p")
         assert pipe.submit_request(second) is None  # g holds 3, p 1: one more moves over
         assert sink.out.get(timeout=10) == ("err", "g2", ErrorCode.BUSY)
-        third = Job("request", frame(7, 7), token="p3", client="p")
+        third = Job("request", frame(7), sequence=7, token="p3", client="p")
         assert pipe.submit_request(third) is ErrorCode.BUSY  # 2 and 2: a fair share each
         det.gate.set()
         done = {sink.out.get(timeout=10)[1] for _ in range(4)}
@@ -173,7 +180,7 @@ class TransportPayload:
 class KeepingSink(QueueSink):
     """Keeps each delivered job's frame, as the recorder does after the reply."""
 
-    def deliver(self, camera, job, payload):
+    def deliver(self, camera, job, msg):
         self.out.put(("ok", job.token, job.frame))
 
 
@@ -187,7 +194,7 @@ def test_the_detector_sees_a_view_of_the_payload_bytes():
 
     det, sink = Viewing(), QueueSink()
     pipe = CameraPipeline("cam", det, sink)
-    payload = TransportPayload(frame(5, 1))
+    payload = TransportPayload(frame(5))
     try:
         pipe.submit_request(Job("request", payload, token="t"))
         assert sink.out.get(timeout=10)[0] == "ok"
@@ -201,7 +208,7 @@ def test_the_detector_sees_a_view_of_the_payload_bytes():
 def test_a_frame_kept_after_the_reply_never_aliases_a_reused_buffer():
     det, sink = FakeDetector(), KeepingSink()
     pipe = CameraPipeline("cam", det, sink)
-    buffer = bytearray(frame(5, 1))  # a buffer its owner reuses once the job is answered
+    buffer = bytearray(frame(5))  # a buffer its owner reuses once the job is answered
     try:
         pipe.submit_request(Job("request", buffer, token="t"))
         kind, _, kept = sink.out.get(timeout=10)

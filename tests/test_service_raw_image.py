@@ -16,15 +16,15 @@ from foxglove_schemas_protobuf.RawImage_pb2 import RawImage
 
 from spherefast_service.codec import (
     RAW_ENCODINGS,
-    RAW_SCHEMA,
+    ROS_RAW_ENCODING,
     CodecError,
     ErrorCode,
     ImageDecodeError,
     decode_frame,
     decode_raw_image,
     encode_raw_frame,
-    wrap_frame_message,
 )
+from spherefast_service.codec.messages import RosImage, encode_image_cdr
 from spherefast_service.mcap_input import ImageMessage, McapImageReader
 
 H, W = 24, 32
@@ -162,14 +162,17 @@ def test_a_ros2_bag_of_every_encoding_written_by_rosbags(tmp_path: Path):
 
 @pytest.mark.parametrize("encoding", sorted(CASES))
 def test_the_service_decodes_what_the_recording_path_decodes(encoding):
-    """A Foxglove RawImage on the wire goes through the same decoder: same pixels."""
+    """A Foxglove RawImage or a sensor_msgs Image on the wire goes through the same
+    decoder: same pixels."""
     buffer, want, tol = CASES[encoding]
     data, step = _rows(buffer, False, 3)
     msg = RawImage(width=W, height=H, encoding=encoding, step=step, data=data)
-    frame = decode_frame(wrap_frame_message(RAW_SCHEMA, msg.SerializeToString()))
+    frame = decode_frame(msg.SerializeToString())
     _check(frame.image, want, tol, encoding)
     offline = decode_raw_image(data, width=W, height=H, encoding=encoding, step=step)
     np.testing.assert_array_equal(frame.image, offline)
+    ros = encode_image_cdr(RosImage(5, "cam", H, W, encoding, False, step, data))
+    np.testing.assert_array_equal(decode_frame(ros, ROS_RAW_ENCODING).image, offline)
 
 
 def test_replay_forwards_a_bgra8_foxglove_image_the_service_now_decodes(tmp_path: Path):
@@ -188,8 +191,9 @@ def test_replay_forwards_a_bgra8_foxglove_image_the_service_now_decodes(tmp_path
         writer.write_message("/cam/image", msg, log_time=1, publish_time=1)
         writer.finish()
     (image_msg,) = [m for m in McapImageReader(path) if isinstance(m, ImageMessage)]
-    payload = frame_payload(image_msg, 0)  # forwarded byte for byte
-    np.testing.assert_array_equal(decode_frame(payload).image, image_msg.image)
+    payload, encoding = frame_payload(image_msg)  # forwarded byte for byte
+    assert payload == image_msg.record.data
+    np.testing.assert_array_equal(decode_frame(payload, encoding).image, image_msg.image)
     np.testing.assert_array_equal(image_msg.image, BGR)
 
 
@@ -200,8 +204,8 @@ def test_32fc1_is_scaled_from_0_1_and_clipped():
 
 
 def test_encode_raw_frame_sends_any_layout_of_the_table():
-    payload = encode_raw_frame(CASES["bayer_grbg8"][0], encoding="bayer_grbg8", sequence=4)
-    frame = decode_frame(payload)
+    payload = encode_raw_frame(CASES["bayer_grbg8"][0], encoding="bayer_grbg8")
+    frame = decode_frame(payload, sequence=4)
     assert (frame.sequence, frame.encoding) == (4, "bayer_grbg8")
     _check(frame.image, RAMPS, 0, "bayer_grbg8")
     with pytest.raises(CodecError, match="cannot send a uint8 image of shape .* as uyvy"):

@@ -37,8 +37,17 @@ from spherefast_service.client import (
     TooLargeError,
     UnknownCameraError,
     UnsupportedEncodingError,
+    error_from_reply,
 )
-from spherefast_service.codec import RAW_SCHEMA, wrap_frame_message
+from spherefast_service.codec import (
+    KEYPOINTS_CDR_ENCODING,
+    KEYPOINTS_ENCODING,
+    RAW_ENCODING,
+    ROS_RAW_ENCODING,
+    WireAttachment,
+    decode_keypoints,
+    encode_raw_frame,
+)
 from spherefast_warp import SphereFast
 from spherefast_warp.camera import load as load_camera
 
@@ -180,16 +189,61 @@ def test_info_and_cameras(running):
 
 def test_bad_frame(running, references):
     _, c, _ = running
-    with pytest.raises(BadFrameError, match="too short"):
-        c.detect("front", b"garbage", timeout=10)
-    with pytest.raises(BadFrameError, match="magic"):
-        c.detect("front", b"NOPE" + bytes(40), timeout=10)
+    with pytest.raises(BadFrameError, match="foxglove.RawImage protobuf does not parse"):
+        c.detect("front", b"\xff" * 40, encoding=RAW_ENCODING, timeout=10)
+    with pytest.raises(BadFrameError, match="sensor_msgs/msg/Image"):
+        c.detect("front", b"\x00\x01\x00\x00" + bytes(3), encoding=ROS_RAW_ENCODING, timeout=10)
     answers_good_request(c, references)
+
+
+def test_a_frame_without_its_encoding_is_refused_naming_the_four(running, references):
+    """The old private envelope, or any payload sent as zenoh/bytes: unsupported_encoding."""
+    _, c, _ = running
+    frame = encode_raw_frame(noise_image(SIZE_HW, 0))
+    replies = list(c._session.get("spherefast/v1/front/detect", payload=frame, timeout=10))
+    assert [str(r.err.encoding) for r in replies] == ["application/json"]
+    with pytest.raises(UnsupportedEncodingError, match="sensor_msgs/msg/CompressedImage"):
+        raise error_from_reply(replies[0].err.payload.to_bytes())
+    answers_good_request(c, references)
+
+
+def test_replies_are_typed_stamped_and_echo_the_attachment(running, references):
+    """Protobuf by default, CDR for a CDR frame or reply=cdr; the attachment comes back."""
+    import zenoh
+
+    _, c, _ = running
+    img = noise_image(SIZE_HW, 5)
+    want = references["front"].detect(img)
+    att = WireAttachment(sequence=77, stamp_ns=123, request_id=9).encode()
+    cases = [
+        (RAW_ENCODING, {}, KEYPOINTS_ENCODING),
+        (RAW_ENCODING, {"reply": "cdr"}, KEYPOINTS_CDR_ENCODING),
+        (ROS_RAW_ENCODING, {}, KEYPOINTS_CDR_ENCODING),
+        (ROS_RAW_ENCODING, {"reply": "protobuf"}, KEYPOINTS_ENCODING),
+    ]
+    for frame_encoding, params, reply_encoding in cases:
+        payload = encode_raw_frame(img, cdr=frame_encoding == ROS_RAW_ENCODING)
+        sel = zenoh.Selector("spherefast/v1/front/detect", params)
+        replies = list(
+            c._session.get(
+                sel, payload=payload, encoding=frame_encoding, attachment=att, timeout=10
+            )
+        )
+        assert len(replies) == 1 and replies[0].ok is not None, replies
+        sample = replies[0].ok
+        assert str(sample.encoding) == reply_encoding
+        assert sample.attachment.to_bytes() == att
+        assert sample.timestamp is not None  # the service's HLC
+        got = decode_keypoints(sample.payload.to_bytes(), str(sample.encoding))
+        assert got.sequence == 77
+        assert_same_keypoints(got, want)
+    with pytest.raises(BadRequestError, match="reply='xml'"):
+        c.detect("front", img, reply="xml", timeout=10)
 
 
 def test_query_without_payload_is_a_bad_frame(running, references):
     _, c, _ = running
-    replies = list(c._session.get("spherefast/front/detect", timeout=10))
+    replies = list(c._session.get("spherefast/v1/front/detect", timeout=10))
     assert [r.err.payload.to_bytes() for r in replies if r.err] == [
         b'{"code": "bad_frame", "message": "the query carries no frame payload"}'
     ]
@@ -202,7 +256,7 @@ def test_unsupported_encoding(running, references):
     _, c, _ = running
     msg = RawImage(width=320, height=240, encoding="nv21", step=320, data=bytes(320 * 360))
     with pytest.raises(UnsupportedEncodingError, match="nv21"):
-        c.detect("front", wrap_frame_message(RAW_SCHEMA, msg.SerializeToString()), timeout=10)
+        c.detect("front", msg.SerializeToString(), encoding=RAW_ENCODING, timeout=10)
     answers_good_request(c, references)
 
 
@@ -255,13 +309,11 @@ def test_bad_request_parameters(running, references, selector, match):
     import zenoh
 
     from spherefast_service.client import error_from_reply
-    from spherefast_service.codec import encode_raw_frame
 
     _, c, _ = running
-    sel = zenoh.Selector("spherefast/front/detect", selector)
-    replies = list(
-        c._session.get(sel, payload=encode_raw_frame(noise_image(SIZE_HW, 0)), timeout=10)
-    )
+    sel = zenoh.Selector("spherefast/v1/front/detect", selector)
+    frame = encode_raw_frame(noise_image(SIZE_HW, 0))
+    replies = list(c._session.get(sel, payload=frame, encoding=RAW_ENCODING, timeout=10))
     with pytest.raises(BadRequestError, match=match):
         raise error_from_reply(replies[0].err.payload.to_bytes())
     answers_good_request(c, references)
@@ -375,21 +427,20 @@ def test_camera_names_that_are_not_ids_are_refused_by_the_client(running, name):
 @pytest.mark.parametrize(
     ("selector", "code", "match"),
     [
-        ("spherefast/rig/left/detect", "bad_request", "camera name 'rig/left' contains '/'"),
-        ("spherefast/a/b/c/info", "bad_request", "camera name 'a/b/c' contains '/'"),
-        ("spherefast/detect", "bad_request", "camera name '' is empty"),
-        ("spherefast/side/detect", "unknown_camera", "no camera 'side'"),
-        ("spherefast/si$*/detect", "unknown_camera", "no camera matches"),
+        ("spherefast/v1/rig/left/detect", "bad_request", "camera name 'rig/left' contains '/'"),
+        ("spherefast/v1/a/b/c/info", "bad_request", "camera name 'a/b/c' contains '/'"),
+        ("spherefast/v1/detect", "bad_request", "camera name '' is empty"),
+        ("spherefast/v1/side/detect", "unknown_camera", "no camera 'side'"),
+        ("spherefast/v1/si$*/detect", "unknown_camera", "no camera matches"),
     ],
 )
 def test_every_malformed_camera_query_gets_an_error_reply(running, selector, code, match):
     """Issue 17 item 11: a raw Zenoh query for 'rig/left' used to get no reply at all."""
-    from spherefast_service.codec import decode_error, encode_raw_frame
+    from spherefast_service.codec import decode_error
 
     _, c, _ = running
-    replies = list(
-        c._session.get(selector, payload=encode_raw_frame(noise_image(SIZE_HW, 0)), timeout=10)
-    )
+    frame = encode_raw_frame(noise_image(SIZE_HW, 0))
+    replies = list(c._session.get(selector, payload=frame, encoding=RAW_ENCODING, timeout=10))
     errors = [decode_error(r.err.payload.to_bytes()) for r in replies if r.err is not None]
     assert len(replies) == 1 and errors[0][0] == code, replies
     assert re.search(match, errors[0][1]), errors

@@ -60,6 +60,8 @@ def test_published_frames_come_back_as_keypoints(calibs, reference, tmp_path):
             for i, img in enumerate(images[1:], start=101):
                 c.publish("front", img, sequence=i, stamp_ns=5_000 + i)  # one at a time: no drops
                 got = results.get(timeout=10)
+                while got.sequence == 100:  # a late result of the routing loop's frames
+                    got = results.get(timeout=10)
                 assert (got.sequence, got.stamp_ns) == (i, 5_000 + i)
                 assert_same_keypoints(got, reference.detect(img))
         # A request is recorded too.
@@ -100,7 +102,11 @@ def test_stream_keeps_the_newest_frames_and_counts_drops(calibs):
             got = [results.get(timeout=10).sequence]
             while got[-1] != 11:
                 got.append(results.get(timeout=10).sequence)
-        stats = c.info("front")["stats"]
+        # The last result is published before the worker counts it processed.
+        stats = wait_for(
+            lambda: (st := c.info("front")["stats"])["processed"] == 1 + len(got) and st,
+            what="the last result counted",
+        )
     # Frame 1 holds the detector, at most 2 more wait in the prepare -> detect hand-over
     # and the ring keeps the newest 2: at least 6 of frames 2..11 are dropped, and counted.
     assert got == sorted(got) and got[0] == 1 and 10 in got
@@ -179,3 +185,62 @@ def test_two_instances_behind_a_router(calibs, reference):
             wait_for(lambda: c.services() == [], what="the tokens to go")
     finally:
         router.close()
+
+
+def test_stream_samples_are_typed_stamped_and_echo_the_attachment(calibs, reference):
+    """What a non-Python subscriber sees: keypoints as spherefast.v1.Keypoints and the
+    overlay as foxglove.ImageAnnotations, each with the Zenoh encoding, the service's HLC
+    timestamp and the frame's attachment; a sensor_msgs CDR frame is taken as well."""
+    from foxglove_schemas_protobuf.ImageAnnotations_pb2 import ImageAnnotations
+
+    from spherefast_service.codec import (
+        ANNOTATIONS_ENCODING,
+        KEYPOINTS_ENCODING,
+        ROS_RAW_ENCODING,
+        WireAttachment,
+        decode_keypoints,
+        encode_raw_frame,
+    )
+    from spherefast_service.keys import key
+
+    port = free_port()
+    cfg = service_config({"front": calibs["front"]}, port)
+    img = noise_image(SIZE_HW, 7)
+    want = reference.detect(img)
+    samples: queue.Queue = queue.Queue()
+    with DetectionService(cfg), client(port) as c:
+        s = c._session
+        subs = [
+            s.declare_subscriber(key("front", leaf), samples.put)
+            for leaf in ("keypoints", "annotations")
+        ]
+        try:
+            got: dict[str, object] = {}
+            seq = 500
+            while len(got) < 2:  # publish until both subscriptions are routed
+                seq += 1
+                att = WireAttachment(seq, 42, 0).encode()
+                s.put(
+                    key("front", "image"),
+                    encode_raw_frame(img, stamp_ns=1234, cdr=True),
+                    encoding=ROS_RAW_ENCODING,
+                    attachment=att,
+                )
+                try:
+                    while True:
+                        sample = samples.get(timeout=0.5)
+                        got[str(sample.key_expr).rsplit("/", 1)[1]] = (sample, att)
+                except queue.Empty:
+                    pass
+        finally:
+            for sub in subs:
+                sub.undeclare()
+    (kp, kp_att), (ann, ann_att) = got["keypoints"], got["annotations"]
+    assert str(kp.encoding) == KEYPOINTS_ENCODING and str(ann.encoding) == ANNOTATIONS_ENCODING
+    assert kp.timestamp is not None and ann.timestamp is not None
+    assert kp.attachment.to_bytes() == kp_att and ann.attachment.to_bytes() == ann_att
+    msg = decode_keypoints(kp.payload.to_bytes(), str(kp.encoding))
+    assert msg.sequence == WireAttachment.decode(kp_att).sequence and msg.stamp_ns == 1234
+    assert_same_keypoints(msg, want)
+    overlay = ImageAnnotations.FromString(ann.payload.to_bytes())
+    assert len(overlay.points[0].points) == len(want)

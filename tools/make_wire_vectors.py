@@ -28,7 +28,13 @@ from typing import Any
 import numpy as np
 from foxglove_schemas_protobuf.RawImage_pb2 import RawImage
 
-from spherefast_service.codec import RAW_SCHEMA, encode_keypoints, wrap_frame_message
+from spherefast_service.codec import (
+    KEYPOINTS_CDR_ENCODING,
+    KEYPOINTS_ENCODING,
+    RAW_ENCODING,
+    ROS_RAW_ENCODING,
+    WireAttachment,
+)
 from spherefast_service.codec.messages import (
     RosImage,
     annotations_proto,
@@ -38,6 +44,7 @@ from spherefast_service.codec.messages import (
     encode_keypoints_proto,
     keypoints_message,
 )
+from spherefast_service.keys import key
 from spherefast_service.msgs import (
     ANNOTATIONS_PROTO,
     ANNOTATIONS_TYPE,
@@ -61,6 +68,12 @@ SCORES = [20.0, 35.5, 101.0]
 SETTINGS = {"n": 9, "ring": "circle", "threshold": 20}
 TIMING = {"queue_s": 0.0, "decode_s": 0.000125, "detect_s": 0.0025, "total_s": 0.003}
 SEQUENCE = 42
+REQUEST_ID = 7
+# Version 1.1 of the keypoints message: the features (scale, orientation, descriptor).
+SCALES = [1.0, 1.5, 2.25]
+ANGLES = [0.0, 0.5, -1.25]
+DESCRIPTORS = np.arange(3 * 32, dtype=np.uint8).reshape(3, 32)
+DESCRIPTOR = "orb"
 IMAGE = np.arange(HEIGHT * WIDTH, dtype=np.uint8).reshape(HEIGHT, WIDTH) * 20
 GID = bytes(range(0xA0, 0xB0))
 
@@ -78,6 +91,10 @@ def _values() -> dict[str, Any]:
         "scores": SCORES,
         "settings": SETTINGS,
         "timing": {k: float(np.float32(v)) for k, v in TIMING.items()},
+        "scales": SCALES,
+        "angles": ANGLES,
+        "descriptors": DESCRIPTORS.tolist(),
+        "descriptor": DESCRIPTOR,
     }
 
 
@@ -89,6 +106,10 @@ def vectors() -> dict[str, tuple[bytes, dict[str, Any]]]:
         scores=np.array(SCORES, np.float32),
         truncated=False,
         image_size_hw=(HEIGHT, WIDTH),
+        scales=np.array(SCALES, np.float32),
+        angles=np.array(ANGLES, np.float32),
+        descriptors=DESCRIPTORS,
+        descriptor=DESCRIPTOR,
     )
     msg = keypoints_message(
         kps,
@@ -138,11 +159,21 @@ def vectors() -> dict[str, tuple[bytes, dict[str, Any]]]:
     return {
         "keypoints.cdr": (
             encode_keypoints_cdr(msg),
-            {**ros(KEYPOINTS_TYPE, f"{ros_topic}/keypoints"), "values": values},
+            {
+                **ros(KEYPOINTS_TYPE, f"{ros_topic}/keypoints"),
+                "zenoh_encoding": KEYPOINTS_CDR_ENCODING,
+                "values": values,
+            },
         ),
         "keypoints.pb": (
             encode_keypoints_proto(msg),
-            {"type": KEYPOINTS_PROTO, "encoding": "protobuf", "values": values},
+            {
+                "type": KEYPOINTS_PROTO,
+                "encoding": "protobuf",
+                "zenoh_encoding": KEYPOINTS_ENCODING,
+                "key_expr": key("front", "keypoints"),
+                "values": values,
+            },
         ),
         "annotations.cdr": (
             encode_annotations_cdr(kps.xy, STAMP_NS),
@@ -156,7 +187,7 @@ def vectors() -> dict[str, tuple[bytes, dict[str, Any]]]:
             encode_image_cdr(
                 RosImage(STAMP_NS, FRAME_ID, HEIGHT, WIDTH, "mono8", False, WIDTH, IMAGE.tobytes())
             ),
-            {**ros(IMAGE_TYPE, ros_topic), "values": image},
+            {**ros(IMAGE_TYPE, ros_topic), "zenoh_encoding": ROS_RAW_ENCODING, "values": image},
         ),
         "attachment.bin": (
             Attachment(SEQUENCE, STAMP_NS, GID).encode(),
@@ -166,29 +197,22 @@ def vectors() -> dict[str, tuple[bytes, dict[str, Any]]]:
                 "values": {"sequence": SEQUENCE, "timestamp_ns": STAMP_NS, "gid": GID.hex()},
             },
         ),
-        "keypoints.sfkp": (
-            encode_keypoints(
-                kps,
-                frame_id=FRAME_ID,
-                sequence=SEQUENCE,
-                stamp_ns=STAMP_NS,
-                settings=SETTINGS,
-                timing=TIMING,
-            ),
+        "frame_mono8.pb": (
+            raw.SerializeToString(),
             {
-                "type": "SFKP",
-                "encoding": "spherefast-sfkp",
-                "key_expr": "spherefast/front/keypoints",
-                "values": {**values, "timing_us": [0, 125, 2500, 3000]},
+                "type": "foxglove.RawImage",
+                "encoding": "protobuf",
+                "zenoh_encoding": RAW_ENCODING,
+                "key_expr": key("front", "image"),
+                "values": image,
             },
         ),
-        "frame_mono8.sffr": (
-            wrap_frame_message(RAW_SCHEMA, raw.SerializeToString(), sequence=SEQUENCE),
+        "attachment_v1.bin": (
+            WireAttachment(SEQUENCE, STAMP_NS, REQUEST_ID).encode(),
             {
-                "type": "SFFR + foxglove.RawImage",
-                "encoding": "spherefast-sffr",
-                "key_expr": "spherefast/front/image",
-                "values": image,
+                "type": "spherefast v1 attachment",
+                "encoding": "binary: u64 sequence, i64 stamp_ns, u64 request_id, little-endian",
+                "values": {"sequence": SEQUENCE, "stamp_ns": STAMP_NS, "request_id": REQUEST_ID},
             },
         ),
     }

@@ -5,8 +5,8 @@ Pure ``bytes <-> values`` functions for the definitions committed in
 
 * keypoints: ``spherefast_msgs/msg/Keypoints`` in CDR (:func:`encode_keypoints_cdr`,
   :func:`decode_keypoints_cdr`) and ``spherefast.v1.Keypoints`` in protobuf
-  (:func:`encode_keypoints_proto`, :func:`decode_keypoints_proto`); both decode to the
-  :class:`~spherefast_service.codec.KeypointsMessage` the ``SFKP`` codec gives;
+  (:func:`encode_keypoints_proto`, :func:`decode_keypoints_proto`); both decode to one
+  value, :class:`KeypointsMessage` (made from detector output by :func:`keypoints_message`);
 * the overlay: ``foxglove_msgs/msg/ImageAnnotations`` in CDR and ``foxglove.ImageAnnotations``
   in protobuf, one ``POINTS`` annotation at the corners, shifted by +0.5 px because Foxglove
   counts from the corner of the top-left pixel;
@@ -32,7 +32,9 @@ from google.protobuf.message import DecodeError
 from ..msgs.keypoints_pb2 import Keypoints as KeypointsProto
 from .cdr import CdrError, CdrReader, CdrWriter
 from .errors import CodecError, ErrorCode
-from .keypoints import TIMING_FIELDS, KeypointsMessage
+
+#: The service-side durations every keypoints message carries, seconds.
+TIMING_FIELDS = ("queue_s", "decode_s", "detect_s", "total_s")
 
 #: Foxglove's image annotations count from the top-left corner of the top-left pixel;
 #: spherefast's pixel centres are integers, so points are shifted by half a pixel.
@@ -49,6 +51,73 @@ _POINT_PB = np.dtype(
 )
 
 
+@dataclass(frozen=True, eq=False)
+class KeypointsMessage:
+    """The keypoints of one image: the fields of ``spherefast_msgs/msg/Keypoints`` and
+    ``spherefast.v1.Keypoints`` as arrays (those of ``spherefast_warp.Keypoints``, plus the
+    image's metadata, the settings and the service's timing).
+
+    Attributes:
+        xy: ``[N, 2]`` float32 pixels, x = column, y = row.
+        bearings: ``[N, 3]`` float32 unit vectors, OpenCV camera frame.
+        scores: ``[N]`` float32 corner scores.
+        truncated: True if the detector found more than ``max_keypoints`` corners.
+        image_size_hw: (height, width) of the image in pixels.
+        frame_id, sequence, stamp_ns: echoed from the image (sequence: the sender's
+            frame counter, from the request's attachment).
+        settings: the detector settings used for this image.
+        timing: service-side durations in seconds, keys :data:`TIMING_FIELDS`.
+        scales: ``[N]`` float32 feature scales, or ``[0]`` when not computed.
+        angles: ``[N]`` float32 orientations in radians, or ``[0]``.
+        descriptors: ``[N, D]`` uint8 descriptors (D = 32 for ORB/BRIEF), or ``[0, 0]``.
+        descriptor: the descriptor type's name (``"orb"``, ...); ``""``: none.
+    """
+
+    xy: np.ndarray = field(repr=False)
+    bearings: np.ndarray = field(repr=False)
+    scores: np.ndarray = field(repr=False)
+    truncated: bool
+    image_size_hw: tuple[int, int]
+    frame_id: str
+    sequence: int
+    stamp_ns: int
+    settings: dict[str, Any]
+    timing: dict[str, float]
+    scales: np.ndarray = field(default_factory=lambda: np.empty(0, np.float32), repr=False)
+    angles: np.ndarray = field(default_factory=lambda: np.empty(0, np.float32), repr=False)
+    descriptors: np.ndarray = field(default_factory=lambda: np.empty((0, 0), np.uint8), repr=False)
+    descriptor: str = ""
+
+    def __len__(self) -> int:
+        return int(self.scores.shape[0])
+
+
+def _features(
+    n: int, scales: Any, angles: Any, descriptors: Any
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The optional per-corner arrays, checked: ``[N]`` or empty each; descriptors
+    ``[N, D]`` from ``N * D`` bytes (flat or 2-D), or empty.
+
+    Raises:
+        CodecError: ``bad_keypoints`` for a length that is neither N nor 0.
+    """
+    out = []
+    for name, values in (("scales", scales), ("angles", angles)):
+        arr = np.empty(0, np.float32) if values is None else np.asarray(values, np.float32)
+        arr = arr.reshape(-1)
+        if arr.size not in (0, n):
+            raise CodecError(ErrorCode.BAD_KEYPOINTS, f"{arr.size} {name} for {n} keypoints")
+        out.append(arr)
+    desc = np.empty(0, np.uint8) if descriptors is None else np.asarray(descriptors, np.uint8)
+    if desc.size == 0:
+        desc = np.empty((0, 0), np.uint8)
+    elif n == 0 or desc.size % n:
+        raise CodecError(ErrorCode.BAD_KEYPOINTS, f"{desc.size} descriptor bytes for {n} keypoints")
+    else:
+        desc = desc.reshape(n, desc.size // n)
+    return out[0], out[1], desc
+
+
 def keypoints_message(
     kps: Any,
     *,
@@ -62,7 +131,8 @@ def keypoints_message(
 
     Args:
         kps: anything with ``xy [N, 2]``, ``bearings [N, 3]``, ``scores [N]``,
-            ``truncated`` and ``image_size_hw``.
+            ``truncated`` and ``image_size_hw``; and, if it has them, ``scales``,
+            ``angles``, ``descriptors`` and ``descriptor`` (else they are left empty).
         frame_id, sequence, stamp_ns: echoed from the image.
         settings: JSON-serialisable detector settings (``SphereFast.settings``).
         timing: durations in seconds, keys among ``TIMING_FIELDS`` (missing = 0).
@@ -82,6 +152,12 @@ def keypoints_message(
     if unknown:
         raise CodecError(ErrorCode.BAD_KEYPOINTS, f"unknown timing keys {sorted(unknown)}")
     height, width = (int(v) for v in kps.image_size_hw)
+    scales, angles, descriptors = _features(
+        len(scores),
+        getattr(kps, "scales", None),
+        getattr(kps, "angles", None),
+        getattr(kps, "descriptors", None),
+    )
     return KeypointsMessage(
         xy=xy,
         bearings=bearings,
@@ -93,6 +169,10 @@ def keypoints_message(
         stamp_ns=int(stamp_ns),
         settings=dict(settings or {}),
         timing={k: float((timing or {}).get(k, 0.0)) for k in TIMING_FIELDS},
+        scales=scales,
+        angles=angles,
+        descriptors=descriptors,
+        descriptor=str(getattr(kps, "descriptor", "") or ""),
     )
 
 
@@ -119,6 +199,7 @@ def _message(
     stamp_ns: int,
     settings: str,
     timing: list[float],
+    features: tuple[Any, Any, Any, str],
 ) -> KeypointsMessage:
     n = len(scores)
     if xy.size != 2 * n or bearings.size != 3 * n:
@@ -141,6 +222,8 @@ def _message(
         stamp_ns=stamp_ns,
         settings=parsed if isinstance(parsed, dict) else {},
         timing=dict(zip(TIMING_FIELDS, timing, strict=True)),
+        **dict(zip(("scales", "angles", "descriptors"), _features(n, *features[:3]))),
+        descriptor=features[3],
     )
 
 
@@ -169,6 +252,10 @@ def encode_keypoints_cdr(msg: KeypointsMessage) -> bytes:
     w.string(_settings_json(msg.settings))
     for name in TIMING_FIELDS:
         w.float32(msg.timing.get(name, 0.0))
+    w.array(msg.scales, "<f4")
+    w.array(msg.angles, "<f4")
+    w.array(msg.descriptors.reshape(-1), "u1")
+    w.string(msg.descriptor)
     return w.getvalue()
 
 
@@ -186,16 +273,21 @@ def decode_keypoints_cdr(data: bytes | bytearray | memoryview) -> KeypointsMessa
         xy, bearings, scores = r.array("<f4"), r.array("<f4"), r.array("<f4")
         settings = r.string()
         timing = [r.float32() for _ in TIMING_FIELDS]
+        # Version 1.1 fields; a 1.0 message ends here. Bytes after the last known field
+        # (a later minor version's) are ignored.
+        features: tuple[Any, Any, Any, str] = (None, None, None, "")
+        if r.remaining:
+            features = (r.array("<f4"), r.array("<f4"), r.array("u1"), r.string())
     except CdrError as exc:
         raise CodecError(ErrorCode.BAD_KEYPOINTS, f"spherefast_msgs/msg/Keypoints: {exc}") from exc
     return _message(
-        xy, bearings, scores, truncated, hw, frame_id, sequence, stamp, settings, timing
+        xy, bearings, scores, truncated, hw, frame_id, sequence, stamp, settings, timing, features
     )
 
 
 # spherefast.v1.Keypoints (protobuf) --------------------------------------------------
 
-_ARRAY_FIELDS = ("positions", "bearings", "scores")
+_ARRAY_FIELDS = ("positions", "bearings", "scores", "scales", "angles")
 _FIELD_NUMBERS = {f.name: f.number for f in KeypointsProto.DESCRIPTOR.fields}
 
 
@@ -219,7 +311,7 @@ def _packed_floats(name: str, values: np.ndarray) -> bytes:
 def encode_keypoints_proto(msg: KeypointsMessage) -> bytes:
     """``msg`` as a serialised ``spherefast.v1.Keypoints``.
 
-    The scalar fields go through the generated class; the three float arrays are written
+    The scalar fields go through the generated class; the float arrays are written
     as packed fields straight from NumPy (a message is the concatenation of its fields,
     so the bytes parse as one message).
 
@@ -237,11 +329,13 @@ def encode_keypoints_proto(msg: KeypointsMessage) -> bytes:
         sequence=msg.sequence,
         truncated=msg.truncated,
         settings=_settings_json(msg.settings),
+        descriptors=msg.descriptors.tobytes(),
+        descriptor=msg.descriptor,
     )
     pb.timestamp.FromNanoseconds(msg.stamp_ns)
     for name in TIMING_FIELDS:
         setattr(pb, name, msg.timing.get(name, 0.0))
-    arrays = (msg.xy, msg.bearings, msg.scores)
+    arrays = (msg.xy, msg.bearings, msg.scores, msg.scales, msg.angles)
     return pb.SerializeToString() + b"".join(map(_packed_floats, _ARRAY_FIELDS, arrays))
 
 
@@ -255,7 +349,10 @@ def decode_keypoints_proto(data: bytes | bytearray | memoryview) -> KeypointsMes
         pb = KeypointsProto.FromString(bytes(data))
     except DecodeError as exc:
         raise CodecError(ErrorCode.BAD_KEYPOINTS, f"spherefast.v1.Keypoints: {exc}") from exc
-    xy, bearings, scores = (np.array(getattr(pb, k), np.float32) for k in _ARRAY_FIELDS)
+    xy, bearings, scores, scales, angles = (
+        np.array(getattr(pb, k), np.float32) for k in _ARRAY_FIELDS
+    )
+    descriptors = np.frombuffer(pb.descriptors, np.uint8)
     return _message(
         xy,
         bearings,
@@ -267,6 +364,7 @@ def decode_keypoints_proto(data: bytes | bytearray | memoryview) -> KeypointsMes
         pb.timestamp.ToNanoseconds(),
         pb.settings,
         [getattr(pb, k) for k in TIMING_FIELDS],
+        (scales, angles, descriptors, pb.descriptor),
     )
 
 

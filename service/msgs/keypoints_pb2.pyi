@@ -28,6 +28,10 @@ class Keypoints(_message.Message):
         "decode_s",
         "detect_s",
         "total_s",
+        "scales",
+        "angles",
+        "descriptors",
+        "descriptor",
     )
     TIMESTAMP_FIELD_NUMBER: _ClassVar[int]
     FRAME_ID_FIELD_NUMBER: _ClassVar[int]
@@ -43,6 +47,10 @@ class Keypoints(_message.Message):
     DECODE_S_FIELD_NUMBER: _ClassVar[int]
     DETECT_S_FIELD_NUMBER: _ClassVar[int]
     TOTAL_S_FIELD_NUMBER: _ClassVar[int]
+    SCALES_FIELD_NUMBER: _ClassVar[int]
+    ANGLES_FIELD_NUMBER: _ClassVar[int]
+    DESCRIPTORS_FIELD_NUMBER: _ClassVar[int]
+    DESCRIPTOR_FIELD_NUMBER: _ClassVar[int]
     timestamp: _timestamp_pb2.Timestamp
     frame_id: str
     height: int
@@ -57,6 +65,10 @@ class Keypoints(_message.Message):
     decode_s: float
     detect_s: float
     total_s: float
+    scales: _containers.RepeatedScalarFieldContainer[float]
+    angles: _containers.RepeatedScalarFieldContainer[float]
+    descriptors: bytes
+    descriptor: str
     def __init__(
         self,
         timestamp: _Optional[_Union[datetime.datetime, _timestamp_pb2.Timestamp, _Mapping]] = ...,
@@ -73,4 +85,8 @@ class Keypoints(_message.Message):
         decode_s: _Optional[float] = ...,
         detect_s: _Optional[float] = ...,
         total_s: _Optional[float] = ...,
+        scales: _Optional[_Iterable[float]] = ...,
+        angles: _Optional[_Iterable[float]] = ...,
+        descriptors: _Optional[bytes] = ...,
+        descriptor: _Optional[str] = ...,
     ) -> None: ...

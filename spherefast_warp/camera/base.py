@@ -151,6 +151,38 @@ class CameraModel(abc.ABC):
         f[rho == 0] = -self.focal_px
         return f
 
+    def scaled(self, factor: float) -> CameraModel:
+        """The same camera seen through its image resized by ``factor`` (an image pyramid).
+
+        The resized image is ``round(H * factor) x round(W * factor)`` pixels, as
+        ``cv2.resize(image, None, fx=factor, fy=factor)`` makes it, and a pixel ``x`` of
+        this model is ``(x + 0.5) * factor - 0.5`` there (pixel centres at integers, the
+        image's outer edge fixed): the scaled model gives that pixel the same bearing.
+
+        Args:
+            factor: the resize factor, in (0, 16]; below 1 for a coarser level.
+
+        Raises:
+            CalibrationError: ``factor`` out of range, a model class that cannot be
+                scaled, or a scaled image too small for the model's own checks.
+
+        Example:
+            >>> from spherefast_warp.camera import EquidistantModel
+            >>> half = EquidistantModel.from_fov(190.0, size_hw=(480, 640)).scaled(0.5)
+            >>> half.size_hw, half.center_xy
+            ((240, 320), (159.5, 119.5))
+        """
+        f = check_finite("factor", factor, 1e-6, 16.0, note="the resize factor")
+        h, w = self.size_hw
+        size = (int(np.rint(h * f)), int(np.rint(w * f)))
+        if min(size) < 1:
+            raise CalibrationError(f"factor {f:g} leaves no pixel of the {w}x{h} image")
+        return self._scaled(f, size)
+
+    def _scaled(self, factor: float, size_hw: tuple[int, int]) -> CameraModel:
+        """:meth:`scaled` of this class (``size_hw`` already computed)."""
+        raise CalibrationError(f"{type(self).__name__} has no scaled() model")
+
     def __repr__(self) -> str:
         p = self.params()
         kind = p.get("type", type(self).__name__)
@@ -436,6 +468,15 @@ class KMatrixModel(CameraModel):
         theta = np.arctan2(np.hypot(unit[:, 0], unit[:, 1]), unit[:, 2])
         ok = ok & good & (theta <= self.max_incidence + 1e-12) & np.isfinite(pixels).all(1)
         return pixels, ok
+
+    def _scaled(self, factor: float, size_hw: tuple[int, int]) -> CameraModel:
+        from .loaders import from_params  # the loaders import every model class
+
+        p = self.params()
+        p["fx"], p["fy"], p["skew"] = self.fx * factor, self.fy * factor, self.skew * factor
+        p["cx"], p["cy"] = (self.cx + 0.5) * factor - 0.5, (self.cy + 0.5) * factor - 0.5
+        p["size_hw"] = list(size_hw)
+        return from_params(p)
 
     def params(self) -> dict[str, Any]:
         return {

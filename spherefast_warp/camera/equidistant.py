@@ -123,6 +123,10 @@ class EquidistantModel(CameraModel):
         valid = theta <= self.max_incidence + 1e-12
         return pixels, valid
 
+    def _scaled(self, factor: float, size_hw: tuple[int, int]) -> EquidistantModel:
+        cx, cy = ((c + 0.5) * factor - 0.5 for c in self.center_xy)
+        return EquidistantModel(self.f * factor, (cx, cy), size_hw, self.fov_deg)
+
     def params(self) -> dict[str, Any]:
         return {
             "type": "equidistant",

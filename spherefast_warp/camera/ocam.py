@@ -376,6 +376,14 @@ class OCamModel(CameraModel):
         """The direct polynomial itself, f(rho) = pol(rho) (float64)."""
         return _polyval(self.pol, np.atleast_1d(np.asarray(rho, dtype=np.float64)))
 
+    def _scaled(self, factor: float, size_hw: tuple[int, int]) -> OCamModel:
+        # rho' = factor rho: the ray (u', v', factor pol(rho' / factor)), so a_k' =
+        # a_k factor^(1 - k); rho' = factor invpol(theta); the affine has no unit.
+        k = np.arange(self.pol.size)
+        pol = self.pol * factor ** (1.0 - k)
+        row, col = ((c + 0.5) * factor - 0.5 for c in self.center_rc)
+        return OCamModel(pol, (row, col), self.affine, size_hw, invpol=self.invpol * factor)
+
     def params(self) -> dict[str, Any]:
         return {
             "type": "ocamcalib",

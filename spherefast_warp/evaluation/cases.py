@@ -27,7 +27,7 @@ from __future__ import annotations
 
 import math
 import warnings
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass, replace
 from functools import cache
 from typing import Any
@@ -56,6 +56,22 @@ SCENES = {
     "polygons": lambda seed: polygon_planes(seed=seed),
     "blocks": lambda seed: blocks_world(seed=seed),
 }
+
+
+@dataclass(frozen=True)
+class Cases:
+    """Cases to evaluate, counted before any of them is rendered or read, so that a run
+    can say "case i of N" and estimate the time left. Iterating renders them one by one."""
+
+    count: int
+    make: Callable[[], Iterator[Case]]
+
+    def __len__(self) -> int:
+        return self.count
+
+    def __iter__(self) -> Iterator[Case]:
+        return self.make()
+
 
 #: Real calibrations rendered through, by lens class (files under ../shared/datasets).
 REAL_LENSES = {
@@ -226,16 +242,37 @@ def synthetic_cases(
     lenses: tuple[str, ...] | None = None,
     seed: int = 0,
     borders: bool = False,
-) -> Iterator[Case]:
+    supersample: int = 4,
+) -> Cases:
     """Rendered scenes through every suite lens, each with a rotated second view.
 
     With ``borders``, renders through a real calibration are black outside that camera's
     :func:`reference_area` (and the catadioptric camera needs no annulus mask: its blind
-    spot is black too).
+    spot is black too). ``supersample=1`` renders one ray per pixel centre, as a sensor
+    without an optical low-pass filter sees a sharp image: edges alias into staircases,
+    where the segment test fires (the "aliased" condition of ``spherefast eval``).
     """
-    rng = np.random.default_rng(seed)
     names = scenes or (("checkerboard", "polygons") if quick else tuple(SCENES))
-    for lens, cls, model, annulus in lenses_for(quick, size, lenses):
+    suite_lenses = lenses_for(quick, size, lenses)
+    return Cases(
+        len(suite_lenses) * len(names),
+        lambda: _synthetic(
+            suite_lenses, names, quick=quick, seed=seed, borders=borders, supersample=supersample
+        ),
+    )
+
+
+def _synthetic(
+    suite_lenses: list[tuple[str, str, CameraModel, tuple | None]],
+    names: tuple[str, ...],
+    *,
+    quick: bool,
+    seed: int,
+    borders: bool,
+    supersample: int = 4,
+) -> Iterator[Case]:
+    rng = np.random.default_rng(seed)
+    for lens, cls, model, annulus in suite_lenses:
         mask = None
         area = reference_area(lens) if borders and lens in REAL_IMAGE_SETS else None
         if cls == "catadioptric" and annulus is not None and area is None:
@@ -246,7 +283,7 @@ def synthetic_cases(
             scene: Scene = SCENES[scene_name](seed + i)
             axis = rng.normal(size=3)
             rot0 = rotation_about(axis, rng.uniform(0, 2 * np.pi))
-            opts: dict[str, Any] = dict(supersample=4, blur_sigma=0.7, noise_sigma=2.0)
+            opts: dict[str, Any] = dict(supersample=supersample, blur_sigma=0.7, noise_sigma=2.0)
             v1 = render(
                 model,
                 scene,
@@ -306,19 +343,44 @@ def _black_outside(view: Rendered, area: np.ndarray) -> Rendered:
     )
 
 
-def real_cases(*, quick: bool, borders: bool = False) -> Iterator[Case]:
+def real_cases(*, quick: bool, borders: bool = False) -> Cases:
     """The toolbox checkerboard sets (Fisheye2, KaidanOmni) with their sub-pixel corners;
     with ``borders``, also every other real image set, for its rim only (no corners)."""
     if shared_datasets_dir() is None:
-        return
-    for set_name, cls in (("Fisheye2", "fisheye"), ("KaidanOmni", "catadioptric")):
-        ts = load_toolbox_set(set_name)
+        return Cases(0, lambda: iter(()))
+    toolbox = [
+        (set_name, cls, load_toolbox_set(set_name))
+        for set_name, cls in (("Fisheye2", "fisheye"), ("KaidanOmni", "catadioptric"))
+    ]
+    # a rim run scores every real image: they cost a fraction of a second each
+    per_set = [min(4, len(ts)) if quick and not borders else len(ts) for _, _, ts in toolbox]
+    others: list[tuple[str, str, CameraModel, list]] = []
+    if borders:
+        for set_name, (_, calib, _, cls) in REAL_IMAGE_SETS.items():
+            if calib == "toolbox":
+                continue
+            try:
+                model, files = real_image_set(set_name)
+            except FileNotFoundError:
+                continue
+            others.append((set_name, cls, model, files))
+    count = sum(per_set) + sum(len(files) for *_, files in others)
+    return Cases(count, lambda: _real(toolbox, per_set, others, borders=borders))
+
+
+def _real(
+    toolbox: list[tuple[str, str, Any]],
+    per_set: list[int],
+    others: list[tuple[str, str, CameraModel, list]],
+    *,
+    borders: bool,
+) -> Iterator[Case]:
+    for (set_name, cls, ts), keep in zip(toolbox, per_set, strict=True):
         samples = list(ts)
         corners = np.concatenate([s.corners_xy for s in samples])
         annulus = _annulus(ts.model, corners) if cls == "catadioptric" else None
         outer = outer_region(ts.model, cls, annulus)
-        # a rim run scores every real image: they cost a fraction of a second each
-        for s in samples[:4] if quick and not borders else samples:
+        for s in samples[:keep]:
             yield Case(
                 name=f"real-{set_name}/{s.name}",
                 lens=set_name,
@@ -333,15 +395,7 @@ def real_cases(*, quick: bool, borders: bool = False) -> Iterator[Case]:
                 dont_care_xy=np.zeros((0, 2)),
                 border_area=reference_area(set_name) if borders else None,
             )
-    if not borders:
-        return
-    for set_name, (_, calib, _, cls) in REAL_IMAGE_SETS.items():
-        if calib == "toolbox":
-            continue
-        try:
-            model, files = real_image_set(set_name)
-        except FileNotFoundError:
-            continue
+    for set_name, cls, model, files in others:
         nothing = np.zeros(model.size_hw, bool)
         for path in files:
             yield Case(

@@ -20,10 +20,12 @@ from .report import (
 )
 from .suite import SuiteConfig, aggregate, run_suite
 
-#: Quick run: the baseline, the report's seed ring and our default.
+#: Quick run: the baseline, the report's seed ring, our default and the default without
+#: its edge-response test (what that test contributes).
 QUICK_DETECTORS = (
     DetectorSpec("opencv", None),
     DetectorSpec("constant", "constant"),
+    DetectorSpec("no-edge", "default", overrides=(("edge", 0.0),)),
     DetectorSpec("default", "default"),
 )
 #: Full run: every seed mode of the report, the interpolation control and ablations.
@@ -38,6 +40,7 @@ FULL_DETECTORS = (
     DetectorSpec("shape+shift", "shape", apex_shift=0.7),
     DetectorSpec("circle+shift+merge", "circle", apex_shift=0.7, merge=1.3, rc12=3.75),
     DetectorSpec("shape+shift+merge", "shape", apex_shift=0.7, merge=1.3, rc12=3.75),
+    DetectorSpec("no-edge", "default", overrides=(("edge", 0.0),)),
     DetectorSpec("default", "default"),
 )
 #: Rim run (``--ablation``): planar FAST, each mask, and the default with one part off
@@ -56,6 +59,7 @@ ABLATION_DETECTORS = (
     ),
     DetectorSpec("no-shift+auto", "default", mask="auto", overrides=(("apex_shift", 0.0),)),
     DetectorSpec("no-merge+auto", "default", mask="auto", overrides=(("merge", 0.0),)),
+    DetectorSpec("no-edge+auto", "default", mask="auto", overrides=(("edge", 0.0),)),
 )
 
 
@@ -77,6 +81,12 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         action="store_true",
         help="the rim run: real cameras' black borders, every real image set, rim "
         "false positives, masks and the default with one part off (fast9)",
+    )
+    p.add_argument(
+        "--aliased",
+        action="store_true",
+        help="render the synthetic scenes with one ray per pixel (no anti-aliasing): "
+        "staircase edges, as a sharp lens on a sensor without a low-pass filter gives",
     )
     p.add_argument("--thresholds", type=int, nargs="+", default=[25])
     p.add_argument(
@@ -109,6 +119,7 @@ def run(a: argparse.Namespace) -> int:
         scenes=tuple(a.scenes) if a.scenes else None,
         lenses=tuple(a.lenses) if a.lenses else None,
         borders=a.ablation,
+        supersample=1 if a.aliased else 4,
     )
     t0 = time.perf_counter()
     rows, examples = run_suite(specs, config, keep_examples=4 if a.quick else 12)
@@ -137,6 +148,7 @@ def run(a: argparse.Namespace) -> int:
         )
         print(rim)
     kind = "ablation" if a.ablation else "quick" if a.quick else "full"
+    kind += ", aliased renders" if a.aliased else ""
     (out / "results.md").write_text(
         f"# spherefast evaluation ({kind}{', quick' if a.quick and a.ablation else ''})\n\n"
         f"{rim}## Targets: {'default+auto' if a.ablation else 'default'} vs planar FAST\n\n"

@@ -62,11 +62,13 @@ class DetectorSpec:
     Attributes:
         name: label in tables and plots.
         ring: a ring mode; "default" for the detector's own defaults (ring, rc, apex
-            shift and merge exactly as ``SphereFast(model)`` picks them); or None for
-            OpenCV's ``FastFeatureDetector`` (n = 9 only; for other n the baseline is our
+            shift, merge and edge test exactly as ``SphereFast(model)`` picks them); or
+            None for OpenCV's ``FastFeatureDetector`` (n = 9 only; for other n the baseline is our
             "planar" ring, which equals OpenCV at n = 9).
         apex_shift: apex shift fraction (0: off).
         merge: merge radius in multiples of the ring radius (0: 3x3 NMS only).
+        edge: edge-response rejection ratio (0: off; see
+            :mod:`spherefast_warp.kernels.edge`).
         rc9: ring radius at the axis for n = 9, pixels.
         rc12: ring radius for n >= 12 (a wider ring suits the longer arc).
         mask: one of :data:`MASKS`: no detection mask, the calibration's valid region,
@@ -80,6 +82,7 @@ class DetectorSpec:
     ring: str | None
     apex_shift: float = 0.0
     merge: float = 0.0
+    edge: float = 0.0
     rc9: float = 3.0
     rc12: float = 3.0
     mask: str = "none"
@@ -131,6 +134,7 @@ class DetectorSpec:
                 n=n,
                 apex_shift=self.apex_shift,
                 merge=self.merge,
+                edge=self.edge,
                 max_keypoints=1_000_000,
             )
         lut = shared_lut(model, config.ring_spec(), mask)

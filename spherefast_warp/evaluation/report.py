@@ -192,7 +192,11 @@ def target_check(agg: list[dict], candidate: str = "default") -> tuple[str, bool
 
 
 def plots(agg: list[dict], detectors: list[str], out_dir: Path) -> list[Path]:
-    """Recall and repeatability against incidence band, a PNG per lens class (matplotlib)."""
+    """Recall and repeatability against incidence band, a PNG per lens class (matplotlib).
+
+    Where a group has no repeatability (no second views: the real checkerboard sets), the
+    second panel shows precision, so that no panel is drawn empty.
+    """
     try:
         import matplotlib
 
@@ -206,17 +210,21 @@ def plots(agg: list[dict], detectors: list[str], out_dir: Path) -> list[Path]:
     for data, cls in groups(agg):
         ns = sorted({a["n"] for a in agg})
         t = sorted({a["t"] for a in agg})[0]
+        drawn = [d for d in detectors if d in PLOT_STYLE]
+
+        def curve(key: str, d: str, n: int, data=data, cls=cls, t=t) -> list[float]:
+            return [idx.get((data, cls, d, n, t, "all", b), {}).get(key, np.nan) for b in bands]
+
+        # a set without second views (the real checkerboards) has no repeatability:
+        # its second panel shows precision instead of an empty frame
+        has_rep = any(np.isfinite(curve("repeatability", d, n)).any() for d in drawn for n in ns)
+        second = ("repeatability", "repeatability") if has_rep else ("precision", "precision")
         fig, axes = plt.subplots(1, 2 * len(ns), figsize=(5 * 2 * len(ns), 3.6), squeeze=False)
         for j, n in enumerate(ns):
-            for k, (key, title) in enumerate(
-                (("recall3", "recall @ 3 px"), ("repeatability", "repeatability"))
-            ):
+            for k, (key, title) in enumerate((("recall3", "recall @ 3 px"), second)):
                 ax = axes[0, 2 * j + k]
-                for d in [d for d in detectors if d in PLOT_STYLE]:
-                    ys = [
-                        idx.get((data, cls, d, n, t, "all", b), {}).get(key, np.nan) for b in bands
-                    ]
-                    ax.plot(range(len(bands)), ys, label=d, **PLOT_STYLE[d])
+                for d in drawn:
+                    ax.plot(range(len(bands)), curve(key, d, n), label=d, **PLOT_STYLE[d])
                 ax.set_xticks(range(len(bands)), bands)
                 ax.set_xlabel("incidence (deg)")
                 ax.set_title(f"fast{n} {title}")
@@ -268,11 +276,13 @@ def rim_table(
     plain: str = "default",
     calibration: str = "default+calibration",
     auto: str = "default+auto",
+    no_edge: str = "no-edge+auto",
     n: int = 9,
     t: int = 25,
 ) -> str:
     """Rim false positives per image, per lens class (synthetic) and per real set, with
-    the recall of the masked detector against the unmasked one (Markdown).
+    the recall of the masked detector against the unmasked one, and the masked detector
+    without its edge-response test (``no_edge``; "-" where it did not run) (Markdown).
 
     ``agg_class`` comes from ``aggregate(rows)``, ``agg_source`` from
     ``aggregate(rows, by="source")``.
@@ -281,9 +291,10 @@ def rim_table(
         "| lens class / set | data | images | rim FP/img planar FAST | ours: no mask | "
         "calibration mask | auto mask | within 10 px: planar / no mask / auto | "
         "R3 all: no mask -> auto | R3 outer: no mask -> auto | "
-        "P at equal budget: ours + auto / planar FAST |"
+        "P at equal budget: ours + auto / planar FAST | "
+        "without the edge test: rim FP/img, P at equal budget (ours / planar) |"
     )
-    lines = [head, "|---" * 11 + "|"]
+    lines = [head, "|---" * 12 + "|"]
     for agg, by in ((agg_class, "lens_class"), (agg_source, "source")):
         idx = _by(agg, by)
         groups_ = sorted(
@@ -316,6 +327,19 @@ def rim_table(
                 if e is None or b is None or not e["n_det"]
                 else (f"{_f(e['precision'])} / {_f(b['precision'])}")
             )
+            ne = idx.get((data, group, no_edge, n, t, "all", "all"))
+            ne_e = idx.get((data, group, no_edge, n, t, "equal", "all"))
+            ne_b = idx.get((data, group, BASELINE, n, t, f"equal:{no_edge}", "all"))
+            no_edge_cell = (
+                "-"
+                if ne is None
+                else f"{_f(ne['rim_per_image'], 2)}, "
+                + (
+                    "-"
+                    if ne_e is None or ne_b is None or not ne_e["n_det"]
+                    else f"{_f(ne_e['precision'])} / {_f(ne_b['precision'])}"
+                )
+            )
             name = group.removeprefix("real-")
             lines.append(
                 f"| {name} | {data} | {int(cell[plain]['n_images'])} | "
@@ -326,7 +350,8 @@ def rim_table(
                 f"{_f(cell[BASELINE]['rim_wide_per_image'], 1)} / "
                 f"{_f(cell[plain]['rim_wide_per_image'], 1)} / "
                 f"{_f(cell[auto]['rim_wide_per_image'], 1)} | "
-                f"{rec(cell[plain], cell[auto])} | {rec(out_p, out_a)} | {eq} |"
+                f"{rec(cell[plain], cell[auto])} | {rec(out_p, out_a)} | {eq} | "
+                f"{no_edge_cell} |"
             )
     return "\n".join(lines) + "\n"
 

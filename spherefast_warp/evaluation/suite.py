@@ -19,7 +19,7 @@ import math
 import sys
 import time
 from collections import defaultdict
-from collections.abc import Iterable, Sequence
+from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Any
 
@@ -32,7 +32,7 @@ from ..valid_region import (
     ring_reach_px,
     valid_region,
 )
-from .cases import Case, real_cases, synthetic_cases
+from .cases import Case, Cases, real_cases, synthetic_cases
 from .detectors import Detections, DetectorSpec
 from .metrics import greedy_match, mask_at, near_border, repeatability, score_detections
 from .render import depth_at, transfer_bearings
@@ -75,6 +75,9 @@ class SuiteConfig:
     #: Rim cases: black outside each real camera's area, every real image set (see
     #: :mod:`.cases`), rim false positives counted.
     borders: bool = False
+    #: Rays per pixel side of the synthetic renders (1: aliased edges, see
+    #: :func:`.cases.synthetic_cases`).
+    supersample: int = 4
 
 
 def _rotation_rep(case: Case, d: Detections, d2: Detections, valid: np.ndarray) -> dict:
@@ -222,7 +225,7 @@ def run_suite(
     A progress line per case goes to ``progress`` (default: standard error).
     """
     progress = sys.stderr if progress is None else progress
-    cases: list[Iterable[Case]] = []
+    cases: list[Cases] = []
     if config.synthetic:
         cases.append(
             synthetic_cases(
@@ -231,6 +234,7 @@ def run_suite(
                 scenes=config.scenes,
                 lenses=config.lenses,
                 borders=config.borders,
+                supersample=config.supersample,
             )
         )
     if config.real:
@@ -240,6 +244,7 @@ def run_suite(
     built: dict[tuple, Any] = {}
     t0 = time.perf_counter()
     count = 0
+    total = sum(len(c) for c in cases)
     calib: dict[int, tuple[Any, np.ndarray]] = {}  # id(model) -> (model, region)
     for stream in cases:
         for case in stream:
@@ -290,12 +295,25 @@ def run_suite(
                                 )
                     if len(examples) < keep_examples and n == config.arcs[0]:
                         examples.append((case, dets))
+            elapsed = time.perf_counter() - t0
             print(
-                f"[eval] {count:3d} {case.name:40s} {time.perf_counter() - t0:6.1f} s",
+                f"[eval] {count:3d} of {total} {case.name:40s} {elapsed:6.1f} s, "
+                f"{_eta(elapsed, count, total)} left",
                 file=progress,
                 flush=True,
             )
     return rows, examples
+
+
+def _eta(elapsed: float, done: int, total: int) -> str:
+    """The time left at the mean pace so far, as m:ss (``"0:00"`` when done).
+
+    Example:
+        >>> _eta(30.0, 3, 9)
+        '1:00'
+    """
+    left = elapsed / max(done, 1) * max(total - done, 0)
+    return f"{int(left // 60)}:{int(left % 60):02d}"
 
 
 class _Regions:

@@ -6,8 +6,9 @@ their scores into an otherwise all-zero score image and lists the corners. The k
 here finish the frame from the list alone: the 3x3 NMS and apex shift of
 :mod:`~spherefast_warp.kernels.nms` (the same suppression, the same output slots; no
 scan of every pixel), and the reset of the written scores, so the image is all zero for
-the next frame. One more kernel, run once per ring, bounds the ring's integer sample
-positions for the pre-filter.
+the next frame. The edge test (:mod:`~spherefast_warp.kernels.edge`) runs on the NMS
+survivors of either path. One more kernel, run once per ring, bounds the ring's integer
+sample positions for the pre-filter.
 """
 
 from __future__ import annotations
@@ -16,6 +17,7 @@ import functools
 
 import warp as wp
 
+from .edge import edge_keeps
 from .frame import FrameParams
 from .nms import apex_xy, is_local_max
 from .sampling import LAYOUTS, RingTable, ring_point, ring_words, vec16i
@@ -23,7 +25,8 @@ from .sampling import LAYOUTS, RingTable, ring_point, ring_words, vec16i
 
 @functools.cache
 def corner_nms_kernel(layout: str) -> wp.Kernel:
-    """3x3 NMS and the apex shift over one band's corner list (one thread walks it all).
+    """3x3 NMS, the edge test and the apex shift over one band's corner list (one thread
+    walks it all).
 
     Survivors go to the band's slots of the candidate arrays exactly as
     :func:`~spherefast_warp.kernels.nms.nms_kernel` writes them: the post-processing
@@ -33,6 +36,7 @@ def corner_nms_kernel(layout: str) -> wp.Kernel:
 
     @wp.kernel(enable_backward=False, module="unique")
     def nms_corner_list(
+        img: wp.array2d(dtype=wp.uint8),
         scores: wp.array2d(dtype=wp.int32),
         corners: wp.array(dtype=wp.vec2i),
         found: wp.array(dtype=wp.int32),
@@ -54,6 +58,8 @@ def corner_nms_kernel(layout: str) -> wp.Kernel:
             x = p - y * w
             s = scores[y, x]
             if fp.nonmax != 0 and not is_local_max(scores, x, y, s):
+                continue
+            if not edge_keeps(wp.static(mode), ring, img, x, y, corners[i][1], fp.edge_k):
                 continue
             cand_pix[start + kept] = wp.vec3i(x, y, s)
             cand_xy[start + kept] = apex_xy(

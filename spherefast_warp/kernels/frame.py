@@ -23,7 +23,9 @@ class FrameParams:
 
     ``merge_r2`` is the largest squared pixel distance (between rounded positions) at
     which two detections merge, -1 when merging is off; ``merge_reach`` is how many grid
-    cells around a detection's own cell can hold such a neighbour.
+    cells around a detection's own cell can hold such a neighbour; ``edge_k`` is the
+    edge-response test's ratio in its fixed-point form
+    (:func:`~spherefast_warp.kernels.edge.edge_k`, 0 = off).
     """
 
     threshold: wp.int32
@@ -34,6 +36,7 @@ class FrameParams:
     merge_reach: wp.int32
     use_frame_mask: wp.int32
     apex_shift: wp.float32
+    edge_k: wp.int32
 
 
 @wp.func

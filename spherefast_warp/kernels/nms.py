@@ -2,9 +2,10 @@
 
 Suppression is OpenCV's: a corner survives when its score is strictly greater than all
 8 neighbours' (non-corners count as 0), so equal-score plateaus vanish as in OpenCV.
-Survivors are appended to their row band's slots of the candidate list (see
-:mod:`spherefast_warp.kernels.frame`); their order there is arbitrary: every later step
-orders by (score, row, column), never by slot. Like the score kernel, a thread scans
+Survivors that pass the edge-response test (:mod:`~spherefast_warp.kernels.edge`; off
+when the frame's ``edge_k`` is 0) are appended to their row band's slots of the candidate
+list (see :mod:`spherefast_warp.kernels.frame`); their order there is arbitrary: every
+later step orders by (score, row, column), never by slot. Like the score kernel, a thread scans
 ``span`` pixels of a row.
 """
 
@@ -14,6 +15,7 @@ import functools
 
 import warp as wp
 
+from .edge import edge_keeps
 from .fast import longest_run
 from .frame import FrameParams
 from .sampling import LAYOUTS, RingTable, ring_point, ring_words
@@ -62,7 +64,8 @@ def apex_xy(
 
 @functools.cache
 def nms_kernel(layout: str) -> wp.Kernel:
-    """Keep local maxima; append (x, y, score) and the apex-shifted position (x, y).
+    """Keep local maxima that pass the edge test; append (x, y, score) and the
+    apex-shifted position (x, y).
 
     The apex shift moves a corner from its pixel towards the ring point in the middle of
     its passing arc by ``apex_shift`` times that point's offset: FAST fires beside a
@@ -72,6 +75,7 @@ def nms_kernel(layout: str) -> wp.Kernel:
 
     @wp.kernel(enable_backward=False, module="unique")
     def nms_compact(
+        img: wp.array2d(dtype=wp.uint8),
         scores: wp.array2d(dtype=wp.int32),
         arcs: wp.array2d(dtype=wp.int32),
         ring: RingTable,
@@ -96,6 +100,8 @@ def nms_kernel(layout: str) -> wp.Kernel:
             if s <= 0:
                 continue
             if fp.nonmax != 0 and not is_local_max(scores, x, y, s):
+                continue
+            if not edge_keeps(wp.static(mode), ring, img, x, y, arcs[y, x], fp.edge_k):
                 continue
             slot = base[band] + wp.atomic_add(count, band, 1)
             if slot >= limit:

@@ -12,6 +12,12 @@ below ``max_keypoints`` write their output row at their rank:
     score (intensity units), pixel x, pixel y
 
 so the host downloads exactly ``min(total, max_keypoints)`` rows.
+
+With ``spread="grid"`` or ``"sphere"`` and more survivors than ``max_keypoints``, the
+kernels of :mod:`~spherefast_warp.kernels.spread` choose which survivors are kept
+(``sel``) and count them per score bin (``sel_start``: the exclusive scan); the output
+ranks only those among themselves, so they too come best score first. Otherwise ``sel``
+and ``sel_start`` are not read and the output is ``spread="top"``'s.
 """
 
 import functools
@@ -21,6 +27,7 @@ import warp as wp
 
 from .frame import FrameParams, candidate
 from .merge import better, score_bin
+from .spread import SpreadParams, active
 
 #: Floats per output row (see the module docstring).
 ROW = 8
@@ -65,12 +72,17 @@ def output_kernel(bearing: Callable | None) -> wp.Kernel:
         bins: wp.array(dtype=wp.int32),
         bin_start: wp.array(dtype=wp.int32),
         items: wp.array(dtype=wp.int32),
+        spread: wp.array(dtype=SpreadParams),
+        total: wp.array(dtype=wp.int32),
+        sel: wp.array(dtype=wp.int32),
+        sel_start: wp.array(dtype=wp.int32),
         size_wh: wp.vec2i,
         model: wp.array(dtype=wp.float64),
         stride: int,
         rows: wp.array2d(dtype=wp.float32),
     ):
         limit = params[0].max_keypoints
+        spreading = active(spread[0], params[0], total[0])
         t = wp.tid()
         while True:
             g = candidate(t, base, count)
@@ -82,9 +94,18 @@ def output_kernel(bearing: Callable | None) -> wp.Kernel:
             me = cand_pix[g]
             b = score_bin(me[2])
             rank = bin_start[b]
-            for i in range(bin_start[b], bin_start[b] + bins[b]):
-                if better(cand_pix[items[i]], me):
-                    rank += 1
+            if spreading:
+                if sel[g] == 0:
+                    continue
+                rank = sel_start[b]
+                for i in range(bin_start[b], bin_start[b] + bins[b]):
+                    h = items[i]
+                    if sel[h] != 0 and better(cand_pix[h], me):
+                        rank += 1
+            else:
+                for i in range(bin_start[b], bin_start[b] + bins[b]):
+                    if better(cand_pix[items[i]], me):
+                        rank += 1
             if rank >= limit:
                 continue
             p = merged_xy[g]

@@ -1,7 +1,7 @@
 # spherefast_msgs/msg/Keypoints
 # The corners that spherefast (FAST corner detection on the sphere) found in one image.
 #
-# Interface version 1. Version rules (docs/wire-format.md#versions): fields are never
+# Interface version 1.1 (1.0 ended at total_s). Version rules (docs/wire-format.md#versions): fields are never
 # renamed, retyped, reordered or removed; a later version may only append fields, and it
 # changes the type hash (RIHS01), so its topics are a new key expression on rmw_zenoh.
 #
@@ -39,3 +39,13 @@ float32 queue_s
 float32 decode_s
 float32 detect_s
 float32 total_s
+
+# Version 1.1: local features, for detectors that compute them; each array is empty when
+# not computed. scales[i]: corner i's scale (pyramid scale factor, 1 = full resolution);
+# angles[i]: its orientation in radians; descriptors: N x D bytes, corner i's descriptor
+# at [D*i, D*i+D) (D = 32 for ORB/BRIEF: D = len(descriptors) / N); descriptor: the
+# descriptor type's name ("orb", ...), "" for none.
+float32[] scales
+float32[] angles
+uint8[] descriptors
+string descriptor
