@@ -10,9 +10,9 @@ The options fall in two halves:
   table; together with the detection mask it is the only input of the LUT build and its
   cache key (:meth:`DetectorConfig.ring_spec`);
 * the **per-frame** half (:data:`FRAME_KEYS`: threshold, n, nonmax, apex_shift, merge,
-  edge, max_keypoints, spread, spread_cells) may change on every call (``detect(image, threshold=30)``,
-  ``config.replace(n=12)``); it reaches the kernels as device scalars, never as keys of
-  compiled or captured objects.
+  edge, max_keypoints, spread, spread_cells) may change on every call
+  (``detect(image, threshold=30)``, ``config.replace(n=12)``); it reaches the kernels as
+  device scalars, never as keys of compiled or captured objects.
 
 ``ring="auto"`` depends on ``n`` (a per-frame option): the lens-shaped ring of fixed size
 for n < 12, a wider interpolated circle for n >= 12 (docs/evaluation.md). A detector built

@@ -141,7 +141,7 @@ class SphereFastPyramid:
         if self.levels == 1:
             return first.detect(image, **overrides)
         gray = to_gray_u8(image, self.model.size_hw)
-        budget = first._frame(tuple(sorted(overrides.items())))[0].max_keypoints
+        budget = first.config.with_frame(**overrides).max_keypoints
         parts, truncated = [], False
         for level, (det, s, k) in enumerate(zip(self.detectors, self.scales, self.budgets(budget))):
             img = gray if level == 0 else _resize(gray, 1 / s, det.model.size_hw, cv2.INTER_AREA)
@@ -155,8 +155,8 @@ class SphereFastPyramid:
         scales = np.concatenate([np.full(len(p), s, np.float32) for _, s, p in parts])
         levels = np.concatenate([np.full(len(p), lv) for lv, _, p in parts])
         order = np.lexsort((pixels[:, 0], pixels[:, 1], levels, -scores))
+        # still best first: _suppress returns increasing indices into the ordered arrays
         keep = order[self._suppress(xy[order], bearings[order], scales[order], levels[order])]
-        keep = keep[np.lexsort((pixels[keep, 0], pixels[keep, 1], levels[keep], -scores[keep]))]
         total = len(keep)
         keep = keep[:budget]
         return Keypoints(

@@ -120,28 +120,22 @@ def _clamped_bilinear(img: np.ndarray, x: int, y: int, dx: int, dy: int) -> int:
     return int((acc + 128) // 256)
 
 
-def edge_tensor(img: np.ndarray, lut: RingLUT, x: int, y: int, arc: int) -> tuple[int, int, int]:
-    """The edge test's tensor ``(A, B, C)`` at corner (x, y) whose longest passing run is
-    ``arc`` (``2 * start + length - 1``, -1 for none), as spherefast_warp.kernels.edge
-    defines it: a 4 x 4 grid at ``c + (u e1 + v e2) / 4``, u, v in {-3, -1, 1, 3}, with
-    ``e1 = (p4 - p12) / 2``, ``e2 = (p0 - p8) / 2`` and ``c`` 3/4 of the arc's middle point,
+def edge_tensor(img: np.ndarray, lut: RingLUT, x: int, y: int) -> tuple[int, int, int]:
+    """The edge test's tensor ``(A, B, C)`` at corner (x, y), as
+    spherefast_warp.kernels.edge defines it: a 4 x 4 grid at ``(u e1 + v e2) / 4`` around
+    the pixel, u, v in {-3, -1, 1, 3}, with ``e1 = (p4 - p12) / 2``, ``e2 = (p0 - p8) / 2``,
     all in 1/256 px and floored; samples in 1/4 grey level; gradients of the 2 x 2 cells."""
     h, w = img.shape
     q = ring_offsets(lut)
     p = q[0] if lut.uniform else q[y * w + x]
     p = [(int(a), int(b)) for a, b in p]
-    c = (0, 0)
-    if arc >= 0:
-        k0 = (arc // 2) % 16
-        k1 = (k0 + 1) % 16 if arc % 2 else k0
-        c = (3 * (p[k0][0] + p[k1][0]), 3 * (p[k0][1] + p[k1][1]))
     e1 = (p[4][0] - p[12][0], p[4][1] - p[12][1])
     e2 = (p[0][0] - p[8][0], p[0][1] - p[8][1])
     s = np.zeros((4, 4), dtype=np.int64)
     for j, v in enumerate((-3, -1, 1, 3)):
         for i, u in enumerate((-3, -1, 1, 3)):
-            dx = (c[0] + e1[0] * u + e2[0] * v) // 8
-            dy = (c[1] + e1[1] * u + e2[1] * v) // 8
+            dx = (e1[0] * u + e2[0] * v) // 8
+            dy = (e1[1] * u + e2[1] * v) // 8
             s[j, i] = _clamped_bilinear(img, x, y, dx, dy) // 64
     a = b = cc = 0
     for j in range(3):
@@ -162,13 +156,13 @@ def edge_ratio(tensor: tuple[int, int, int]) -> float:
     return float((tr - disc) / (tr + disc))
 
 
-def edge_keeps(img: np.ndarray, lut: RingLUT, x: int, y: int, arc: int, edge: float) -> bool:
+def edge_keeps(img: np.ndarray, lut: RingLUT, x: int, y: int, edge: float) -> bool:
     """The edge test's decision: ``4 * 1024 * det >= K * trace^2`` with ``K`` the ratio
     ``edge`` as ``round(1024 * 4 edge / (1 + edge)^2)`` (Python integers: no overflow)."""
     k = int(round(1024 * 4 * edge / (1 + edge) ** 2))
     if k == 0:
         return True
-    a, b, c = edge_tensor(img, lut, x, y, arc)
+    a, b, c = edge_tensor(img, lut, x, y)
     return 4 * 1024 * (a * c - b * b) >= k * (a + c) ** 2
 
 
@@ -195,7 +189,7 @@ def detect(
             nb[y - max(y - 1, 0), x - max(x - 1, 0)] = -1
             if (nb >= s).any():
                 continue
-        if edge and not edge_keeps(img, lut, int(x), int(y), int(arcs[y, x]), edge):
+        if edge and not edge_keeps(img, lut, int(x), int(y), edge):
             continue
         keep.append((x, y, s))
     keep.sort(key=lambda r: (-r[2], r[1], r[0]))

@@ -9,6 +9,7 @@ answered, silently and differently.
 
 from __future__ import annotations
 
+import json
 import queue
 import threading
 
@@ -219,7 +220,15 @@ def test_one_replica_answers_a_plain_query_and_instance_keys_address_one(calibs,
             assert c.info("front", instance=name)["instance"] == name
         digests = {c.info("front", instance=n)["settings_digest"] for n in ("gpu0", "gpu1")}
         assert len(digests) == 1 and len(digests.pop()) == 64
-        tokens = list(s.liveliness().get("spherefast/v1/front/service/*", timeout=5))
+        # a session of its own: a liveliness get through a session that also holds a
+        # liveliness subscriber on the same keys (the client's replica tracker) sometimes
+        # comes back empty in zenoh 1.10's client mode
+        cfg = zenoh.Config()
+        cfg.insert_json5("mode", '"client"')
+        cfg.insert_json5("connect/endpoints", json.dumps([endpoint(router)]))
+        cfg.insert_json5("scouting/multicast/enabled", "false")
+        with zenoh.open(cfg) as raw:
+            tokens = list(raw.liveliness().get("spherefast/v1/front/service/*", timeout=5))
         from spherefast_service.keys import parse_camera_liveliness
 
         assert sorted(parse_camera_liveliness(str(t.ok.key_expr)) for t in tokens) == [

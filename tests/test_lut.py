@@ -40,7 +40,8 @@ def test_forced_affine_layout_matches_the_reference(n, lens, device):
     det = SphereFast(lens, ring="lens", lut=lut, device=device, apex_shift=0.6, merge=0.0)
     img = smooth_noise(lens.size_hw, 20 + n)
     kps = det.detect(img, threshold=8, n=n)
-    pix, xy, score_fp = reference.detect(img, lut, 8, n, nonmax=True, apex_shift=0.6)
+    edge = det.config.resolved().edge  # the ring's default edge-response test
+    pix, xy, score_fp = reference.detect(img, lut, 8, n, nonmax=True, apex_shift=0.6, edge=edge)
     np.testing.assert_array_equal(kps.pixels, pix)
     np.testing.assert_array_equal(kps.scores, (score_fp / 256.0 - 1.0).astype(np.float32))
     np.testing.assert_allclose(kps.xy, np.clip(xy, 0, None), atol=1e-4)

@@ -200,10 +200,12 @@ def target_lines(agg: list[dict]) -> tuple[str, bool]:
             continue
         met = sph["coverage"] >= 0.9
         ok &= met
+        verdict = "met" if met else "NOT met"
+        if top["coverage"] >= 0.9:
+            verdict += " (top-K reaches it too: nothing to spread at this budget)"
         lines.append(
             f"- {cls}: coverage sphere {sph['coverage']:.3f} vs top {top['coverage']:.3f} "
-            f"(finer cells {sph['coverage_fine']:.3f} vs {top['coverage_fine']:.3f}): "
-            f"{'met' if met else 'NOT met'}"
+            f"(finer cells {sph['coverage_fine']:.3f} vs {top['coverage_fine']:.3f}): {verdict}"
         )
     return "\n".join(lines) + "\n", ok
 
@@ -229,7 +231,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument(
         "--quick",
         action="store_true",
-        help="one lens per class, two scenes, no translation pair (about 1 min on 2 cores)",
+        help="one lens per class, two scenes, no translation pair (12 min on 2 busy cores; "
+        "the full run 42 min)",
     )
     p.add_argument("--out", default="eval_spread_out", help="output folder")
     p.add_argument("--budget", type=int, default=300, help="max_keypoints of every mode")

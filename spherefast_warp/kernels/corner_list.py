@@ -59,7 +59,7 @@ def corner_nms_kernel(layout: str) -> wp.Kernel:
             s = scores[y, x]
             if fp.nonmax != 0 and not is_local_max(scores, x, y, s):
                 continue
-            if not edge_keeps(wp.static(mode), ring, img, x, y, corners[i][1], fp.edge_k):
+            if not edge_keeps(wp.static(mode), ring, img, x, y, fp.edge_k):
                 continue
             cand_pix[start + kept] = wp.vec3i(x, y, s)
             cand_xy[start + kept] = apex_xy(

@@ -11,11 +11,13 @@ the ring's own patch of the tangent plane, so the lens's squeeze at the rim is u
   plane's unit vectors (one ring radius) at the pixel (exact for the affine and radial
   layouts, the ring's best affine fit for the exact layout, a pixel circle for "circle");
 * a 4 x 4 grid of bilinear samples at tangent-plane positions ``(u, v) / 4`` ring radii,
-  ``u, v`` in ``{-3, -1, 1, 3}`` (half a ring radius apart), centred 3/4 of the way from the
-  pixel to the middle point of the passing arc (the point
-  :func:`~spherefast_warp.kernels.nms.apex_xy` shifts towards: FAST fires beside a
-  corner, and the corner's apex lies about 0.7 of that offset away), so that the window
-  holds the apex and both of its edges, whatever the apex shift option says;
+  ``u, v`` in ``{-3, -1, 1, 3}`` (half a ring radius apart), centred on the pixel: FAST
+  fires within a pixel or two of a corner's apex, and the window (1.5 ring radii wide)
+  holds the apex and both of its edges. The decision depends on the image and the pixel
+  only, not on the threshold or the passing arc, so a keypoint's score keeps its meaning
+  (it is a corner at every threshold below it). A window moved 3/4 of the way to the
+  arc's middle point lost 7-14 % of the L-corners of small squares at ``edge = 0.05``
+  (``tests/test_camera_models.py``): it saw one edge of the corner only;
 * 3 x 3 gradients ``(g_u, g_v)`` of its 2 x 2 cells (sums of the cell's two differences
   along each axis) give the tensor ``[[A, B], [B, C]] = sum [[g_u^2, g_u g_v], [g_u g_v,
   g_v^2]]``.
@@ -39,7 +41,6 @@ from __future__ import annotations
 
 import warp as wp
 
-from .fast import longest_run
 from .sampling import RingTable, ring_point, ring_words
 
 #: Fixed-point scale of :func:`edge_k`.
@@ -64,8 +65,8 @@ def edge_k(edge: float) -> int:
 def clamped_sample(img: wp.array2d(dtype=wp.uint8), x: int, y: int, dxq: int, dyq: int) -> int:
     """Bilinear sample (1/256 units) at (x, y) + (dxq, dyq) / 256, reads clamped to the image.
 
-    The grid may reach past the ring (its corners lie 1.06 ring radii out, and it is
-    moved towards the arc), so unlike the ring's samples its reads are clamped.
+    The grid's corners lie 1.06 ring radii out, past the ring, so unlike the ring's
+    samples its reads are clamped.
     """
     h = img.shape[0]
     w = img.shape[1]
@@ -92,11 +93,10 @@ def edge_keeps(
     img: wp.array2d(dtype=wp.uint8),
     x: int,
     y: int,
-    arc_mask: int,
     k: int,
 ) -> bool:
     """True when the corner at (x, y) passes the edge test with ``K = k / 1024`` (see the
-    module docstring); always True for ``k == 0``. ``arc_mask``: its passing ring points."""
+    module docstring); always True for ``k == 0``."""
     if k == 0:
         return True
     w = img.shape[1]
@@ -105,19 +105,6 @@ def edge_keeps(
     p4 = ring_point(layout, ring, words, 4)
     p8 = ring_point(layout, ring, words, 8)
     p12 = ring_point(layout, ring, words, 12)
-    # 8 x the grid centre, 3/4 of the arc's middle point (a + b) / 2: 3 (a + b)
-    cx = wp.int32(0)
-    cy = wp.int32(0)
-    arc = longest_run(arc_mask)
-    if arc >= 0:
-        k0 = (arc >> 1) & 15
-        k1 = k0
-        if (arc & 1) == 1:
-            k1 = (k0 + 1) & 15
-        a = ring_point(layout, ring, words, k0)
-        b = ring_point(layout, ring, words, k1)
-        cx = 3 * (a[0] + b[0])
-        cy = 3 * (a[1] + b[1])
     e1x = p4[0] - p12[0]  # 2 e1 and 2 e2, in 1/256 px
     e1y = p4[1] - p12[1]
     e2x = p0[0] - p8[0]
@@ -127,8 +114,8 @@ def edge_keeps(
         v = 2 * j - 3
         for i in range(4):
             u = 2 * i - 3
-            dx = (cx + e1x * u + e2x * v) >> 3
-            dy = (cy + e1y * u + e2y * v) >> 3
+            dx = (e1x * u + e2x * v) >> 3
+            dy = (e1y * u + e2y * v) >> 3
             s[j, i] = clamped_sample(img, x, y, dx, dy) >> 6
     sa = wp.int64(0)
     sb = wp.int64(0)

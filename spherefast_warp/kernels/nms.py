@@ -101,7 +101,7 @@ def nms_kernel(layout: str) -> wp.Kernel:
                 continue
             if fp.nonmax != 0 and not is_local_max(scores, x, y, s):
                 continue
-            if not edge_keeps(wp.static(mode), ring, img, x, y, arcs[y, x], fp.edge_k):
+            if not edge_keeps(wp.static(mode), ring, img, x, y, fp.edge_k):
                 continue
             slot = base[band] + wp.atomic_add(count, band, 1)
             if slot >= limit:
