@@ -150,8 +150,13 @@ def _gaussian_blur(image: np.ndarray, sigma: float) -> np.ndarray:
     kernel = np.exp(-0.5 * (x / sigma) ** 2)
     kernel /= kernel.sum()
     padded = np.pad(image, radius, mode="edge")
-    rows = sum(k * padded[:, i : i + image.shape[1]] for i, k in enumerate(kernel))
-    return sum(k * rows[i : i + image.shape[0], :] for i, k in enumerate(kernel))
+    rows = np.zeros((padded.shape[0], image.shape[1]), dtype=np.float64)
+    for i, k in enumerate(kernel):
+        rows += k * padded[:, i : i + image.shape[1]]
+    out = np.zeros(image.shape, dtype=np.float64)
+    for i, k in enumerate(kernel):
+        out += k * rows[i : i + image.shape[0], :]
+    return out
 
 
 def _project_corners(
