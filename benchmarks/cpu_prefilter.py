@@ -22,8 +22,6 @@ import json
 import os
 import platform
 import sys
-import time
-from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -33,7 +31,7 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from spherefast_warp import EquidistantModel, SphereFast  # noqa: E402
-from spherefast_warp.bench import REAL, synthetic_scene  # noqa: E402
+from spherefast_warp.bench import REAL, race, synthetic_scene  # noqa: E402
 from spherefast_warp.camera import load  # noqa: E402
 from spherefast_warp.camera.base import CameraModel  # noqa: E402
 from spherefast_warp.evaluation.datasets import shared_datasets_dir  # noqa: E402
@@ -41,28 +39,6 @@ from spherefast_warp.evaluation.datasets import shared_datasets_dir  # noqa: E40
 #: Target of issue 18: default CPU detect at most this many times OpenCV's FAST-9.
 TARGET_RATIO = 3.0
 DETECTORS = (("fast9", {}), ("fast12", {"n": 12}))
-
-
-def race(
-    fns: dict[str, Callable[[], Any]], rounds: int, inner: int
-) -> dict[str, tuple[float, float]]:
-    """Median (wall, process CPU) seconds per call of each callable, run in turn within
-    every round. CPU time is the figure a loaded machine disturbs least."""
-    times: dict[str, list[tuple[float, float]]] = {k: [] for k in fns}
-    for fn in fns.values():
-        fn()
-    for _ in range(rounds):
-        for name, fn in fns.items():
-            t0, c0 = time.perf_counter(), time.process_time()
-            for _ in range(inner):
-                fn()
-            times[name].append(
-                ((time.perf_counter() - t0) / inner, (time.process_time() - c0) / inner)
-            )
-    return {
-        k: (float(np.median([a for a, _ in v])), float(np.median([c for _, c in v])))
-        for k, v in times.items()
-    }
 
 
 def scenes(quick: bool, folder: Path | None) -> list[tuple[str, CameraModel, np.ndarray]]:

@@ -26,7 +26,6 @@ import json
 import os
 import platform
 import sys
-import time
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
@@ -38,6 +37,7 @@ import warp as wp
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from spherefast_warp import EquidistantModel, SphereFast  # noqa: E402
+from spherefast_warp.bench import race  # noqa: E402
 from spherefast_warp.descriptor import SphereDescriptor  # noqa: E402
 from spherefast_warp.evaluation.matching import textured_room  # noqa: E402
 from spherefast_warp.evaluation.render import render  # noqa: E402
@@ -45,25 +45,6 @@ from spherefast_warp.evaluation.render import render  # noqa: E402
 TARGET_CPU_RATIO = 2.0
 TARGET_GPU_US = 50.0
 KEYPOINTS = 1000
-
-
-def race(
-    fns: dict[str, Callable[[], Any]], rounds: int, inner: int
-) -> dict[str, tuple[float, float]]:
-    """Median (wall, process CPU) seconds per call of each callable, run in turn within
-    every round. CPU time is the figure a loaded machine disturbs least."""
-    times: dict[str, list[tuple[float, float]]] = {k: [] for k in fns}
-    for fn in fns.values():
-        fn()
-    for _ in range(rounds):
-        for name, fn in fns.items():
-            t0, c0 = time.perf_counter(), time.process_time()
-            for _ in range(inner):
-                fn()
-            times[name].append(
-                ((time.perf_counter() - t0) / inner, (time.process_time() - c0) / inner)
-            )
-    return {k: tuple(np.median(np.array(v), axis=0).tolist()) for k, v in times.items()}
 
 
 def stage_times(d: SphereDescriptor, img: Any, b: Any, r: Any, rounds: int) -> dict[str, float]:

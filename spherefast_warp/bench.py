@@ -85,6 +85,29 @@ def _median_time(fn: Callable[[], Any], repeat: int, warmup: int = 3) -> float:
     return float(np.median(times))
 
 
+def race(
+    fns: dict[str, Callable[[], Any]], rounds: int, inner: int
+) -> dict[str, tuple[float, float]]:
+    """Median (wall, process CPU) seconds per call of each callable, run in turn within
+    every round (so a loaded machine slows them alike). CPU time is the figure a loaded
+    machine disturbs least. Used by the benchmarks that compare against OpenCV."""
+    times: dict[str, list[tuple[float, float]]] = {k: [] for k in fns}
+    for fn in fns.values():
+        fn()
+    for _ in range(rounds):
+        for name, fn in fns.items():
+            t0, c0 = time.perf_counter(), time.process_time()
+            for _ in range(inner):
+                fn()
+            times[name].append(
+                ((time.perf_counter() - t0) / inner, (time.process_time() - c0) / inner)
+            )
+    return {
+        k: (float(np.median([a for a, _ in v])), float(np.median([c for _, c in v])))
+        for k, v in times.items()
+    }
+
+
 def synthetic_scene(size_hw: tuple[int, int], folder: Path | None) -> np.ndarray:
     """A checkerboard room through a 190-degree lens (cached as PNG in ``folder``)."""
     path = None if folder is None else folder / f"room_{size_hw[1]}x{size_hw[0]}.png"
