@@ -63,6 +63,7 @@ from ..camera import (
 )
 from ..errors import ParameterError
 from .bearings import DeviceModel
+from .bearings import _kmatrix as _k  # the K-matrix part, laid out alike for both maps
 
 #: Newton steps of the OCamCalib radius solve, at most (it stops below 1e-9 px). From the
 #: equidistant guess every real calibration here converges within 6.
@@ -290,10 +291,6 @@ def projection_func(kind: str) -> Any:
 
 
 # Host side: camera model -> DeviceModel (projection layout) ---------------------------------
-
-
-def _k(m: Any) -> list[float]:
-    return [m.fx, m.fy, m.cx, m.cy, m.skew]
 
 
 _DESCRIBE: dict[type, tuple[str, Callable[[Any], list[float]]]] = {
