@@ -16,12 +16,12 @@ import signal
 import socket
 import subprocess
 import sys
-import threading
 import time
 from collections.abc import Callable
 from pathlib import Path
 
 import zenoh
+from procs import PumpedProcess
 
 from spherefast_service.bench import noise_frame
 from spherefast_warp import EquidistantModel, OCamModel
@@ -81,7 +81,7 @@ def write_demo_cameras(folder: Path) -> dict[str, Path]:
     return {"front": folder / "front.txt", "rear": folder / "rear.json"}
 
 
-class ServiceProcess:
+class ServiceProcess(PumpedProcess):
     """``spherefast-service ARGS`` in a subprocess, its output pumped into :attr:`lines`
     (None at EOF, so the pipe never fills) and kept in :attr:`output`; a context manager
     (killed on the way out if still running: :meth:`stop` for a clean exit).
@@ -100,28 +100,7 @@ class ServiceProcess:
         exe = shutil.which("spherefast-service", path=str(Path(sys.executable).parent))
         command = [exe] if exe else [sys.executable, "-m", "spherefast_service.cli"]
         self.args = args
-        self.proc = subprocess.Popen(
-            [*command, *args],
-            stdout=subprocess.PIPE,
-            stderr=subprocess.STDOUT,
-            text=True,
-            env=env,
-            preexec_fn=preexec_fn,
-        )
-        self.lines: queue.Queue[str | None] = queue.Queue()
-        self.output: list[str] = []
-        threading.Thread(target=self._pump, daemon=True).start()
-
-    def _pump(self) -> None:
-        assert self.proc.stdout is not None
-        for line in self.proc.stdout:
-            self.output.append(line)
-            self.lines.put(line)
-        self.lines.put(None)
-
-    @property
-    def pid(self) -> int:
-        return self.proc.pid
+        super().__init__([*command, *args], name="service", env=env, preexec_fn=preexec_fn)
 
     def wait_for_line(self, text: str, timeout: float = 60.0, *, exact: bool = False) -> str:
         """The first line (from now on) containing ``text`` (``exact``: equal to it).

@@ -43,7 +43,6 @@ import shutil
 import signal
 import subprocess
 import sys
-import threading
 import time
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass, field
@@ -51,6 +50,7 @@ from pathlib import Path
 from typing import Any
 
 from netsim_roles import ZENOH_PORT
+from procs import PumpedProcess
 
 #: The entry point of the processes started in the namespaces (relay, router, ...).
 ROLES = Path(__file__).resolve().with_name("netsim_roles.py")
@@ -119,7 +119,7 @@ def _kill_namespace_pids(ns: str) -> None:
 # Processes ----------------------------------------------------------------------------
 
 
-class Proc:
+class Proc(PumpedProcess):
     """A process started by :class:`NetSim`, in its own process group.
 
     Its stdout and stderr are pumped into :attr:`lines` (a queue; None at EOF) and kept in
@@ -129,29 +129,9 @@ class Proc:
     def __init__(self, name: str, argv: Sequence[str], *, env: dict[str, str] | None = None):
         self.name = name
         self.argv = list(argv)
-        self.proc = subprocess.Popen(
-            self.argv,
-            stdin=subprocess.PIPE,
-            stdout=subprocess.PIPE,
-            stderr=subprocess.STDOUT,
-            text=True,
-            env=env,
-            start_new_session=True,
+        super().__init__(
+            self.argv, name=name, stdin=subprocess.PIPE, env=env, start_new_session=True
         )
-        self.lines: queue.Queue[str | None] = queue.Queue()
-        self.output: list[str] = []
-        threading.Thread(target=self._pump, daemon=True, name=f"pump-{name}").start()
-
-    def _pump(self) -> None:
-        assert self.proc.stdout is not None
-        for line in self.proc.stdout:
-            self.output.append(line)
-            self.lines.put(line)
-        self.lines.put(None)
-
-    @property
-    def pid(self) -> int:
-        return self.proc.pid
 
     def expect(self, prefix: str, timeout: float = 60.0) -> str:
         """The next output line that starts with ``prefix`` (others are skipped).
