@@ -42,6 +42,18 @@ def device(request) -> str:
     return request.param
 
 
+@pytest.fixture
+def router() -> Iterator[int]:
+    """A Zenoh router on a free 127.0.0.1 port for the test (multicast scouting off);
+    yields the port."""
+    from loopback import free_port, router_session
+
+    port = free_port()
+    session = router_session(port)
+    yield port
+    session.close()
+
+
 @pytest.fixture(scope="session")
 def shared_datasets() -> Path:
     """The shared data sets (``$SPHEREFAST_DATASETS`` or ``../shared/datasets``); tests

@@ -20,9 +20,7 @@ from service_testing import (
     DetectionService,
     assert_same_keypoints,
     endpoint,
-    free_port,
     noise_image,
-    router_session,
     wait_for,
     write_calibrations,
 )
@@ -46,14 +44,6 @@ REAR_HW = DEMO_CAMERAS_HW["rear"]
 @pytest.fixture(scope="module")
 def calibs(tmp_path_factory):
     return write_calibrations(tmp_path_factory.mktemp("calib"))
-
-
-@pytest.fixture
-def router():
-    port = free_port()
-    session = router_session(port)
-    yield port
-    session.close()
 
 
 def instance(calibs, router_port: int, name: str, *cams: str, **overrides):

@@ -22,9 +22,7 @@ from service_testing import (
     ServiceProcess,
     assert_same_keypoints,
     endpoint,
-    free_port,
     noise_image,
-    router_session,
     wait_for,
     write_calibrations,
 )
@@ -40,14 +38,6 @@ FRAMES = 4
 @pytest.fixture(scope="module")
 def calibs(tmp_path_factory):
     return write_calibrations(tmp_path_factory.mktemp("calib"))
-
-
-@pytest.fixture
-def router():
-    port = free_port()
-    session = router_session(port)
-    yield port
-    session.close()
 
 
 def replica_process(calibs, port: int, name: str) -> ServiceProcess:
