@@ -128,7 +128,7 @@ def _imports() -> SimpleNamespace:
         import foxglove
         from mcap_protobuf.schema import build_file_descriptor_set
 
-        from .recorder import _frame_message, _keypoints_value
+        from .recorder import frame_message, keypoints_value
     except ImportError as exc:
         raise LiveViewError(
             f"the live view needs foxglove-sdk and mcap's protobuf support "
@@ -145,8 +145,8 @@ def _imports() -> SimpleNamespace:
     return SimpleNamespace(
         foxglove=foxglove,
         build_file_descriptor_set=build_file_descriptor_set,
-        frame_message=_frame_message,
-        keypoints_value=_keypoints_value,
+        frame_message=frame_message,
+        keypoints_value=keypoints_value,
         annotations_proto=annotations_proto,
         encode_keypoints_proto=encode_keypoints_proto,
         # kind -> protobuf class; any other image schema is a RawImage

@@ -84,6 +84,8 @@ __all__ = [
     "KeypointRecorder",
     "RecorderError",
     "annotations_message",
+    "frame_message",
+    "keypoints_value",
     "raw_image_message",
 ]
 
@@ -214,8 +216,9 @@ def raw_image_message(image: np.ndarray, stamp_ns: int, frame_id: str) -> RawIma
     return msg
 
 
-def _frame_message(frame: Any) -> tuple[str, bytes]:
-    """``(Foxglove schema name, protobuf bytes)`` of a frame as it arrived."""
+def frame_message(frame: Any) -> tuple[str, bytes]:
+    """``(Foxglove schema name, protobuf bytes)`` of a frame as it arrived (the recorder's
+    and the live view's image message)."""
     schema = getattr(frame, "schema", RAW_SCHEMA)
     message = getattr(frame, "message", b"")
     if message and schema in (RAW_SCHEMA, COMPRESSED_SCHEMA):
@@ -246,7 +249,9 @@ def _ros2_frame(schema: str, message: bytes) -> bytes:
     )
 
 
-def _keypoints_value(keypoints: KeypointsMessage | bytes) -> KeypointsMessage:
+def keypoints_value(keypoints: KeypointsMessage | bytes) -> KeypointsMessage:
+    """A :meth:`KeypointRecorder.write` ``keypoints`` argument as a message (protobuf
+    bytes decoded). Shared with :mod:`~spherefast_service.live_view`, fed alike."""
     if isinstance(keypoints, KeypointsMessage):
         return keypoints
     return decode_keypoints_proto(bytes(keypoints))
@@ -397,7 +402,7 @@ class KeypointRecorder:
             RecorderError: after :meth:`close`.
             CodecError: ``keypoints`` bytes that do not decode.
         """
-        msg = _keypoints_value(keypoints)
+        msg = keypoints_value(keypoints)
         stamp = int(frame.stamp_ns)
         xy = msg.xy if kps is None else kps.xy
         if self._ros2:
@@ -407,7 +412,7 @@ class KeypointRecorder:
             ann = annotations_proto(xy, stamp).SerializeToString()
         img, img_schema = None, RAW_SCHEMA
         if self.record_frames:
-            img_schema, img = _frame_message(frame)
+            img_schema, img = frame_message(frame)
             if self._ros2:
                 img = _ros2_frame(img_schema, img)
         seq = int(frame.sequence if sequence is None else sequence) & 0xFFFFFFFF
