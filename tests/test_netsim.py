@@ -231,7 +231,8 @@ def test_replicas_across_sites_share_the_load_stream_once_and_survive_a_sigkill(
     shared = json.loads(clients.expect("result ", timeout=300)[len("result ") :])["records"]
     end = info()
     after = end["replicas"]
-    served = {i: after[i]["processed"] - before[i]["processed"] for i in after}
+    # a counter appears on its first count: a replica the warm-up detect missed has none
+    served = {i: after[i].get("processed", 0) - before[i].get("processed", 0) for i in after}
     assert [r[7] for r in shared if r[7] is not None] == []
     # Each request to one replica; one that took longer than its share of the timeout
     # (a TCP repair on this loaded machine) was asked of the other too: done twice,

@@ -180,15 +180,21 @@ def score_kernel(layout: str) -> wp.Kernel:
         fp = params[0]
         tt = fp.threshold * 256
         for x in range(j * span, wp.min(j * span + span, w)):
-            scores[y, x] = 0
-            if mask[y, x] == wp.uint8(0):
-                continue
-            if fp.use_frame_mask != 0 and frame_mask[y, x] == wp.uint8(0):
-                continue
-            r = corner(img, ring, x, y, fp.n, tt)
-            if r[0] != 0:
-                scores[y, x] = r[0]
-                arcs[y, x] = r[1]
+            # one write per pixel: the halo rows are written by two bands at once, and a
+            # neighbour band's NMS must never read a passing 0 there
+            score = wp.int32(0)
+            arc = wp.int32(0)
+            if mask[y, x] != wp.uint8(0):
+                tested = True
+                if fp.use_frame_mask != 0:
+                    tested = frame_mask[y, x] != wp.uint8(0)
+                if tested:
+                    r = corner(img, ring, x, y, fp.n, tt)
+                    score = r[0]
+                    arc = r[1]
+            scores[y, x] = score
+            if score != 0:
+                arcs[y, x] = arc
 
     return fast_score
 
