@@ -22,11 +22,13 @@ import json
 import os
 import platform
 import sys
+import time
 from pathlib import Path
 from typing import Any
 
 import cv2
 import numpy as np
+import warp as wp
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
@@ -39,10 +41,11 @@ from spherefast_warp.evaluation.datasets import shared_datasets_dir  # noqa: E40
 #: Target of issue 18: default CPU detect at most this many times OpenCV's FAST-9.
 TARGET_RATIO = 3.0
 DETECTORS = (("fast9", {}), ("fast12", {"n": 12}))
+WEBCAM_720P = "vivekmudgal-fisheye-webcam/scene_images_1280x720/2016-05-13-033533.jpg"
 
 
 def scenes(quick: bool, folder: Path | None) -> list[tuple[str, CameraModel, np.ndarray]]:
-    sizes = [(480, 640)] if quick else [(480, 640), (2048, 2048)]
+    sizes = [(480, 640)] if quick else [(480, 640), (768, 1024), (2048, 2048)]
     out = []
     for h, w in sizes:
         model = EquidistantModel.from_fov(190.0, size_hw=(h, w))
@@ -52,6 +55,13 @@ def scenes(quick: bool, folder: Path | None) -> list[tuple[str, CameraModel, np.
         img = cv2.imread(str(shared / image), cv2.IMREAD_GRAYSCALE)
         if img is not None and not (quick and img.size > 1_000_000):
             out.append((name, load(shared / calib), img))
+    if shared is not None and not quick:
+        # a real 1280x720 frame (issue 18's 1032x778 class); its camera was calibrated at
+        # 640x480 only, so a 190-degree equidistant model of its size gives the rings
+        img = cv2.imread(str(shared / WEBCAM_720P), cv2.IMREAD_GRAYSCALE)
+        if img is not None:
+            model = EquidistantModel.from_fov(190.0, size_hw=img.shape[:2])
+            out.append(("real 1280x720 webcam (uncalibrated, 190deg model)", model, img))
     return out
 
 
@@ -150,13 +160,20 @@ def main(argv: list[str] | None = None) -> int:
     cores = os.cpu_count() or 1
     threads = args.threads or sorted({1, min(2, cores), cores})
     rounds = args.rounds or (7 if args.quick else 15)
-    print(f"{platform.processor() or platform.machine()}, {cores} cores; OpenCV {cv2.__version__}")
+    machine = (
+        f"{platform.processor() or platform.machine()}, {cores} cores, load "
+        f"{os.getloadavg()[0]:.1f}; {time.strftime('%Y-%m-%d %H:%M %Z')}; "
+        f"OpenCV {cv2.__version__}, warp {wp.__version__}"
+    )
+    print(machine)
     print(HEADER, flush=True)
     rows = []
     for name, model, img in scenes(args.quick, args.scene_dir):
         rows += measure(name, model, img, threads, rounds)
     if args.json is not None:
-        args.json.write_text(json.dumps({"cores": cores, "rows": rows}, indent=1))
+        args.json.write_text(
+            json.dumps({"machine": machine, "cores": cores, "rows": rows}, indent=1)
+        )
     return 0 if all(r["identical"] for r in rows) else 1
 
 

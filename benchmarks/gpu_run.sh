@@ -6,9 +6,20 @@
 # `python benchmarks/pipeline.py --quick --scene-dir .bench` and a 2048x2048 one):
 #   call 1: carry [".gpu/a"]                          bash .gpu/a/receive.sh
 #   call 2: carry [".gpu/b", ".gpu/whl", ".bench"]    bash benchmarks/gpu_run.sh
-# Steps can be skipped with STEPS="parity pipeline descriptor service" (default: all).
+# Steps can be chosen with STEPS="parity pipeline edge descriptor service" (default: all).
+# When the carried paths exceed the 64 MiB a call may carry, split it over calls on the
+# same warm machine (Warp, once assembled in /tmp/site, stays there):
+#   call 2: carry [".gpu/b", ".bench"]   STEPS="pipeline descriptor" bash benchmarks/gpu_run.sh
+#   call 3: carry [".gpu/whl"]           STEPS="parity service" bash benchmarks/gpu_run.sh
 set -uo pipefail
-source .gpu/b/activate.sh || exit 1
+if [ -f .gpu/b/activate.sh ]; then
+  source .gpu/b/activate.sh || exit 1
+elif [ -f /tmp/site/warp/__init__.py ]; then
+  export PYTHONPATH="/tmp/site${PYTHONPATH:+:$PYTHONPATH}"
+else
+  echo "gpu_run.sh: Warp is not staged on this machine (carry .gpu/b after .gpu/a)" >&2
+  exit 1
+fi
 OUT="${OUT:-/tmp/gpu_out}"
 mkdir -p "$OUT"
 # not pip-installed there: the service package is importable as spherefast_service via a link
@@ -18,7 +29,7 @@ if ls .gpu/whl/*.whl >/dev/null 2>&1; then
     .gpu/whl/*.whl && export PYTHONPATH="/tmp/site2:${PYTHONPATH:-}"
 fi
 export PYTHONPATH="/tmp/sfpkg:$PWD:$PYTHONPATH" SPHEREFAST_CACHE_DIR=/tmp/sfcache PYTHONUNBUFFERED=1
-STEPS="${STEPS:-parity pipeline descriptor service}"
+STEPS="${STEPS:-parity pipeline edge descriptor service}"
 { nvidia-smi --query-gpu=name,driver_version,memory.total --format=csv,noheader; date -u;
   nproc; } | tee "$OUT/machine.txt"
 for step in $STEPS; do
@@ -26,8 +37,11 @@ for step in $STEPS; do
   case "$step" in
     parity)
       # every CUDA test of the suite (kernels, post-processing, descriptors, spread, ...)
-      timeout 240 python3 -m pytest tests -q -k cuda -p no:cacheprovider 2>&1 \
+      timeout 300 python3 -m pytest tests -q -k cuda -p no:cacheprovider -rs --continue-on-collection-errors 2>&1 \
         | tee "$OUT/parity.txt" | tail -n 30 ;;
+    edge)
+      timeout 120 python3 benchmarks/edge_cost.py --device cuda:0 --sizes 640x480 2048x2048 \
+        2>&1 | tee "$OUT/edge_cost.txt" ;;
     descriptor)
       timeout 120 python3 benchmarks/descriptor.py --device cuda:0 --json "$OUT/descriptor.json" \
         2>&1 | tee "$OUT/descriptor.txt" ;;

@@ -41,12 +41,14 @@ from spherefast_warp.bench import (  # noqa: E402
     machine,
     synthetic_scene,  # noqa: E402
 )
+from spherefast_warp.detector import CUDA_POST_THREADS  # noqa: E402
 from spherefast_warp.device import resolve_device  # noqa: E402
 
 
 def _post_time(det: SphereFast, img: np.ndarray, repeat: int) -> float:
     """The post-processing kernels and the download alone, on a frame's candidates."""
     cfg, stage = det._frame(())
+    spread = det._spread_plan(cfg, stage).mode != "top"  # what a frame of cfg runs
     ws = det._workspace()
     det.detect(img)  # leaves the frame's candidates in the workspace
     if det.device == "cpu":
@@ -56,14 +58,14 @@ def _post_time(det: SphereFast, img: np.ndarray, repeat: int) -> float:
         def post() -> None:
             ws.counters.zero_()
             ws.count.numpy()[:] = counts
-            det._launch_post(ws, 1)
+            det._launch_post(ws, 1, spread=spread)
             det._keypoints(ws.rows.numpy(), int(ws.total.numpy()[0]), cfg)
 
         return _median_time(post, repeat) if found else 0.0
     with wp.ScopedDevice(det.device), wp.ScopedStream(ws.stream):
         with wp.ScopedCapture(device=det.device, stream=ws.stream) as cap:
             ws.counters[len(det._bands) :].zero_()  # keep the band counts
-            det._launch_post(ws, 16384, stream=ws.stream)
+            det._launch_post(ws, CUDA_POST_THREADS, stream=ws.stream, spread=spread)
     return _event_time(lambda: wp.capture_launch(cap.graph, stream=ws.stream), ws.stream, repeat)
 
 

@@ -176,7 +176,7 @@ def _kernel_time(det: SphereFast, img: np.ndarray, repeat: int) -> float:
         return _median_time(lambda: det._run_cpu(ws, gray, None, cfg, stage), repeat)
     ws.image.assign(img)
     det._write_params(ws.params, cfg, stage, False)
-    graph = det._capture(ws, stage, copies=False)
+    graph = det._capture(ws, stage, copies=False, spread=det._spread_plan(cfg, stage).mode != "top")
     return _event_time(lambda: wp.capture_launch(graph, stream=ws.stream), ws.stream, repeat)
 
 

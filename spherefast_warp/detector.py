@@ -51,6 +51,7 @@ from .kernels import (
 from .kernels.corner_list import clear_scores, corner_nms_kernel
 from .kernels.edge import edge_k
 from .kernels.fast import candidate_score_kernel
+from .kernels.native_rows import NATIVE_LAYOUTS, row_score_kernel
 from .kernels.spread import KERNELS as SPREAD_KERNELS
 from .kernels.spread import cell_fill as spread_cell_fill
 from .kernels.spread import cells_kernel, spread_classes, spread_levels, spread_select
@@ -465,23 +466,32 @@ class SphereFast:
             ws = self._local.ws = self._new_workspace()
         return ws
 
-    #: CPU detections run the host pre-filter (:mod:`~spherefast_warp.prefilter`) and score
-    #: its candidates only; False: the per-pixel kernel, as on CUDA (the same corners; tests
-    #: and benchmarks compare the two).
+    #: CPU detections run the sparse path: the native row kernels
+    #: (:mod:`~spherefast_warp.kernels.native_rows`) or, for the radial layout, the host
+    #: pre-filter (:mod:`~spherefast_warp.prefilter`) and the candidate kernel, then NMS
+    #: over the corner list; False: the per-pixel kernel, as on CUDA (the same corners;
+    #: tests and benchmarks compare the two).
     _cpu_prefilter = True
 
-    def _cpu_stage(self, stage: int) -> tuple[RingPrefilter, wp.Kernel, wp.Kernel]:
-        """The pre-filter and sparse kernels of ring ``stage``, built on first use (once per
-        ring: its integer sample bounds need the ring table on the device)."""
+    def _cpu_stage(self, stage: int) -> tuple[RingPrefilter | None, wp.Kernel, wp.Kernel]:
+        """(pre-filter, score kernel, NMS kernel) of the sparse CPU path of ring ``stage``,
+        built on first use; the pre-filter is None where the native row kernel scores
+        (every layout but radial) and needs none."""
         cache = self.__dict__.setdefault("_cpu_stages", {})
         hit = cache.get(stage)
         if hit is None:
             st = self._stages[stage]
-            bounds = ring_floor_bounds(st.lut, st.ring, st.lut.layout)
-            kernels = (candidate_score_kernel(st.lut.layout), corner_nms_kernel(st.lut.layout))
+            layout = st.lut.layout
+            pre: RingPrefilter | None = None
+            if layout in NATIVE_LAYOUTS:
+                score = row_score_kernel(layout)
+            else:  # the sample bounds need the ring table on the device
+                pre = RingPrefilter(st.lut, ring_floor_bounds(st.lut, st.ring, layout))
+                score = candidate_score_kernel(layout)
+            kernels = (score, corner_nms_kernel(layout))
             for kernel in (*kernels, clear_scores):
                 ensure_loaded(kernel, "cpu")
-            hit = cache[stage] = (RingPrefilter(st.lut, bounds), *kernels)
+            hit = cache[stage] = (pre, *kernels)
         return hit
 
     def _launch_candidates(
@@ -494,38 +504,59 @@ class SphereFast:
         stage: int,
         b: int,
     ) -> None:
-        """Band ``b`` on the CPU: pre-filter its rows (plus the 1-row halo), score the
-        candidates, suppress the band's corners from their list."""
+        """Band ``b`` on the CPU: score its rows (plus the 1-row halo) with the native row
+        kernel, or pre-filter them and score the candidates; then suppress the band's
+        corners from their list."""
         h, w = self.model.size_hw
         r0, r1 = self._bands[b]
         s0, s1 = max(r0 - 1, 0), min(r1 + 1, h)
         pre, score, nms = self._cpu_stage(stage)
         st = self._stages[stage]
-        scratch = sp.scratch(stage, b, pre, s0, s1)
-        pre.candidates(gray, sp.cand[b], s0, s1, scratch, threshold=cfg.threshold, n=cfg.n)
         found = sp.found[b : b + 1]
         img: wp.array = wp.array(gray, dtype=wp.uint8, device="cpu", copy=False)
         fm = ws.no_mask
         if fmask is not None:
             fm = wp.array(fmask, dtype=wp.uint8, device="cpu", copy=False)
-        wp.launch(
-            score,
-            dim=s1 - s0,
-            device="cpu",
-            inputs=[
-                img,
-                fm,
-                sp.words[b],
-                st.ring,
-                ws.params,
-                s0,
-                r0,
-                r1,
-                sp.scores,
-                sp.corners[b],
-                found,
-            ],
-        )
+        if pre is None:
+            wp.launch(
+                score,
+                dim=s1 - s0,
+                device="cpu",
+                inputs=[
+                    img,
+                    st.mask,
+                    fm,
+                    st.ring.lut,
+                    ws.params,
+                    s0,
+                    r0,
+                    r1,
+                    sp.scores,
+                    sp.corners[b],
+                    found,
+                ],
+            )
+        else:
+            scratch = sp.scratch(stage, b, pre, s0, s1)
+            pre.candidates(gray, sp.cand[b], s0, s1, scratch, threshold=cfg.threshold, n=cfg.n)
+            wp.launch(
+                score,
+                dim=s1 - s0,
+                device="cpu",
+                inputs=[
+                    img,
+                    fm,
+                    sp.words[b],
+                    st.ring,
+                    ws.params,
+                    s0,
+                    r0,
+                    r1,
+                    sp.scores,
+                    sp.corners[b],
+                    found,
+                ],
+            )
         wp.launch(
             nms,
             dim=1,
@@ -601,8 +632,8 @@ class SphereFast:
         On the CPU (one thread walking every candidate) the launches are recorded once
         per workspace and replayed: Warp's per-launch argument packing would otherwise
         be a third of the post-processing time. ``spread=False`` leaves out the spread
-        kernels (the CPU with ``spread="top"``; on CUDA the graph holds them all and
-        they return at once unless the frame spreads)."""
+        kernels (frames with ``spread="top"``; on CUDA such frames replay a graph without
+        them)."""
         if self.device == "cpu" and threads == 1:
             steps = ws.post_spread if spread else ws.post
             if steps is None:
@@ -863,32 +894,36 @@ class SphereFast:
         total = int(ws.total.numpy()[0])
         return self._keypoints(ws.rows.numpy(), total, cfg)
 
-    def _graph(self, ws: Workspace, stage: int) -> Any:
+    def _graph(self, ws: Workspace, stage: int, spread: bool) -> Any:
         """The captured CUDA graph of one detection with ring ``stage``: upload of the
-        frame and the params, every kernel, and the download of the survivor count."""
-        graph = ws.graphs.get(stage)
+        frame and the params, every kernel, and the download of the survivor count.
+        Frames that spread (``spread``) and frames that keep the top scores have a graph
+        each: the spread kernels cost ~20 us of launches even when they return at once."""
+        key = (stage, spread)
+        graph = ws.graphs.get(key)
         if graph is None:
             try:
                 with _gate(self.device).capture():
-                    graph = self._capture(ws, stage, copies=True)
+                    graph = self._capture(ws, stage, copies=True, spread=spread)
             except Exception as exc:  # noqa: BLE001 - any capture failure: run uncaptured
                 # A driver or Warp version that cannot capture part of the sequence (e.g.
                 # the scans) still detects correctly, launch by launch, only slower.
                 log.warning("CUDA graph capture failed (%s); detecting without graphs", exc)
                 ws.stream = wp.Stream(self.device)  # never reuse a stream left mid-capture
                 graph = _UNCAPTURED
-            ws.graphs[stage] = graph
+            ws.graphs[key] = graph
         return graph
 
-    def _capture(self, ws: Workspace, stage: int, *, copies: bool) -> Any:
+    def _capture(self, ws: Workspace, stage: int, *, copies: bool, spread: bool) -> Any:
         """Capture one detection on ``ws.stream`` (``copies=False``: the kernels alone,
-        reading the frame and params already on the device; for benchmarks)."""
+        reading the frame and params already on the device; for benchmarks; ``spread``:
+        with the spread kernels)."""
         with wp.ScopedDevice(self.device), wp.ScopedStream(ws.stream):
             with wp.ScopedCapture(device=self.device, stream=ws.stream) as cap:
-                self._enqueue(ws, stage, copies=copies)
+                self._enqueue(ws, stage, copies=copies, spread=spread)
         return cap.graph
 
-    def _enqueue(self, ws: Workspace, stage: int, *, copies: bool) -> None:
+    def _enqueue(self, ws: Workspace, stage: int, *, copies: bool, spread: bool) -> None:
         """One detection's copies and launches on ``ws.stream``, in order."""
         st = ws.stream
         if copies:
@@ -897,7 +932,7 @@ class SphereFast:
             wp.copy(ws.spread, ws.host_spread, stream=st)
         ws.counters.zero_()
         self._launch_band(ws, ws.image, ws.frame_mask, self._stages[stage], 0, stream=st)
-        self._launch_post(ws, CUDA_POST_THREADS, stream=st)
+        self._launch_post(ws, CUDA_POST_THREADS, stream=st, spread=spread)
         if copies:
             wp.copy(ws.host_total, ws.total, stream=st)
 
@@ -913,7 +948,8 @@ class SphereFast:
         with _gate(self.device).use():
             ws.ensure_rows(cfg.max_keypoints)
             ws.ensure_spread(plan.ncells)
-        graph = self._graph(ws, stage)
+        spread = plan.mode != "top"
+        graph = self._graph(ws, stage, spread)
         with _gate(self.device).use():
             wp.synchronize_stream(ws.stream)  # the staging buffers may still be uploading
             np.copyto(ws.host_image.numpy(), gray)
@@ -924,7 +960,7 @@ class SphereFast:
                 wp.copy(ws.frame_mask, mask, stream=ws.stream)
             if graph is _UNCAPTURED:
                 with wp.ScopedDevice(self.device), wp.ScopedStream(ws.stream):
-                    self._enqueue(ws, stage, copies=True)
+                    self._enqueue(ws, stage, copies=True, spread=spread)
             else:
                 wp.capture_launch(graph, stream=ws.stream)
 

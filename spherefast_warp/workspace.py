@@ -38,7 +38,7 @@ class Workspace:
     Everything a detection touches is allocated here once: candidates for every pixel
     (so nothing can overflow, whatever the per-call options), the merge grid, the score
     bins, the output rows and the frame params. On CUDA also pinned staging buffers, a
-    stream and one captured graph per ring stage.
+    stream and one captured graph per ring stage and spread (see ``SphereFast._graph``).
     """
 
     def __init__(
@@ -79,7 +79,7 @@ class Workspace:
         self.bin_start = wp.zeros(SCORE_BINS, dtype=wp.int32, device=dev)
         self.params = wp.zeros(1, dtype=FrameParams, device=dev)
         self.no_mask = wp.zeros((1, 1), dtype=wp.uint8, device=dev)
-        self.graphs: dict[int, Any] = {}
+        self.graphs: dict[tuple[int, bool], Any] = {}  # (ring stage, spreads) -> graph
         self.post: list[Any] | None = None  # recorded CPU post-processing launches
         self.post_spread: list[Any] | None = None  # the same with the spread kernels
         self.rows_cap = 0

@@ -21,7 +21,7 @@ from spherefast_warp import EquidistantModel, SphereFast
 from spherefast_warp.camera import load
 from spherefast_warp.device import init_warp
 from spherefast_warp.kernels.fast import longest_run
-from spherefast_warp.prefilter import best_window
+from spherefast_warp.prefilter import RingPrefilter, best_window, ring_floor_bounds
 
 #: (ring, layout) pairs that cover every layout the kernels know.
 RINGS = [
@@ -49,7 +49,8 @@ def _candidates(det: SphereFast, img, n, t, bands) -> np.ndarray:
     """The pre-filter's candidate image, computed band by band as the detector splits."""
     h, w = det.model.size_hw
     _, stage = det._frame((("n", n),))
-    pre = det._cpu_stage(stage)[0]
+    st = det._stages[stage]  # the pre-filter of any layout (the detector runs it for radial)
+    pre = RingPrefilter(st.lut, ring_floor_bounds(st.lut, st.ring, st.lut.layout))
     out = np.zeros((h, w + 3), np.uint16)  # rows padded as in the detector
     edges = np.linspace(0, h, bands + 1).round().astype(int)
     for r0, r1 in zip(edges[:-1], edges[1:]):

@@ -132,7 +132,8 @@ def test_option_sweeps_compile_nothing_and_keep_caches_bounded(lens, device):
     assert len(det._stages) == len(DetectorConfig().ring_specs()) == 2
     assert len(det._frame_cache) <= 256
     ws = det._workspace()
-    assert len(ws.graphs) <= len(det._stages)  # CUDA: one graph per ring; CPU: none
+    # CUDA: one graph per ring (these frames keep the top scores); CPU: none
+    assert len(ws.graphs) <= len(det._stages)
 
 
 def test_per_call_mask_restricts_detections(lens, device):

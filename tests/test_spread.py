@@ -132,6 +132,7 @@ def test_spread_sweeps_compile_nothing_and_capture_once(lens, device) -> None:
     img = smooth_noise(lens.size_hw, 4)
     det.detect(img, spread="sphere", max_keypoints=50)
     det.detect(img, spread="grid", max_keypoints=50)
+    det.detect(img, max_keypoints=50)
     sizes = cells_kernel.cache_info().currsize
     ws = det._workspace()
     graphs = dict(ws.graphs)
@@ -139,7 +140,9 @@ def test_spread_sweeps_compile_nothing_and_capture_once(lens, device) -> None:
         mode = ("top", "grid", "sphere")[i % 3]
         det.detect(img, spread=mode, max_keypoints=20 + 7 * i, spread_cells=(0, 5, 30)[i % 3])
     assert cells_kernel.cache_info().currsize == sizes, "a call made a kernel"
-    assert ws.graphs == graphs, "a call captured a graph"  # CUDA: one per ring; CPU: none
+    assert ws.graphs == graphs, "a call captured a graph"
+    # CUDA: one graph with the spread kernels, one without (top); CPU: none
+    assert len(graphs) == (2 if det.device != "cpu" else 0)
 
 
 def test_spread_is_exact_on_a_kannala_brandt_lens(device) -> None:
@@ -203,6 +206,11 @@ def test_bad_spread_options_are_typed_errors(lens) -> None:
 
 
 @pytest.mark.skipif(not wp.is_cuda_available(), reason="needs a CUDA device")
+@pytest.mark.skipif(
+    not wp.is_cpu_available(),
+    reason="Warp without its CPU compiler (the staged GPU host's): the CUDA side is checked "
+    "against the reference rule by test_detection_keeps_what_the_reference_rule_keeps",
+)
 def test_cuda_keeps_what_the_cpu_keeps(lens) -> None:
     img = smooth_noise(lens.size_hw, 7, blur=1.2)
     cpu, cuda = SphereFast(lens, device="cpu"), SphereFast(lens, device="cuda:0")

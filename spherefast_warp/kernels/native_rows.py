@@ -1,0 +1,459 @@
+"""The CPU segment test as native row loops: the same corners, vectorised by the compiler.
+
+Warp's CPU code for :func:`~spherefast_warp.kernels.fast.score_kernel` is scalar (about
+4 ns per bilinear sample: one pixel at a time, with Warp's array and loop machinery around
+every read), while OpenCV's FAST tests 16-32 pixels per instruction. Warp compiles its CPU
+kernels with ``-march=native``, so a plain C++ loop over a row, handed to Warp as a native
+function (:func:`warp.func_native`), is vectorised by LLVM: a bilinear sample of a uniform
+ring costs about 0.2 ns per pixel there.
+
+:func:`row_score_kernel` is that loop, one Warp thread per image row, for the layouts
+whose ring offsets are integers in the table (``uniform``, ``affine``, ``exact``; the
+``radial`` layout computes its rings in float32 in-kernel, and keeps the host pre-filter
+of :mod:`spherefast_warp.prefilter`):
+
+1. For a uniform ring every pixel's 16 offsets are the same, so the four compass samples
+   of a whole row are computed branch-free (the compiler's SIMD loop) and a pixel goes
+   on only where at least ``n // 4`` of them are brighter than ``c + t`` or darker than
+   ``c - t`` (every arc of ``n >= 9`` covers that many compass points). Per-pixel
+   layouts read their offsets per pixel and test the compass points one pixel at a time.
+2. The pixels that pass run the exact test of
+   :func:`~spherefast_warp.kernels.fast.corner_test`, transcribed line for line: the same
+   fixed-point bilinear samples (:func:`~spherefast_warp.kernels.sampling.ring_sample`),
+   the same 2-point and 4-point compass checks, ``has_run``, ``best_arc`` and arc mask.
+
+Outputs are the sparse path's: scores written for corners only (the score image is all
+zero between frames, :func:`~spherefast_warp.kernels.corner_list.clear_scores` resets
+it), and each corner of rows ``keep0 .. keep1 - 1`` appended as (pixel index, arc mask)
+to the band's list, in row-major order, for
+:func:`~spherefast_warp.kernels.corner_list.corner_nms_kernel`. The pre-tests are
+necessary conditions only, so the corners, scores and masks are bit-identical to the
+Warp kernels' (``tests/test_native_rows.py``, and the golden and reference tests).
+
+CPU only: on CUDA a thread per pixel is the right shape and the Warp kernels run there.
+"""
+
+from __future__ import annotations
+
+import functools
+
+import warp as wp
+
+from .frame import FrameParams
+
+#: Layouts the native loop reads (their ring offsets are table integers).
+NATIVE_LAYOUTS = ("uniform", "affine", "exact")
+_LAYOUT_CODE = {"uniform": 0, "exact": 1, "affine": 2}
+
+#: Pixels per block of a row: the lanes the compiler's SIMD loops run over.
+BLOCK = 16
+#: Flagged lanes of a block up to which their other 12 points are read one pixel at a time
+#: (beyond it, the block's SIMD loops read them for every lane).
+SPARSE = 3
+#: Widest row whose compass flags a uniform ring computes in one pass (wider rows: per block).
+ROWMAX = 8192
+
+_SNIPPET = r"""
+    // one image row y in blocks of B pixels (see the module doc)
+    const int layout = LAYOUT_CODE;  // a literal: the other layouts' code folds away
+    const int W = (int)img.shape[1];
+    const int H = (int)img.shape[0];
+    const long long pitch = (long long)img.strides[0];
+    const unsigned char* I = (const unsigned char*)img.data;
+    const unsigned char* mrow = (const unsigned char*)mask.data + (long long)mask.strides[0] * y;
+    const unsigned char* frow = (const unsigned char*)frame_mask.data
+        + (use_frame_mask ? (long long)frame_mask.strides[0] * y : 0);
+    const int* L = (const int*)lut.data;
+    // words per table row: 16 (exact) or 3 (affine), as a constant the compiler can use
+    const int lpitch = layout == 2 ? 3 : 16;
+    int* srow = (int*)((char*)scores.data + (long long)scores.strides[0] * y);
+    int* list = (int*)corners.data;
+    int* cnt = (int*)count.data;
+    const unsigned char* crow = I + pitch * y;
+    static const int COS_Q[16] = {RING_COS};
+    static const int SIN_Q[16] = {RING_SIN};
+    POINT_TYPES
+    const int need = n >> 2;
+    enum { B = BLOCK };
+    // sampling.ring_sample's (gy (gx i00 + fx i01) + fy (gx i10 + fx i11) + 128) >> 8 with
+    // gx = 256 - fx, gy = 256 - fy, rearranged to three multiplies (the same integer)
+#define ROW_LERP(i0, i1, fx) (((int)(i0) << 8) + (fx) * ((int)(i1) - (int)(i0)))
+#define BILINEAR(i00, i01, i10, i11, fx, fy) ((((ROW_LERP(i00, i01, fx)) << 8) \
+    + (fy) * (ROW_LERP(i10, i11, fx) - ROW_LERP(i00, i01, fx)) + 128) >> 8)
+
+    // the exact sample of (x, y) + (dxq, dyq) in 1/256 units (sampling.ring_sample; a zero
+    // fraction's weight is 0, so reading that neighbour or not gives the same integer)
+    auto sample_at = [&](int x, int dxq, int dyq) -> int {
+        const int fx = dxq & 255, fy = dyq & 255;
+        const unsigned char* r0 = I + pitch * (y + (dyq >> 8)) + x + (dxq >> 8);
+        const unsigned char* r1 = r0 + (fy != 0 ? pitch : 0);
+        const int ox = fx != 0 ? 1 : 0;
+        return BILINEAR(r0[0], r0[ox], r1[0], r1[ox], fx, fy);
+    };
+    auto has_run = [&](int m) -> bool {  // fast.has_run
+        int r = m | ((m & 0x7FFF) << 16);
+        r &= r >> 1; r &= r >> 2; r &= r >> 4; r &= r >> (n - 8);
+        return (r & 0xFFFF) != 0;
+    };
+    // fast.best_arc and the arc mask of fast.corner_test, for a pixel that has a run
+    auto score_of = [&](const int* d, int bm, int dm, int& arc) -> int {
+        // window minima / maxima of widths 2, 4, 8 over the doubled ring (contiguous
+        // loads, so each step is a SIMD min / max), then widths 8 + (n - 8)
+        int lo[32], hi[32], lo2[32], hi2[32];
+        for (int a = 0; a < 16; ++a) { lo2[a] = d[a]; lo2[a + 16] = d[a]; }
+        for (int a = 0; a < 16; ++a) {
+            lo[a] = lo2[a] < lo2[a + 1] ? lo2[a] : lo2[a + 1];
+            hi[a] = lo2[a] > lo2[a + 1] ? lo2[a] : lo2[a + 1];
+        }
+        for (int a = 0; a < 16; ++a) { lo[a + 16] = lo[a]; hi[a + 16] = hi[a]; }
+        for (int step = 2; step <= 4; step *= 2) {
+            for (int a = 0; a < 16; ++a) {
+                lo2[a] = lo[a] < lo[a + step] ? lo[a] : lo[a + step];
+                hi2[a] = hi[a] > hi[a + step] ? hi[a] : hi[a + step];
+            }
+            for (int a = 0; a < 16; ++a) {
+                lo[a] = lo2[a]; lo[a + 16] = lo2[a];
+                hi[a] = hi2[a]; hi[a + 16] = hi2[a];
+            }
+        }
+        int best_b = -(1 << 30), best_d = -(1 << 30);
+        const int e = n - 8;
+        for (int a = 0; a < 16; ++a) {
+            const int l = lo[a] < lo[a + e] ? lo[a] : lo[a + e];
+            const int h = hi[a] > hi[a + e] ? hi[a] : hi[a + e];
+            best_b = l > best_b ? l : best_b;
+            best_d = -h > best_d ? -h : best_d;
+        }
+        arc = best_b >= best_d ? bm : dm;
+        return best_b > best_d ? best_b : best_d;
+    };
+    auto write = [&](int x, int s, int arc) {
+        srow[x] = s;
+        if (keep) { const int i = cnt[0]++; list[2 * i] = y * W + x; list[2 * i + 1] = arc; }
+    };
+
+    // ring point k's offset (1/256 px) around pixel x (sampling.ring_point), one pixel
+    auto point = [&](int x, int k, int& dxq, int& dyq) {
+        if (layout == 0) {
+            dxq = (int)(short)(L[k] & 0xFFFF);
+            dyq = L[k] >> 16;
+        } else if (layout == 1) {
+            const int q = L[lpitch * ((long long)y * W + x) + k];
+            dxq = (int)(short)(q & 0xFFFF);
+            dyq = q >> 16;
+        } else {
+            const int* w = L + lpitch * ((long long)y * W + x);
+            dxq = (int)(short)(w[0] & 0xFFFF) + (((int)(short)(w[1] & 0xFFFF) * COS_Q[k]
+                + (int)(short)(w[2] & 0xFFFF) * SIN_Q[k] + 8192) >> 14);
+            dyq = (w[0] >> 16) + (((w[1] >> 16) * COS_Q[k] + (w[2] >> 16) * SIN_Q[k] + 8192) >> 14);
+        }
+    };
+    // fast.corner_test's segment test and score from the 16 samples; writes a corner
+    auto finish = [&](int x, const int* smp) {
+        const int c = (int)crow[x] * 256, hi = c + tt, lo = c - tt;
+        int d[16], bm = 0, dm = 0;
+        for (int k = 0; k < 16; ++k) {
+            d[k] = smp[k] - c;
+            bm |= (smp[k] > hi) << k;
+            dm |= (smp[k] < lo) << k;
+        }
+        if (!(has_run(bm) || has_run(dm))) return;
+        int arc = 0;
+        const int sc = score_of(d, bm, dm, arc);
+        write(x, sc, arc);
+    };
+    auto test_pixel = [&](int x) {  // one tested pixel, every sample read on its own
+        int smp[16];
+        for (int k = 0; k < 16; ++k) {
+            int dxq, dyq;
+            point(x, k, dxq, dyq);
+            smp[k] = sample_at(x, dxq, dyq);
+        }
+        finish(x, smp);
+    };
+
+    // a uniform ring's points: the two source rows and constant weights of each
+    const unsigned char* u0[16];
+    int uix[16], ufx[16], ufy[16], urow[16];
+    if (layout == 0) {
+        for (int k = 0; k < 16; ++k) {
+            int dxq, dyq;
+            point(0, k, dxq, dyq);
+            const int y0 = y + (dyq >> 8);
+            urow[k] = y0 >= 0 && y0 + 1 <= H - 1;
+            u0[k] = I + pitch * (urow[k] ? y0 : 0);
+            uix[k] = dxq >> 8;
+            ufx[k] = dxq & 255;
+            ufy[k] = dyq & 255;
+        }
+    }
+    // per block: each lane's offsets of point k, the samples, the tested and flagged lanes
+    int S[16][B];
+    int WTX[B], WTY[B], WA0[B], WB0[B], WA1[B], WB1[B];
+    unsigned char T[B], F[B];
+    auto unpack_words = [&](int x0) {  // an affine block's words, as int32 lanes
+        const int* q = L + 3 * ((long long)y * W + x0);
+        for (int l = 0; l < B; ++l) {
+            const int t = q[3 * l], m0 = q[3 * l + 1], m1 = q[3 * l + 2];
+            WTX[l] = (int)(short)(t & 0xFFFF); WTY[l] = t >> 16;
+            WA0[l] = (int)(short)(m0 & 0xFFFF); WB0[l] = m0 >> 16;
+            WA1[l] = (int)(short)(m1 & 0xFFFF); WB1[l] = m1 >> 16;
+        }
+    };
+    // the samples of point k in every lane of the block at x0: contiguous reads (the
+    // compiler's SIMD loop) where all lanes share the integer offset and the reads stay
+    // in the image, else one tested lane at a time
+    auto samples = [&](int x0, auto point_k) {
+        typedef decltype(point_k) P;
+        const int k = P::k;
+        int* out = S[k];
+        if (layout == 0) {
+            const int xx = x0 + uix[k];
+            if (urow[k] && xx >= 0 && xx + B <= W - 1) {
+                const unsigned char* r0 = u0[k] + xx;
+                const unsigned char* r1 = r0 + pitch;
+                const int fx = ufx[k], fy = ufy[k];
+                for (int l = 0; l < B; ++l)
+                    out[l] = BILINEAR(r0[l], r0[l + 1], r1[l], r1[l + 1], fx, fy);
+                return;
+            }
+            for (int l = 0; l < B; ++l) {
+                int dxq, dyq;
+                point(x0 + l, k, dxq, dyq);
+                out[l] = T[l] ? sample_at(x0 + l, dxq, dyq) : 0;
+            }
+            return;
+        }
+        // per lane (dx, dy) of point k: from the 16 words (exact) or the block's unpacked
+        // affine words (P::c, P::s literals: 0 and +-16384 fold away)
+#define LANE_DX(l) (layout == 1 ? (int)(short)(L[lpitch * ((long long)y * W + x0 + (l)) + k] & 0xFFFF) \
+        : WTX[l] + ((WA0[l] * (int)P::c + WA1[l] * (int)P::s + 8192) >> 14))
+#define LANE_DY(l) (layout == 1 ? L[lpitch * ((long long)y * W + x0 + (l)) + k] >> 16 \
+        : WTY[l] + ((WB0[l] * (int)P::c + WB1[l] * (int)P::s + 8192) >> 14))
+        // one pass: every lane sampled at lane 0's integer offset (contiguous reads, kept
+        // inside the image), and whether any lane's integer offset differs from it
+        const int ix = LANE_DX(0) >> 8, iy = LANE_DY(0) >> 8;
+        const int yy = y + iy, xx = x0 + ix;
+        int differ = 1;
+        if (yy >= 0 && yy + 1 <= H - 1 && xx >= 0 && xx + B <= W - 1) {
+            const unsigned char* r0 = I + pitch * yy + xx;
+            const unsigned char* r1 = r0 + pitch;
+            differ = 0;
+            for (int l = 0; l < B; ++l) {
+                const int dx = LANE_DX(l), dy = LANE_DY(l);
+                differ |= ((dx >> 8) ^ ix) | ((dy >> 8) ^ iy);
+                out[l] = BILINEAR(r0[l], r0[l + 1], r1[l], r1[l + 1], dx & 255, dy & 255);
+            }
+        }
+        if (differ) {  // lanes of several integer offsets: one tested lane at a time
+            for (int l = 0; l < B; ++l) out[l] = T[l] ? sample_at(x0 + l, LANE_DX(l), LANE_DY(l)) : 0;
+        }
+#undef LANE_DX
+#undef LANE_DY
+    };
+
+    // a uniform ring: the compass test of the whole row first, branch-free (one SIMD loop
+    // over the columns whose compass reads stay in the image); others are flagged for the
+    // exact test, which reads every sample on its own there
+    unsigned char RF[ROWMAX];
+    const int uniform_rows = layout == 0 && W <= ROWMAX;
+    if (uniform_rows) {
+        int xa = 0, xb = W;
+        for (int k = 0; k < 16; k += 4) {
+            if (!urow[k]) { xa = W; xb = W; }
+            if (-uix[k] > xa) xa = -uix[k];
+            if (W - 1 - uix[k] < xb) xb = W - 1 - uix[k];
+        }
+        if (xb < xa) xb = xa;
+        for (int x = 0; x < xa; ++x) RF[x] = 1;
+        for (int x = xb; x < W; ++x) RF[x] = 1;
+        // conservative, in bytes (32 pixels per AVX2 instruction): a bilinear sample lies
+        // between the least and the greatest of its 2x2 source pixels, so a point can only
+        // be brighter than c + t where that greatest is, darker than c - t where the least is
+        const unsigned char* r0[4];
+        for (int j = 0; j < 4; ++j) r0[j] = u0[4 * j] + uix[4 * j];
+        const int t8 = tt >> 8;
+        for (int x = xa; x < xb; ++x) {
+            const int c = crow[x];
+            const unsigned char chi = (unsigned char)(c + t8 > 255 ? 255 : c + t8);
+            const unsigned char clo = (unsigned char)(c - t8 < 0 ? 0 : c - t8);
+            unsigned char nb = 0, nd = 0;
+            for (int j = 0; j < 4; ++j) {
+                const unsigned char* a = r0[j] + x;
+                const unsigned char p = a[0], q = a[1], r = a[pitch], u = a[pitch + 1];
+                const unsigned char mx1 = p > q ? p : q, mx2 = r > u ? r : u;
+                const unsigned char mn1 = p < q ? p : q, mn2 = r < u ? r : u;
+                nb += (mx1 > mx2 ? mx1 : mx2) > chi;
+                nd += (mn1 < mn2 ? mn1 : mn2) < clo;
+            }
+            RF[x] = (unsigned char)((nb >= need) | (nd >= need));
+        }
+    }
+
+    for (int x0 = 0; x0 < W; x0 += B) {
+        if (x0 + B > W) {  // the row's tail: one pixel at a time
+            for (int x = x0; x < W; ++x)
+                if (mrow[x] != 0 && (!use_frame_mask || frow[x] != 0)) test_pixel(x);
+            break;
+        }
+        if (uniform_rows) {  // nothing flagged in this block: done
+            int flags = 0;
+            for (int l = 0; l < B; ++l) flags |= RF[x0 + l];
+            if (!flags) continue;
+        }
+        int any = 0;
+        for (int l = 0; l < B; ++l) {
+            T[l] = (unsigned char)(mrow[x0 + l] != 0 && (!use_frame_mask || frow[x0 + l] != 0));
+            any |= T[l];
+        }
+        if (!any) continue;
+        // the compass points: at least n / 4 of them bright, or dark (every arc of n >= 9
+        // covers that many): a necessary condition only
+        if (layout == 2) unpack_words(x0);
+        COMPASS_SAMPLES
+        int flagged = 0;
+        for (int l = 0; l < B; ++l) {
+            const int c = (int)crow[x0 + l] * 256, hi = c + tt, lo = c - tt;
+            const int nb = (S[0][l] > hi) + (S[4][l] > hi) + (S[8][l] > hi) + (S[12][l] > hi);
+            const int nd = (S[0][l] < lo) + (S[4][l] < lo) + (S[8][l] < lo) + (S[12][l] < lo);
+            F[l] = (unsigned char)(T[l] & ((nb >= need) | (nd >= need)));
+            flagged += F[l];
+        }
+        if (flagged == 0) continue;
+        if (flagged <= SPARSE) {  // a few lanes: their other points one pixel at a time
+            for (int l = 0; l < B; ++l) {
+                if (!F[l]) continue;
+                int smp[16];
+                for (int k = 0; k < 16; ++k) {
+                    if ((k & 3) == 0) { smp[k] = S[k][l]; continue; }
+                    int dxq, dyq;
+                    point(x0 + l, k, dxq, dyq);
+                    smp[k] = sample_at(x0 + l, dxq, dyq);
+                }
+                finish(x0 + l, smp);
+            }
+            continue;
+        }
+        OTHER_SAMPLES
+        // the bright / dark masks and the run test of every lane (SIMD loops); the score
+        // of the lanes that are corners
+        int BM[B], DM[B], HI[B], LO[B];
+        for (int l = 0; l < B; ++l) {
+            const int c = (int)crow[x0 + l] * 256;
+            HI[l] = c + tt; LO[l] = c - tt; BM[l] = 0; DM[l] = 0;
+        }
+        for (int k = 0; k < 16; ++k)
+            for (int l = 0; l < B; ++l) {
+                BM[l] |= (S[k][l] > HI[l]) << k;
+                DM[l] |= (S[k][l] < LO[l]) << k;
+            }
+        int RUN[B];
+        for (int l = 0; l < B; ++l) {
+            int rb = BM[l] | ((BM[l] & 0x7FFF) << 16), rd = DM[l] | ((DM[l] & 0x7FFF) << 16);
+            rb &= rb >> 1; rb &= rb >> 2; rb &= rb >> 4; rb &= rb >> (n - 8);
+            rd &= rd >> 1; rd &= rd >> 2; rd &= rd >> 4; rd &= rd >> (n - 8);
+            RUN[l] = F[l] & (((rb | rd) & 0xFFFF) != 0);
+        }
+        for (int l = 0; l < B; ++l) {
+            if (!RUN[l]) continue;
+            const int c = (int)crow[x0 + l] * 256;
+            int d[16];
+            for (int k = 0; k < 16; ++k) d[k] = S[k][l] - c;
+            int arc = 0;
+            const int sc = score_of(d, BM[l], DM[l], arc);
+            write(x0 + l, sc, arc);
+        }
+    }
+"""
+
+
+def _snippet(layout: str) -> str:
+    from ..ring import RING_COS_Q14, RING_SIN_Q14
+
+    cos, sin = [int(v) for v in RING_COS_Q14], [int(v) for v in RING_SIN_Q14]
+    # one local type per ring point carrying its Q14 cosine and sine as literals, so each
+    # point's SIMD loop is compiled with its own constants
+    types = " ".join(
+        f"struct P{k} {{ enum {{ k = {k}, c = {cos[k]}, s = {sin[k]} }}; }};" for k in range(16)
+    )
+    compass = " ".join(f"samples(x0, P{k}{{}});" for k in range(0, 16, 4))
+    others = " ".join(f"samples(x0, P{k}{{}});" for k in range(16) if k % 4)
+    return (
+        _SNIPPET.replace("RING_COS", ", ".join(map(str, cos)))
+        .replace("RING_SIN", ", ".join(map(str, sin)))
+        .replace("LAYOUT_CODE", str(_LAYOUT_CODE[layout]))
+        .replace("POINT_TYPES", types)
+        .replace("COMPASS_SAMPLES", compass)
+        .replace("OTHER_SAMPLES", others)
+        .replace("BLOCK", str(BLOCK))
+        .replace("SPARSE", str(SPARSE))
+        .replace("ROWMAX", str(ROWMAX))
+    )
+
+
+@functools.cache
+def _row_function(layout: str) -> wp.Function:
+    @wp.func_native(_snippet(layout))
+    def fast_row(
+        img: wp.array2d(dtype=wp.uint8),
+        mask: wp.array2d(dtype=wp.uint8),
+        frame_mask: wp.array2d(dtype=wp.uint8),
+        lut: wp.array2d(dtype=wp.int32),
+        y: int,
+        tt: int,
+        n: int,
+        use_frame_mask: int,
+        keep: int,
+        scores: wp.array2d(dtype=wp.int32),
+        corners: wp.array(dtype=wp.vec2i),
+        count: wp.array(dtype=wp.int32),
+    ) -> None: ...
+
+    return fast_row
+
+
+@functools.cache
+def row_score_kernel(layout: str) -> wp.Kernel:
+    """The native segment test of ring ``layout`` (one of :data:`NATIVE_LAYOUTS`) on the
+    rows ``row0 ..`` of a band (thread ``i``: image row ``row0 + i``), CPU only.
+
+    Arguments: ``img``, the table's ``mask``, the per-frame ``frame_mask`` (read only when
+    the frame params say so), the ring table's words ``lut``, the frame ``params``,
+    ``row0``, the rows ``keep0 .. keep1 - 1`` whose corners are listed, then the outputs
+    ``scores`` (corners only), ``corners`` and ``count`` (one counter).
+    """
+    fast_row = _row_function(layout)
+
+    @wp.kernel(enable_backward=False, module="unique")
+    def fast_score_rows(
+        img: wp.array2d(dtype=wp.uint8),
+        mask: wp.array2d(dtype=wp.uint8),
+        frame_mask: wp.array2d(dtype=wp.uint8),
+        lut: wp.array2d(dtype=wp.int32),
+        params: wp.array(dtype=FrameParams),
+        row0: int,
+        keep0: int,
+        keep1: int,
+        scores: wp.array2d(dtype=wp.int32),
+        corners: wp.array(dtype=wp.vec2i),
+        count: wp.array(dtype=wp.int32),
+    ):
+        y = row0 + wp.tid()
+        fp = params[0]
+        keep = wp.where(y >= keep0 and y < keep1, 1, 0)
+        fast_row(
+            img,
+            mask,
+            frame_mask,
+            lut,
+            y,
+            fp.threshold * 256,
+            fp.n,
+            fp.use_frame_mask,
+            keep,
+            scores,
+            corners,
+            count,
+        )
+
+    return fast_score_rows
