@@ -96,34 +96,21 @@ _SNIPPET = r"""
         return (r & 0xFFFF) != 0;
     };
     // fast.best_arc and the arc mask of fast.corner_test, for a pixel that has a run
-    auto score_of = [&](const int* d, int bm, int dm, int& arc) -> int {
-        // window minima / maxima of widths 2, 4, 8 over the doubled ring (contiguous
-        // loads, so each step is a SIMD min / max), then widths 8 + (n - 8)
-        int lo[32], hi[32], lo2[32], hi2[32];
-        for (int a = 0; a < 16; ++a) { lo2[a] = d[a]; lo2[a + 16] = d[a]; }
-        for (int a = 0; a < 16; ++a) {
-            lo[a] = lo2[a] < lo2[a + 1] ? lo2[a] : lo2[a + 1];
-            hi[a] = lo2[a] > lo2[a + 1] ? lo2[a] : lo2[a + 1];
+    // fast.best_arc and the arc mask of fast.corner_test, for a pixel that has a run: window
+    // minima / maxima of widths 2, 4, 8 and 8 + (n - 8) over the ring, in 16-lane vectors
+    // rotated in registers (clang vector extensions)
+    typedef int v16 __attribute__((ext_vector_type(16)));
+    auto score_of = [&](const int* dp, int bm, int dm, int& arc) -> int {
+        v16 d;
+        __builtin_memcpy(&d, dp, sizeof(d));
+        v16 lo = __builtin_elementwise_min(d, ROT1(d)), hi = __builtin_elementwise_max(d, ROT1(d));
+        lo = __builtin_elementwise_min(lo, ROT2(lo)); hi = __builtin_elementwise_max(hi, ROT2(hi));
+        lo = __builtin_elementwise_min(lo, ROT4(lo)); hi = __builtin_elementwise_max(hi, ROT4(hi));
+        v16 l2 = lo, h2 = hi;
+        switch (n - 8) {
+            ROT_CASES
         }
-        for (int a = 0; a < 16; ++a) { lo[a + 16] = lo[a]; hi[a + 16] = hi[a]; }
-        for (int step = 2; step <= 4; step *= 2) {
-            for (int a = 0; a < 16; ++a) {
-                lo2[a] = lo[a] < lo[a + step] ? lo[a] : lo[a + step];
-                hi2[a] = hi[a] > hi[a + step] ? hi[a] : hi[a + step];
-            }
-            for (int a = 0; a < 16; ++a) {
-                lo[a] = lo2[a]; lo[a + 16] = lo2[a];
-                hi[a] = hi2[a]; hi[a + 16] = hi2[a];
-            }
-        }
-        int best_b = -(1 << 30), best_d = -(1 << 30);
-        const int e = n - 8;
-        for (int a = 0; a < 16; ++a) {
-            const int l = lo[a] < lo[a + e] ? lo[a] : lo[a + e];
-            const int h = hi[a] > hi[a + e] ? hi[a] : hi[a + e];
-            best_b = l > best_b ? l : best_b;
-            best_d = -h > best_d ? -h : best_d;
-        }
+        const int best_b = __builtin_reduce_max(l2), best_d = -__builtin_reduce_min(h2);
         arc = best_b >= best_d ? bm : dm;
         return best_b > best_d ? best_b : best_d;
     };
@@ -272,35 +259,70 @@ _SNIPPET = r"""
         // be brighter than c + t where that greatest is, darker than c - t where the least is
         const unsigned char* r0[4];
         for (int j = 0; j < 4; ++j) r0[j] = u0[4 * j] + uix[4 * j];
-        const int t8 = tt >> 8;
-        for (int x = xa; x < xb; ++x) {
-            const int c = crow[x];
-            const unsigned char chi = (unsigned char)(c + t8 > 255 ? 255 : c + t8);
-            const unsigned char clo = (unsigned char)(c - t8 < 0 ? 0 : c - t8);
-            unsigned char nb = 0, nd = 0;
+        // in 32-lane byte vectors (clang vector extensions), then the row's last columns
+        typedef unsigned char u8x32 __attribute__((ext_vector_type(32)));
+        typedef signed char s8x32 __attribute__((ext_vector_type(32)));
+        auto ld32 = [&](const unsigned char* p) -> u8x32 {
+            u8x32 v;
+            __builtin_memcpy(&v, p, sizeof(v));
+            return v;
+        };
+        const int t8 = tt >> 8 > 255 ? 255 : tt >> 8;
+        const u8x32 tv = (u8x32)(0) + (unsigned char)t8;
+        const s8x32 nv = (s8x32)(0) + (signed char)need;
+        int x = xa;
+        for (; x + 32 <= xb; x += 32) {
+            const u8x32 c = ld32(crow + x);
+            const u8x32 chi = __builtin_elementwise_add_sat(c, tv);
+            const u8x32 clo = __builtin_elementwise_sub_sat(c, tv);
+            s8x32 nb = (s8x32)(0), nd = (s8x32)(0);
             for (int j = 0; j < 4; ++j) {
                 const unsigned char* a = r0[j] + x;
-                const unsigned char p = a[0], q = a[1], r = a[pitch], u = a[pitch + 1];
-                const unsigned char mx1 = p > q ? p : q, mx2 = r > u ? r : u;
-                const unsigned char mn1 = p < q ? p : q, mn2 = r < u ? r : u;
-                nb += (mx1 > mx2 ? mx1 : mx2) > chi;
-                nd += (mn1 < mn2 ? mn1 : mn2) < clo;
+                const u8x32 p = ld32(a), q = ld32(a + 1), r = ld32(a + pitch), u = ld32(a + pitch + 1);
+                const u8x32 mx = __builtin_elementwise_max(__builtin_elementwise_max(p, q),
+                                                           __builtin_elementwise_max(r, u));
+                const u8x32 mn = __builtin_elementwise_min(__builtin_elementwise_min(p, q),
+                                                           __builtin_elementwise_min(r, u));
+                nb -= (s8x32)(mx > chi);  // a comparison gives -1 where it holds
+                nd -= (s8x32)(mn < clo);
+            }
+            const s8x32 f = ((s8x32)(nb >= nv) | (s8x32)(nd >= nv)) & (s8x32)(1);
+            __builtin_memcpy(RF + x, &f, sizeof(f));
+        }
+        for (; x < xb; ++x) {
+            const int c = crow[x];
+            const int chi = c + t8 > 255 ? 255 : c + t8, clo = c - t8 < 0 ? 0 : c - t8;
+            int nb = 0, nd = 0;
+            for (int j = 0; j < 4; ++j) {
+                const unsigned char* a = r0[j] + x;
+                const int p = a[0], q = a[1], r = a[pitch], u = a[pitch + 1];
+                const int mx = p > q ? p : q, mx2 = r > u ? r : u;
+                const int mn = p < q ? p : q, mn2 = r < u ? r : u;
+                nb += (mx > mx2 ? mx : mx2) > chi;
+                nd += (mn < mn2 ? mn : mn2) < clo;
             }
             RF[x] = (unsigned char)((nb >= need) | (nd >= need));
         }
     }
 
-    for (int x0 = 0; x0 < W; x0 += B) {
-        if (x0 + B > W) {  // the row's tail: one pixel at a time
-            for (int x = x0; x < W; ++x)
-                if (mrow[x] != 0 && (!use_frame_mask || frow[x] != 0)) test_pixel(x);
-            break;
+    // the next block at or after x0 with a non-zero byte in `flags` (the row pass's flags
+    // for a uniform ring, else the table's mask): a tight loop of its own (not inlined), so
+    // that skipping a block costs two loads
+    struct Scan {
+        __attribute__((noinline)) static int next(const unsigned char* flags, int x0, int end) {
+            for (; x0 < end; x0 += B) {
+                unsigned long long a, b;
+                __builtin_memcpy(&a, flags + x0, 8);
+                __builtin_memcpy(&b, flags + x0 + 8, 8);
+                if (a | b) return x0;
+            }
+            return end;
         }
-        if (uniform_rows) {  // nothing flagged in this block: done
-            int flags = 0;
-            for (int l = 0; l < B; ++l) flags |= RF[x0 + l];
-            if (!flags) continue;
-        }
+    };
+    const unsigned char* skip = uniform_rows ? RF : mrow;
+    const int blocks_end = W - W % B;
+    for (int x0 = Scan::next(skip, 0, blocks_end); x0 < blocks_end;
+         x0 = Scan::next(skip, x0 + B, blocks_end)) {
         int any = 0;
         for (int l = 0; l < B; ++l) {
             T[l] = (unsigned char)(mrow[x0 + l] != 0 && (!use_frame_mask || frow[x0 + l] != 0));
@@ -364,6 +386,8 @@ _SNIPPET = r"""
             write(x0 + l, sc, arc);
         }
     }
+    for (int x = blocks_end; x < W; ++x)  // the row's last columns: one pixel at a time
+        if (mrow[x] != 0 && (!use_frame_mask || frow[x] != 0)) test_pixel(x);
 """
 
 
@@ -377,12 +401,27 @@ def _snippet(layout: str) -> str:
         f"struct P{k} {{ enum {{ k = {k}, c = {cos[k]}, s = {sin[k]} }}; }};" for k in range(16)
     )
     compass = " ".join(f"samples(x0, P{k}{{}});" for k in range(0, 16, 4))
+
+    def rot(v: str, r: int) -> str:
+        return f"__builtin_shufflevector({v}, {v}, {', '.join(str((r + i) % 16) for i in range(16))})"
+
+    cases = " ".join(
+        f"case {e}: l2 = __builtin_elementwise_min(lo, {rot('lo', e)}); "
+        f"h2 = __builtin_elementwise_max(hi, {rot('hi', e)}); break;"
+        for e in range(1, 9)
+    )
     others = " ".join(f"samples(x0, P{k}{{}});" for k in range(16) if k % 4)
     return (
         _SNIPPET.replace("RING_COS", ", ".join(map(str, cos)))
         .replace("RING_SIN", ", ".join(map(str, sin)))
         .replace("LAYOUT_CODE", str(_LAYOUT_CODE[layout]))
         .replace("POINT_TYPES", types)
+        .replace("ROT1(d)", rot("d", 1))
+        .replace("ROT2(lo)", rot("lo", 2))
+        .replace("ROT2(hi)", rot("hi", 2))
+        .replace("ROT4(lo)", rot("lo", 4))
+        .replace("ROT4(hi)", rot("hi", 4))
+        .replace("ROT_CASES", cases)
         .replace("COMPASS_SAMPLES", compass)
         .replace("OTHER_SAMPLES", others)
         .replace("BLOCK", str(BLOCK))
