@@ -51,7 +51,7 @@ from .kernels import (
 from .kernels.corner_list import clear_scores, corner_nms_kernel
 from .kernels.edge import edge_k
 from .kernels.fast import candidate_score_kernel
-from .kernels.native_rows import NATIVE_LAYOUTS, row_score_kernel
+from .kernels.native_rows import NATIVE_LAYOUTS, block_offsets, row_score_kernel
 from .kernels.spread import KERNELS as SPREAD_KERNELS
 from .kernels.spread import cell_fill as spread_cell_fill
 from .kernels.spread import cells_kernel, spread_classes, spread_levels, spread_select
@@ -473,25 +473,36 @@ class SphereFast:
     #: tests and benchmarks compare the two).
     _cpu_prefilter = True
 
-    def _cpu_stage(self, stage: int) -> tuple[RingPrefilter | None, wp.Kernel, wp.Kernel]:
-        """(pre-filter, score kernel, NMS kernel) of the sparse CPU path of ring ``stage``,
-        built on first use; the pre-filter is None where the native row kernel scores
-        (every layout but radial) and needs none."""
+    def _cpu_stage(
+        self, stage: int
+    ) -> tuple[RingPrefilter | None, wp.Kernel, wp.Kernel, wp.array | None]:
+        """(pre-filter, score kernel, NMS kernel, block table) of the sparse CPU path of ring
+        ``stage``, built on first use. The native row kernel (every layout but radial) needs
+        no pre-filter but, for per-pixel rings, the table of its blocks' compass offsets
+        (:func:`~spherefast_warp.kernels.native_rows.block_offsets`); the radial layout has
+        a pre-filter and no block table."""
         cache = self.__dict__.setdefault("_cpu_stages", {})
         hit = cache.get(stage)
         if hit is None:
             st = self._stages[stage]
             layout = st.lut.layout
             pre: RingPrefilter | None = None
+            blocks: wp.array | None = None
             if layout in NATIVE_LAYOUTS:
                 score = row_score_kernel(layout)
+                table = (
+                    np.full((1, 8), -128, np.int8)
+                    if layout == "uniform"
+                    else block_offsets(st.lut.packed, st.lut.mask, layout)
+                )
+                blocks = wp.array(table.reshape(table.shape[0], -1), dtype=wp.int8, device="cpu")
             else:  # the sample bounds need the ring table on the device
                 pre = RingPrefilter(st.lut, ring_floor_bounds(st.lut, st.ring, layout))
                 score = candidate_score_kernel(layout)
             kernels = (score, corner_nms_kernel(layout))
             for kernel in (*kernels, clear_scores):
                 ensure_loaded(kernel, "cpu")
-            hit = cache[stage] = (pre, *kernels)
+            hit = cache[stage] = (pre, *kernels, blocks)
         return hit
 
     def _launch_candidates(
@@ -510,7 +521,7 @@ class SphereFast:
         h, w = self.model.size_hw
         r0, r1 = self._bands[b]
         s0, s1 = max(r0 - 1, 0), min(r1 + 1, h)
-        pre, score, nms = self._cpu_stage(stage)
+        pre, score, nms, blocks = self._cpu_stage(stage)
         st = self._stages[stage]
         found = sp.found[b : b + 1]
         img: wp.array = wp.array(gray, dtype=wp.uint8, device="cpu", copy=False)
@@ -527,6 +538,7 @@ class SphereFast:
                     st.mask,
                     fm,
                     st.ring.lut,
+                    blocks,
                     ws.params,
                     s0,
                     r0,

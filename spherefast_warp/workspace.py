@@ -7,6 +7,7 @@ kernels; :class:`CpuCandidates` holds the CPU pre-filter's per-band buffers.
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass
 from typing import Any
 
@@ -155,16 +156,26 @@ class CpuCandidates:
         h, w = size_hw
         self.scores = wp.zeros((h, w), dtype=wp.int32, device="cpu")
         self.flat_scores = self.scores.flatten()
-        rows = [(max(r0 - 1, 0), min(r1 + 1, h)) for r0, r1 in bands]
-        # per band (its halo rows too): a neighbour band rewrites those rows meanwhile
-        self.cand = [np.zeros((s1 - s0, -(-w // 4) * 4), dtype=np.uint16) for s0, s1 in rows]
-        self.words: list[wp.array] = [
-            wp.array(c.view(np.uint64), dtype=wp.uint64, device="cpu", copy=False)
-            for c in self.cand
-        ]
+        self._size_hw, self._bands = (h, w), bands
         self.corners = [wp.empty((r1 - r0) * w, dtype=wp.vec2i, device="cpu") for r0, r1 in bands]
         self.found = wp.zeros(len(bands), dtype=wp.int32, device="cpu")
         self._scratch: dict[tuple[int, int], Scratch] = {}
+
+    @functools.cached_property
+    def cand(self) -> list[np.ndarray]:
+        """The pre-filter's candidates per band (its halo rows too: a neighbour band
+        rewrites those rows meanwhile); only the radial layout's path uses them."""
+        h, w = self._size_hw
+        rows = [(max(r0 - 1, 0), min(r1 + 1, h)) for r0, r1 in self._bands]
+        return [np.zeros((s1 - s0, -(-w // 4) * 4), dtype=np.uint16) for s0, s1 in rows]
+
+    @functools.cached_property
+    def words(self) -> list[wp.array]:
+        """:attr:`cand` as the ``uint64`` words the candidate kernel reads."""
+        return [
+            wp.array(c.view(np.uint64), dtype=wp.uint64, device="cpu", copy=False)
+            for c in self.cand
+        ]
 
     def scratch(self, stage: int, band: int, pre: RingPrefilter, row0: int, row1: int) -> Scratch:
         """The pre-filter's buffers of one ring stage and band."""

@@ -1,42 +1,49 @@
-"""The CPU segment test as native row loops: the same corners, vectorised by the compiler.
+"""The CPU segment test as native row loops: the same corners, in SIMD vectors.
 
 Warp's CPU code for :func:`~spherefast_warp.kernels.fast.score_kernel` is scalar (about
-4 ns per bilinear sample: one pixel at a time, with Warp's array and loop machinery around
-every read), while OpenCV's FAST tests 16-32 pixels per instruction. Warp compiles its CPU
-kernels with ``-march=native``, so a plain C++ loop over a row, handed to Warp as a native
-function (:func:`warp.func_native`), is vectorised by LLVM: a bilinear sample of a uniform
-ring costs about 0.2 ns per pixel there.
+4 ns per bilinear sample: one pixel at a time), while OpenCV's FAST tests 16-32 pixels per
+instruction. Warp compiles CPU kernels with its bundled LLVM and ``-march=native``, and a
+native function (:func:`warp.func_native`) may use clang's vector extensions, so
+:func:`row_score_kernel` (one Warp thread per image row; CPU only) works on 16- and
+32-lane vectors, for the layouts whose ring offsets are table integers (``uniform``,
+``affine``, ``exact``; ``radial`` computes its rings in float32 in-kernel and keeps the
+host pre-filter of :mod:`spherefast_warp.prefilter`):
 
-:func:`row_score_kernel` is that loop, one Warp thread per image row, for the layouts
-whose ring offsets are integers in the table (``uniform``, ``affine``, ``exact``; the
-``radial`` layout computes its rings in float32 in-kernel, and keeps the host pre-filter
-of :mod:`spherefast_warp.prefilter`):
+1. A conservative compass test in bytes. A bilinear sample lies between the least and the
+   greatest of its 2x2 source pixels, so ring point k can be brighter than ``c + t`` only
+   where that greatest is, and every arc of ``n >= 9`` covers ``n // 4`` compass points
+   (0, 4, 8, 12). A uniform ring tests the whole row this way, 32 pixels a step (~0.2 ns a
+   pixel); a per-pixel ring tests each block of 16 pixels whose compass points share one
+   integer offset (:func:`block_offsets`, built once per table, 0.5 B/px).
+2. Blocks with a pixel left: the exact compass samples of every lane (16-lane vectors;
+   per-pixel rings pick each lane's 2x2 out of the 3x3 contiguous reads when a block's
+   integer offsets span two columns or rows, else read lane by lane), then for flagged
+   lanes the other 12 samples, the bright / dark masks and run test as vectors, and the
+   score (``best_arc``, window minima over register rotations) of the lanes that are
+   corners.
 
-1. For a uniform ring every pixel's 16 offsets are the same, so the four compass samples
-   of a whole row are computed branch-free (the compiler's SIMD loop) and a pixel goes
-   on only where at least ``n // 4`` of them are brighter than ``c + t`` or darker than
-   ``c - t`` (every arc of ``n >= 9`` covers that many compass points). Per-pixel
-   layouts read their offsets per pixel and test the compass points one pixel at a time.
-2. The pixels that pass run the exact test of
-   :func:`~spherefast_warp.kernels.fast.corner_test`, transcribed line for line: the same
-   fixed-point bilinear samples (:func:`~spherefast_warp.kernels.sampling.ring_sample`),
-   the same 2-point and 4-point compass checks, ``has_run``, ``best_arc`` and arc mask.
+Every step is a transcription of :func:`~spherefast_warp.kernels.fast.corner_test` on
+:func:`~spherefast_warp.kernels.sampling.ring_sample`'s exact integers (the bilinear
+formula rearranged to three multiplies, the same integer), and the pre-tests are necessary
+conditions only, so the corners, scores, arc masks and their order are the per-pixel
+kernel's, bit for bit (``tests/test_native_rows.py``, ``tests/test_cpu_prefilter.py``
+and the golden tests). Outputs are the sparse path's: scores written for corners only (the
+score image is all zero between frames; :func:`~spherefast_warp.kernels.corner_list.clear_scores`
+resets it) and each corner of rows ``keep0 .. keep1 - 1`` appended as (pixel index, arc
+mask) to the band's list, in row-major order, for
+:func:`~spherefast_warp.kernels.corner_list.corner_nms_kernel`.
 
-Outputs are the sparse path's: scores written for corners only (the score image is all
-zero between frames, :func:`~spherefast_warp.kernels.corner_list.clear_scores` resets
-it), and each corner of rows ``keep0 .. keep1 - 1`` appended as (pixel index, arc mask)
-to the band's list, in row-major order, for
-:func:`~spherefast_warp.kernels.corner_list.corner_nms_kernel`. The pre-tests are
-necessary conditions only, so the corners, scores and masks are bit-identical to the
-Warp kernels' (``tests/test_native_rows.py``, and the golden and reference tests).
-
-CPU only: on CUDA a thread per pixel is the right shape and the Warp kernels run there.
+Arrays: the image, masks and score image with contiguous rows (the detector's are), the
+table words contiguous. Hot loops are kept small on purpose: the block skip is a function
+of its own, since LLVM otherwise strength-reduces every pointer of the loop body into the
+skip loop (measured: 30 stack updates per skipped block).
 """
 
 from __future__ import annotations
 
 import functools
 
+import numpy as np
 import warp as wp
 
 from .frame import FrameParams
@@ -47,9 +54,6 @@ _LAYOUT_CODE = {"uniform": 0, "exact": 1, "affine": 2}
 
 #: Pixels per block of a row: the lanes the compiler's SIMD loops run over.
 BLOCK = 16
-#: Flagged lanes of a block up to which their other 12 points are read one pixel at a time
-#: (beyond it, the block's SIMD loops read them for every lane).
-SPARSE = 3
 #: Widest row whose compass flags a uniform ring computes in one pass (wider rows: per block).
 ROWMAX = 8192
 
@@ -176,17 +180,43 @@ _SNIPPET = r"""
     }
     // per block: each lane's offsets of point k, the samples, the tested and flagged lanes
     int S[16][B];
-    int WTX[B], WTY[B], WA0[B], WB0[B], WA1[B], WB1[B];
     unsigned char T[B], F[B];
-    auto unpack_words = [&](int x0) {  // an affine block's words, as int32 lanes
+    // an affine block's words: t = (WX, WY), m0 = (WA, WB), m1 = (WC, WD), int16 halves
+    v16 WX, WY, WA, WB, WC, WD;
+    auto unpack_words = [&](int x0) {
         const int* q = L + 3 * ((long long)y * W + x0);
+        int t[B], m0[B], m1[B];
         for (int l = 0; l < B; ++l) {
-            const int t = q[3 * l], m0 = q[3 * l + 1], m1 = q[3 * l + 2];
-            WTX[l] = (int)(short)(t & 0xFFFF); WTY[l] = t >> 16;
-            WA0[l] = (int)(short)(m0 & 0xFFFF); WB0[l] = m0 >> 16;
-            WA1[l] = (int)(short)(m1 & 0xFFFF); WB1[l] = m1 >> 16;
+            t[l] = q[3 * l];
+            m0[l] = q[3 * l + 1];
+            m1[l] = q[3 * l + 2];
         }
+        v16 vt, v0, v1;
+        __builtin_memcpy(&vt, t, sizeof(vt));
+        __builtin_memcpy(&v0, m0, sizeof(v0));
+        __builtin_memcpy(&v1, m1, sizeof(v1));
+        WX = (vt << 16) >> 16;
+        WY = vt >> 16;
+        WA = (v0 << 16) >> 16;
+        WB = v0 >> 16;
+        WC = (v1 << 16) >> 16;
+        WD = v1 >> 16;
     };
+    typedef unsigned char u8x16 __attribute__((ext_vector_type(16)));
+    typedef signed char s8x16 __attribute__((ext_vector_type(16)));
+    auto ld16 = [&](const unsigned char* p) -> u8x16 {
+        u8x16 v;
+        __builtin_memcpy(&v, p, sizeof(v));
+        return v;
+    };
+    auto load16 = [&](const unsigned char* p) -> v16 {  // 16 bytes as int lanes
+        u8x16 v;
+        __builtin_memcpy(&v, p, sizeof(v));
+        return __builtin_convertvector(v, v16);
+    };
+    auto pick = [&](v16 m, v16 a, v16 b) -> v16 { return (a & m) | (b & ~m); };  // m ? a : b
+    v16 TM;  // -1 in the tested lanes of the block
+    int first = 0;  // the block's first tested lane
     // the samples of point k in every lane of the block at x0: contiguous reads (the
     // compiler's SIMD loop) where all lanes share the integer offset and the reads stay
     // in the image, else one tested lane at a time
@@ -211,32 +241,60 @@ _SNIPPET = r"""
             }
             return;
         }
-        // per lane (dx, dy) of point k: from the 16 words (exact) or the block's unpacked
-        // affine words (P::c, P::s literals: 0 and +-16384 fold away)
-#define LANE_DX(l) (layout == 1 ? (int)(short)(L[lpitch * ((long long)y * W + x0 + (l)) + k] & 0xFFFF) \
-        : WTX[l] + ((WA0[l] * (int)P::c + WA1[l] * (int)P::s + 8192) >> 14))
-#define LANE_DY(l) (layout == 1 ? L[lpitch * ((long long)y * W + x0 + (l)) + k] >> 16 \
-        : WTY[l] + ((WB0[l] * (int)P::c + WB1[l] * (int)P::s + 8192) >> 14))
-        // one pass: every lane sampled at lane 0's integer offset (contiguous reads, kept
-        // inside the image), and whether any lane's integer offset differs from it
-        const int ix = LANE_DX(0) >> 8, iy = LANE_DY(0) >> 8;
-        const int yy = y + iy, xx = x0 + ix;
-        int differ = 1;
-        if (yy >= 0 && yy + 1 <= H - 1 && xx >= 0 && xx + B <= W - 1) {
-            const unsigned char* r0 = I + pitch * yy + xx;
-            const unsigned char* r1 = r0 + pitch;
-            differ = 0;
+        // per-pixel rings, in 16-lane vectors: each lane's (dx, dy) of point k, from the
+        // 16 words (exact) or the block's unpacked affine words (P::c, P::s are literals:
+        // 0 and +-16384 fold away)
+        v16 dx, dy;
+        if (layout == 1) {
+            const int* q = L + lpitch * ((long long)y * W + x0) + k;
+            int a[B], b[B];
             for (int l = 0; l < B; ++l) {
-                const int dx = LANE_DX(l), dy = LANE_DY(l);
-                differ |= ((dx >> 8) ^ ix) | ((dy >> 8) ^ iy);
-                out[l] = BILINEAR(r0[l], r0[l + 1], r1[l], r1[l + 1], dx & 255, dy & 255);
+                a[l] = (int)(short)(q[l * lpitch] & 0xFFFF);
+                b[l] = q[l * lpitch] >> 16;
             }
+            __builtin_memcpy(&dx, a, sizeof(dx));
+            __builtin_memcpy(&dy, b, sizeof(dy));
+        } else {
+            dx = WX + ((WA * (int)P::c + WC * (int)P::s + 8192) >> 14);
+            dy = WY + ((WB * (int)P::c + WD * (int)P::s + 8192) >> 14);
         }
-        if (differ) {  // lanes of several integer offsets: one tested lane at a time
-            for (int l = 0; l < B; ++l) out[l] = T[l] ? sample_at(x0 + l, LANE_DX(l), LANE_DY(l)) : 0;
+        // the tested lanes' integer offsets (the others take lane `first`'s: never used)
+        const v16 ix = pick(TM, dx >> 8, (v16)(0) + (dx[first] >> 8));
+        const v16 iy = pick(TM, dy >> 8, (v16)(0) + (dy[first] >> 8));
+        const int ixl = __builtin_reduce_min(ix), ixh = __builtin_reduce_max(ix);
+        const int iyl = __builtin_reduce_min(iy), iyh = __builtin_reduce_max(iy);
+        const int yy = y + iyl, xx = x0 + ixl;
+        const v16 fx = dx & 255, fy = dy & 255;
+        v16 smp;
+        if (ixh == ixl && iyh == iyl && yy >= 0 && yy + 1 <= H - 1 && xx >= 0
+            && xx + B <= W - 1) {  // one integer offset: contiguous reads
+            const unsigned char* ra = I + pitch * yy + xx;
+            const v16 i00 = load16(ra), i01 = load16(ra + 1);
+            const v16 i10 = load16(ra + pitch), i11 = load16(ra + pitch + 1);
+            const v16 h0 = (i00 << 8) + fx * (i01 - i00), h1 = (i10 << 8) + fx * (i11 - i10);
+            smp = ((h0 << 8) + fy * (h1 - h0) + 128) >> 8;
+        } else if (ixh - ixl <= 1 && iyh - iyl <= 1 && yy >= 0 && yy + 2 <= H - 1 && xx >= 0
+                   && xx + B + 1 <= W - 1) {
+            // two columns / rows of integer offsets: each lane picks its 2x2 out of the
+            // 3x3 contiguous reads around them (branch-free selects)
+            const unsigned char* ra = I + pitch * yy + xx;
+            const unsigned char* rb = ra + pitch;
+            const unsigned char* rc = rb + pitch;
+            const v16 mx = -(ix - ixl), my = -(iy - iyl);  // -1 where a lane is one further
+            const v16 a0 = load16(ra), a1 = load16(ra + 1), a2 = load16(ra + 2);
+            const v16 b0 = load16(rb), b1 = load16(rb + 1), b2 = load16(rb + 2);
+            const v16 c0 = load16(rc), c1 = load16(rc + 1), c2 = load16(rc + 2);
+            const v16 p0 = pick(mx, a1, a0), p1 = pick(mx, a2, a1);
+            const v16 q0 = pick(mx, b1, b0), q1 = pick(mx, b2, b1);
+            const v16 r0 = pick(mx, c1, c0), r1 = pick(mx, c2, c1);
+            const v16 i00 = pick(my, q0, p0), i01 = pick(my, q1, p1);
+            const v16 i10 = pick(my, r0, q0), i11 = pick(my, r1, q1);
+            const v16 h0 = (i00 << 8) + fx * (i01 - i00), h1 = (i10 << 8) + fx * (i11 - i10);
+            smp = ((h0 << 8) + fy * (h1 - h0) + 128) >> 8;
+        } else {  // one tested lane at a time
+            for (int l = 0; l < B; ++l) smp[l] = T[l] ? sample_at(x0 + l, dx[l], dy[l]) : 0;
         }
-#undef LANE_DX
-#undef LANE_DY
+        __builtin_memcpy(out, &smp, sizeof(smp));
     };
 
     // a uniform ring: the compass test of the whole row first, branch-free (one SIMD loop
@@ -278,7 +336,8 @@ _SNIPPET = r"""
             s8x32 nb = (s8x32)(0), nd = (s8x32)(0);
             for (int j = 0; j < 4; ++j) {
                 const unsigned char* a = r0[j] + x;
-                const u8x32 p = ld32(a), q = ld32(a + 1), r = ld32(a + pitch), u = ld32(a + pitch + 1);
+                const u8x32 p = ld32(a), q = ld32(a + 1);
+                const u8x32 r = ld32(a + pitch), u = ld32(a + pitch + 1);
                 const u8x32 mx = __builtin_elementwise_max(__builtin_elementwise_max(p, q),
                                                            __builtin_elementwise_max(r, u));
                 const u8x32 mn = __builtin_elementwise_min(__builtin_elementwise_min(p, q),
@@ -329,6 +388,45 @@ _SNIPPET = r"""
             any |= T[l];
         }
         if (!any) continue;
+        if (layout != 0) {
+            // per-pixel rings: where the block table gives every compass point one integer
+            // offset, the same conservative test as a uniform ring's row pass (2x2 maxima
+            // and minima in byte vectors); a block it rejects needs no ring arithmetic
+            const signed char* bo = (const signed char*)blocks.data
+                + (long long)blocks.strides[0] * y + 8 * (x0 / B);
+            int known = 1;
+            for (int j = 0; j < 8; ++j) known &= bo[j] != -128;
+            if (known) {
+                const u8x16 c = ld16(crow + x0);
+                const u8x16 tv = (u8x16)(0) + (unsigned char)(tt >> 8 > 255 ? 255 : tt >> 8);
+                const u8x16 chi = __builtin_elementwise_add_sat(c, tv);
+                const u8x16 clo = __builtin_elementwise_sub_sat(c, tv);
+                s8x16 nb = (s8x16)(0), nd = (s8x16)(0);
+                for (int j = 0; j < 4; ++j) {
+                    const int yy = y + bo[2 * j + 1], xx = x0 + bo[2 * j];
+                    if (yy < 0 || yy + 1 > H - 1 || xx < 0 || xx + B > W - 1) { known = 0; break; }
+                    const unsigned char* a = I + pitch * yy + xx;
+                    const u8x16 p = ld16(a), q = ld16(a + 1);
+                    const u8x16 r = ld16(a + pitch), u = ld16(a + pitch + 1);
+                    const u8x16 mx = __builtin_elementwise_max(__builtin_elementwise_max(p, q),
+                                                               __builtin_elementwise_max(r, u));
+                    const u8x16 mn = __builtin_elementwise_min(__builtin_elementwise_min(p, q),
+                                                               __builtin_elementwise_min(r, u));
+                    nb -= (s8x16)(mx > chi);
+                    nd -= (s8x16)(mn < clo);
+                }
+                if (known) {
+                    const s8x16 nv = (s8x16)(0) + (signed char)need;
+                    s8x16 tm;
+                    __builtin_memcpy(&tm, T, sizeof(tm));
+                    const s8x16 f = ((s8x16)(nb >= nv) | (s8x16)(nd >= nv)) & tm;
+                    if (!__builtin_reduce_or(f)) continue;
+                }
+            }
+        }
+        first = 0;
+        while (!T[first]) ++first;
+        for (int l = 0; l < B; ++l) TM[l] = T[l] ? -1 : 0;
         // the compass points: at least n / 4 of them bright, or dark (every arc of n >= 9
         // covers that many): a necessary condition only
         if (layout == 2) unpack_words(x0);
@@ -342,20 +440,6 @@ _SNIPPET = r"""
             flagged += F[l];
         }
         if (flagged == 0) continue;
-        if (flagged <= SPARSE) {  // a few lanes: their other points one pixel at a time
-            for (int l = 0; l < B; ++l) {
-                if (!F[l]) continue;
-                int smp[16];
-                for (int k = 0; k < 16; ++k) {
-                    if ((k & 3) == 0) { smp[k] = S[k][l]; continue; }
-                    int dxq, dyq;
-                    point(x0 + l, k, dxq, dyq);
-                    smp[k] = sample_at(x0 + l, dxq, dyq);
-                }
-                finish(x0 + l, smp);
-            }
-            continue;
-        }
         OTHER_SAMPLES
         // the bright / dark masks and the run test of every lane (SIMD loops); the score
         // of the lanes that are corners
@@ -391,6 +475,43 @@ _SNIPPET = r"""
 """
 
 
+def block_offsets(packed: np.ndarray, mask: np.ndarray, layout: str) -> np.ndarray:
+    """``[H, W // BLOCK, 8]`` int8: per block of :data:`BLOCK` pixels of a row, the integer
+    offset ``(dx, dy)`` of each compass point (0, 4, 8, 12) shared by all its tested pixels
+    (``mask`` non-zero), or ``-128`` where they differ, none is tested, or it is out of
+    int8 range. The native kernel's conservative pre-test of per-pixel rings reads it
+    (0.5 B/px), so a block whose 2x2 source pixels cannot make a corner costs no ring
+    arithmetic at all. ``packed``: the table's words (``[H*W, 3]`` affine, ``[H*W, 16]``
+    exact)."""
+    from ..ring import RING_COS_Q14, RING_SIN_Q14
+    from ..ring.fixed_point import unpack_pairs
+
+    h, w = mask.shape
+    nb = w // BLOCK
+    out = np.full((h, nb, 8), -128, np.int8)
+    if nb == 0:
+        return out
+    for y0 in range(0, h, 64):  # in row chunks: a few MB at a time
+        y1 = min(h, y0 + 64)
+        rows = packed.reshape(h, w, -1)[y0:y1, : nb * BLOCK]
+        m = mask[y0:y1, : nb * BLOCK].reshape(y1 - y0, nb, BLOCK) != 0
+        for j, k in enumerate((0, 4, 8, 12)):
+            if layout == "affine":
+                (tx, ty), (a0, b0), (a1, b1) = (unpack_pairs(rows[..., i]) for i in range(3))
+                c, sn = int(RING_COS_Q14[k]), int(RING_SIN_Q14[k])
+                dx = tx + ((a0 * c + a1 * sn + 8192) >> 14)
+                dy = ty + ((b0 * c + b1 * sn + 8192) >> 14)
+            else:
+                dx, dy = unpack_pairs(rows[..., k])
+            for axis, v in ((0, dx >> 8), (1, dy >> 8)):
+                v = v.reshape(y1 - y0, nb, BLOCK)
+                lo = np.where(m, v, 1 << 20).min(axis=2)
+                hi = np.where(m, v, -(1 << 20)).max(axis=2)
+                ok = (lo == hi) & (lo > -128) & (lo < 128)
+                out[y0:y1, :, 2 * j + axis] = np.where(ok, lo, -128).astype(np.int8)
+    return out
+
+
 def _snippet(layout: str) -> str:
     from ..ring import RING_COS_Q14, RING_SIN_Q14
 
@@ -403,7 +524,9 @@ def _snippet(layout: str) -> str:
     compass = " ".join(f"samples(x0, P{k}{{}});" for k in range(0, 16, 4))
 
     def rot(v: str, r: int) -> str:
-        return f"__builtin_shufflevector({v}, {v}, {', '.join(str((r + i) % 16) for i in range(16))})"
+        return (
+            f"__builtin_shufflevector({v}, {v}, {', '.join(str((r + i) % 16) for i in range(16))})"
+        )
 
     cases = " ".join(
         f"case {e}: l2 = __builtin_elementwise_min(lo, {rot('lo', e)}); "
@@ -425,7 +548,6 @@ def _snippet(layout: str) -> str:
         .replace("COMPASS_SAMPLES", compass)
         .replace("OTHER_SAMPLES", others)
         .replace("BLOCK", str(BLOCK))
-        .replace("SPARSE", str(SPARSE))
         .replace("ROWMAX", str(ROWMAX))
     )
 
@@ -438,6 +560,7 @@ def _row_function(layout: str) -> wp.Function:
         mask: wp.array2d(dtype=wp.uint8),
         frame_mask: wp.array2d(dtype=wp.uint8),
         lut: wp.array2d(dtype=wp.int32),
+        blocks: wp.array2d(dtype=wp.int8),
         y: int,
         tt: int,
         n: int,
@@ -469,6 +592,7 @@ def row_score_kernel(layout: str) -> wp.Kernel:
         mask: wp.array2d(dtype=wp.uint8),
         frame_mask: wp.array2d(dtype=wp.uint8),
         lut: wp.array2d(dtype=wp.int32),
+        blocks: wp.array2d(dtype=wp.int8),
         params: wp.array(dtype=FrameParams),
         row0: int,
         keep0: int,
@@ -485,6 +609,7 @@ def row_score_kernel(layout: str) -> wp.Kernel:
             mask,
             frame_mask,
             lut,
+            blocks,
             y,
             fp.threshold * 256,
             fp.n,

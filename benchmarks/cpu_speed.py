@@ -1,18 +1,19 @@
-"""CPU detection against OpenCV's FAST-9, with and without the pre-filter, in one run.
+"""CPU detection against OpenCV's FAST-9, and against our per-pixel kernel, in one run.
 
-    python benchmarks/cpu_prefilter.py                      # every scene, threads 1 and 2
-    python benchmarks/cpu_prefilter.py --quick --json out.json
+    python benchmarks/cpu_speed.py                      # every scene, threads 1, 2 and all
+    python benchmarks/cpu_speed.py --quick --json out.json
 
-For each scene (640x480 and 2048x2048 checkerboard rooms through a 190-degree lens,
-real fisheye frames from ``../shared/datasets`` when present), detector (the default
-fast9 and fast12) and thread count, it checks that the pre-filtered CPU path finds
-exactly the corners of the per-pixel kernel, then times, interleaved round by round so a
-loaded machine slows all three alike: ``SphereFast.detect`` with the pre-filter (the
-default), the same detector with ``_cpu_prefilter = False`` (the per-pixel kernel), and
-OpenCV's FAST-9 with NMS at the same threshold on the same image. The table gives the
-medians, the ratio ours / OpenCV (target of issue 18: <= 3; wall clock, and process CPU
-time, which other loads on the machine disturb less) and the share of tested pixels the
-pre-filter passes to the exact test. Speed is never asserted in tests.
+For each scene (checkerboard rooms through a 190-degree lens at 640x480, 1024x768 and
+2048x2048; real fisheye frames from ``../shared/datasets`` when present: the 752x480
+office, the 1440x1440 Kodak SP360 and a 1280x720 webcam frame), detector (the default
+fast9 and fast12) and thread count, it checks that the CPU detector (its sparse path: the
+native row kernels of ``kernels/native_rows.py``) finds exactly the corners of the
+per-pixel Warp kernel (``_cpu_prefilter = False``), then times, interleaved round by round
+so a loaded machine slows all three alike: ``SphereFast.detect`` as shipped, the per-pixel
+kernel, and OpenCV's FAST-9 with NMS at the same threshold on the same image. The table
+gives the medians and the ratio ours / OpenCV (issue 18's target: <= 3), in wall clock
+and in process CPU time (which other loads on the machine disturb less; with 2 threads it
+adds both up). Speed is never asserted in tests.
 """
 
 from __future__ import annotations
@@ -83,14 +84,7 @@ def measure(
                 and np.array_equal(old.xy, new.xy)
                 and np.array_equal(old.scores, new.scores)
             )
-            ws = det._workspace()
             h, w = model.size_hw
-            cand = ws.cpu_candidates.cand
-            passed = sum(
-                int(np.count_nonzero(c[r0 - max(r0 - 1, 0) :][: r1 - r0, :w]))
-                for c, (r0, r1) in zip(cand, det._bands)
-            )
-            tested = int(det.lut.mask.sum())
 
             def run(flag: bool, d: SphereFast = det) -> None:
                 d._cpu_prefilter = flag
@@ -116,7 +110,6 @@ def measure(
                     "threads": t,
                     "keypoints": len(new),
                     "identical": same,
-                    "passed_share": passed / max(tested, 1),
                     "opencv_s": r["opencv"][0],
                     "ours_s": r["ours"][0],
                     "per_pixel_s": r["per_pixel"][0],
@@ -132,17 +125,17 @@ def measure(
 
 
 HEADER = (
-    "| scene | detector | ring | threads | kps | same corners | pre-filter passes "
+    "| scene | detector | ring | threads | kps | same corners "
     "| OpenCV ms | ours ms | per-pixel ms | ours/OpenCV | per-pixel/OpenCV "
     "| CPU time ours/OpenCV | <= 3x |\n"
-    "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"
+    "|---|---|---|---|---|---|---|---|---|---|---|---|---|"
 )
 
 
 def _line(r: dict[str, Any]) -> str:
     return (
         f"| {r['scene']} | {r['detector']} | {r['ring']} | {r['threads']} | {r['keypoints']} "
-        f"| {'yes' if r['identical'] else 'NO'} | {100 * r['passed_share']:.0f}% "
+        f"| {'yes' if r['identical'] else 'NO'} "
         f"| {r['opencv_s'] * 1e3:.2f} | {r['ours_s'] * 1e3:.2f} | {r['per_pixel_s'] * 1e3:.2f} "
         f"| {r['ratio']:.1f}x | {r['per_pixel_ratio']:.1f}x | {r['cpu_ratio']:.1f}x "
         f"| {'met' if r['ratio'] <= TARGET_RATIO else 'missed'} |"
