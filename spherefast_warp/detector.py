@@ -862,9 +862,10 @@ class SphereFast:
         cfg: DetectorConfig,
         stage: int,
     ) -> Keypoints:
-        """One CPU detection: row bands in parallel on the thread pool (pre-filter and the
-        sparse kernels, or the per-pixel kernels without ``_cpu_prefilter``), then the
-        post-processing kernels over exactly the candidates found."""
+        """One CPU detection: row bands in parallel on the thread pool (the sparse path:
+        native row kernels, or for the radial layout pre-filter and candidate kernel; or
+        the per-pixel kernels without ``_cpu_prefilter``), then the post-processing
+        kernels over exactly the candidates found."""
         ws.ensure_rows(cfg.max_keypoints)
         self._write_params(ws.params, cfg, stage, fmask is not None)
         plan = self._spread_plan(cfg, stage)

@@ -2,7 +2,7 @@
 
 A :class:`Workspace` belongs to one thread of one detector (so concurrent ``detect``
 calls never share state); a :class:`RingStage` is one ring table on the device with its
-kernels; :class:`CpuCandidates` holds the CPU pre-filter's per-band buffers.
+kernels; :class:`CpuCandidates` holds the CPU sparse path's per-band buffers.
 """
 
 from __future__ import annotations
@@ -143,13 +143,13 @@ SPREAD_CELLS_MIN = 4096
 
 
 class CpuCandidates:
-    """CPU buffers of the pre-filtered path, one set per workspace (see
+    """CPU buffers of the sparse path, one set per workspace (see
     :meth:`~spherefast_warp.detector.SphereFast._launch_candidates`).
 
     The score image is all zero between frames: a frame writes corners only and clears
-    them again from the corner lists. Each band has its own candidates (16 bits a pixel,
-    its rows and halo), rows padded to whole 8-byte words (the score kernel reads them as
-    ``uint64``).
+    them again from the corner lists. The radial layout's pre-filter also has candidates
+    per band (16 bits a pixel, its rows and halo; allocated on first use), rows padded to
+    whole 8-byte words (the candidate kernel reads them as ``uint64``).
     """
 
     def __init__(self, size_hw: tuple[int, int], bands: list[tuple[int, int]]) -> None:

@@ -1,10 +1,12 @@
-"""The CPU pre-filter never loses a corner; the pre-filtered CPU path is bit-identical.
+"""The CPU pre-filter never loses a corner; the CPU's sparse path is bit-identical.
 
-The pre-filter (spherefast_warp.prefilter) may reject a pixel only where no arc of n ring
-points can pass the segment test. Every corner the per-pixel kernel finds must therefore
-be a candidate, for every ring layout, arc length, threshold and mask, and the detector
-must return exactly the same keypoints with and without it (``_cpu_prefilter``), with any
-number of row bands and from frame to frame (the score image is cleared, not rewritten).
+The pre-filter (spherefast_warp.prefilter, which the radial layout runs) may reject a pixel
+only where no arc of n ring points can pass the segment test. Every corner the per-pixel
+kernel finds must therefore be a candidate, for every ring layout, arc length, threshold
+and mask. And the detector must return exactly the same keypoints with and without its
+sparse path (``_cpu_prefilter``: native row kernels, or pre-filter and candidate kernel),
+with any number of row bands and from frame to frame (the score image is cleared, not
+rewritten).
 """
 
 from __future__ import annotations

@@ -1,8 +1,9 @@
 """The CPU path's sparse kernels: work on a list of corners instead of every pixel.
 
-On the CPU a pre-filter (:mod:`spherefast_warp.prefilter`) passes the pixels that can
-be corners to :func:`~spherefast_warp.kernels.fast.candidate_score_kernel`, which writes
-their scores into an otherwise all-zero score image and lists the corners. The kernels
+On the CPU the native row kernels (:mod:`~spherefast_warp.kernels.native_rows`) or, for
+the radial layout, a host pre-filter (:mod:`spherefast_warp.prefilter`) with
+:func:`~spherefast_warp.kernels.fast.candidate_score_kernel` write the corners' scores
+into an otherwise all-zero score image and list the corners. The kernels
 here finish the frame from the list alone: the 3x3 NMS and apex shift of
 :mod:`~spherefast_warp.kernels.nms` (the same suppression, the same output slots; no
 scan of every pixel), and the reset of the written scores, so the image is all zero for

@@ -11,8 +11,10 @@ first. Every arc of ``n >= 9`` contains point 0 or 8, and at least ``n // 4`` of
 points 0, 4, 8, 12, so most pixels are rejected after 2 or 4 samples. A thread of
 :func:`score_kernel` scans ``span`` pixels of one row: ``span = width`` on the CPU (one
 call per row: Warp's per-thread overhead would otherwise dominate), ``span = 1`` on CUDA.
-The CPU detector normally runs :func:`candidate_score_kernel` instead, on the pixels a
-host pre-filter (:mod:`spherefast_warp.prefilter`) could not reject; both call the same
+The CPU detector normally runs the native row kernels instead
+(:mod:`~spherefast_warp.kernels.native_rows`, a transcription of :func:`corner_test` in
+SIMD vectors), or for the radial layout :func:`candidate_score_kernel` on the pixels a
+host pre-filter (:mod:`spherefast_warp.prefilter`) could not reject, which calls the same
 :func:`corner_test`. The ring layout is a compile-time constant of the kernel factories;
 ``t`` and ``n`` are read per frame from :class:`~spherefast_warp.kernels.frame.FrameParams`.
 """
