@@ -491,7 +491,7 @@ class SphereFast:
             if layout in NATIVE_LAYOUTS:
                 score = row_score_kernel(layout)
                 table = (
-                    np.full((1, 8), -128, np.int8)
+                    np.full((1, 32), -128, np.int8)
                     if layout == "uniform"
                     else block_offsets(st.lut.packed, st.lut.mask, layout)
                 )

@@ -93,7 +93,7 @@ def test_extreme_thresholds_and_flat_images():
 
 
 @pytest.mark.parametrize("layout", ["affine", "exact"])
-def test_block_offsets_hold_shared_compass_offsets_only(layout):
+def test_block_offsets_hold_shared_integer_offsets_only(layout):
     lens = EquidistantModel.from_fov(190.0, size_hw=(48, 70), margin_px=1.0)
     det = SphereFast(
         lens, ring="shape" if layout == "affine" else "constant", layout=layout, device="cpu"
@@ -102,16 +102,16 @@ def test_block_offsets_hold_shared_compass_offsets_only(layout):
     h, w = lut.size_hw
     table = block_offsets(lut.packed, lut.mask, layout)
     nb = w // BLOCK
-    assert table.shape == (h, nb, 8) and table.dtype == np.int8
+    assert table.shape == (h, nb, 32) and table.dtype == np.int8
     q = affine_offsets(lut.packed) if layout == "affine" else unpack_offsets(lut.packed)
-    q = (q[:, [0, 4, 8, 12], :] >> 8).reshape(h, w, 8)
+    q = (q >> 8).reshape(h, w, 32)  # (dx, dy) of the 16 points
     tested = lut.mask != 0
     shared = mixed = 0
     for y in range(h):
         for b in range(nb):
             lanes = slice(b * BLOCK, (b + 1) * BLOCK)
             t = tested[y, lanes]
-            for j in range(8):
+            for j in range(32):
                 values = np.unique(q[y, lanes, j][t])
                 if len(values) == 1 and -128 < values[0] < 128:
                     assert table[y, b, j] == values[0]

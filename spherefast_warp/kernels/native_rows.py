@@ -14,10 +14,11 @@ host pre-filter of :mod:`spherefast_warp.prefilter`):
    where that greatest is, and every arc of ``n >= 9`` covers ``n // 4`` compass points
    (0, 4, 8, 12). A uniform ring tests the whole row this way, 32 pixels a step (~0.2 ns a
    pixel); a per-pixel ring tests each block of 16 pixels whose compass points share one
-   integer offset (:func:`block_offsets`, built once per table, 0.5 B/px).
+   integer offset (:func:`block_offsets`, built once per table, 2 B/px).
 2. Blocks with a pixel left: the exact compass samples of every lane (16-lane vectors;
-   per-pixel rings pick each lane's 2x2 out of the 3x3 contiguous reads when a block's
-   integer offsets span two columns or rows, else read lane by lane), then for flagged
+   per-pixel rings read contiguous bytes at the block table's shared integer offset, pick
+   each lane's 2x2 out of the 3x3 contiguous reads when a block's integer offsets span two
+   columns or rows, else read lane by lane), then for flagged
    lanes the other 12 samples, the bright / dark masks and run test as vectors, and the
    score (``best_arc``, window minima over register rotations) of the lanes that are
    corners.
@@ -215,6 +216,7 @@ _SNIPPET = r"""
         return __builtin_convertvector(v, v16);
     };
     auto pick = [&](v16 m, v16 a, v16 b) -> v16 { return (a & m) | (b & ~m); };  // m ? a : b
+    const signed char* BO = 0;  // the block's entry of the block table (per-pixel rings)
     v16 TM;  // -1 in the tested lanes of the block
     int first = 0;  // the block's first tested lane
     // the samples of point k in every lane of the block at x0: contiguous reads (the
@@ -258,14 +260,24 @@ _SNIPPET = r"""
             dx = WX + ((WA * (int)P::c + WC * (int)P::s + 8192) >> 14);
             dy = WY + ((WB * (int)P::c + WD * (int)P::s + 8192) >> 14);
         }
-        // the tested lanes' integer offsets (the others take lane `first`'s: never used)
-        const v16 ix = pick(TM, dx >> 8, (v16)(0) + (dx[first] >> 8));
-        const v16 iy = pick(TM, dy >> 8, (v16)(0) + (dy[first] >> 8));
-        const int ixl = __builtin_reduce_min(ix), ixh = __builtin_reduce_max(ix);
-        const int iyl = __builtin_reduce_min(iy), iyh = __builtin_reduce_max(iy);
-        const int yy = y + iyl, xx = x0 + ixl;
+        // the tested lanes' integer offsets (the others take lane `first`'s: never used):
+        // from the block table where all share one, else their range over the lanes
         const v16 fx = dx & 255, fy = dy & 255;
         v16 smp;
+        v16 ix, iy;
+        int ixl, ixh, iyl, iyh;
+        if (BO[2 * k] != -128 && BO[2 * k + 1] != -128) {
+            ixl = ixh = BO[2 * k];
+            iyl = iyh = BO[2 * k + 1];
+            ix = (v16)(0) + ixl;
+            iy = (v16)(0) + iyl;
+        } else {
+            ix = pick(TM, dx >> 8, (v16)(0) + (dx[first] >> 8));
+            iy = pick(TM, dy >> 8, (v16)(0) + (dy[first] >> 8));
+            ixl = __builtin_reduce_min(ix); ixh = __builtin_reduce_max(ix);
+            iyl = __builtin_reduce_min(iy); iyh = __builtin_reduce_max(iy);
+        }
+        const int yy = y + iyl, xx = x0 + ixl;
         if (ixh == ixl && iyh == iyl && yy >= 0 && yy + 1 <= H - 1 && xx >= 0
             && xx + B <= W - 1) {  // one integer offset: contiguous reads
             const unsigned char* ra = I + pitch * yy + xx;
@@ -393,17 +405,18 @@ _SNIPPET = r"""
             // offset, the same conservative test as a uniform ring's row pass (2x2 maxima
             // and minima in byte vectors); a block it rejects needs no ring arithmetic
             const signed char* bo = (const signed char*)blocks.data
-                + (long long)blocks.strides[0] * y + 8 * (x0 / B);
+                + (long long)blocks.strides[0] * y + 32 * (x0 / B);
+            BO = bo;
             int known = 1;
-            for (int j = 0; j < 8; ++j) known &= bo[j] != -128;
+            for (int j = 0; j < 4; ++j) known &= (bo[8 * j] != -128) & (bo[8 * j + 1] != -128);
             if (known) {
                 const u8x16 c = ld16(crow + x0);
                 const u8x16 tv = (u8x16)(0) + (unsigned char)(tt >> 8 > 255 ? 255 : tt >> 8);
                 const u8x16 chi = __builtin_elementwise_add_sat(c, tv);
                 const u8x16 clo = __builtin_elementwise_sub_sat(c, tv);
                 s8x16 nb = (s8x16)(0), nd = (s8x16)(0);
-                for (int j = 0; j < 4; ++j) {
-                    const int yy = y + bo[2 * j + 1], xx = x0 + bo[2 * j];
+                for (int j = 0; j < 4; ++j) {  // the compass points, k = 4 j
+                    const int yy = y + bo[8 * j + 1], xx = x0 + bo[8 * j];
                     if (yy < 0 || yy + 1 > H - 1 || xx < 0 || xx + B > W - 1) { known = 0; break; }
                     const unsigned char* a = I + pitch * yy + xx;
                     const u8x16 p = ld16(a), q = ld16(a + 1);
@@ -476,26 +489,27 @@ _SNIPPET = r"""
 
 
 def block_offsets(packed: np.ndarray, mask: np.ndarray, layout: str) -> np.ndarray:
-    """``[H, W // BLOCK, 8]`` int8: per block of :data:`BLOCK` pixels of a row, the integer
-    offset ``(dx, dy)`` of each compass point (0, 4, 8, 12) shared by all its tested pixels
+    """``[H, W // BLOCK, 32]`` int8: per block of :data:`BLOCK` pixels of a row, the integer
+    offset ``(dx, dy)`` of each of the 16 ring points shared by all its tested pixels
     (``mask`` non-zero), or ``-128`` where they differ, none is tested, or it is out of
-    int8 range. The native kernel's conservative pre-test of per-pixel rings reads it
-    (0.5 B/px), so a block whose 2x2 source pixels cannot make a corner costs no ring
-    arithmetic at all. ``packed``: the table's words (``[H*W, 3]`` affine, ``[H*W, 16]``
+    int8 range (2 B/px). The native kernel's conservative pre-test of per-pixel rings reads
+    the compass points' (a block it rejects costs no ring arithmetic at all), and its
+    samples of a point with a shared offset read contiguous bytes without comparing the
+    lanes' offsets. ``packed``: the table's words (``[H*W, 3]`` affine, ``[H*W, 16]``
     exact)."""
     from ..ring import RING_COS_Q14, RING_SIN_Q14
     from ..ring.fixed_point import unpack_pairs
 
     h, w = mask.shape
     nb = w // BLOCK
-    out = np.full((h, nb, 8), -128, np.int8)
+    out = np.full((h, nb, 32), -128, np.int8)
     if nb == 0:
         return out
     for y0 in range(0, h, 64):  # in row chunks: a few MB at a time
         y1 = min(h, y0 + 64)
         rows = packed.reshape(h, w, -1)[y0:y1, : nb * BLOCK]
         m = mask[y0:y1, : nb * BLOCK].reshape(y1 - y0, nb, BLOCK) != 0
-        for j, k in enumerate((0, 4, 8, 12)):
+        for k in range(16):
             if layout == "affine":
                 (tx, ty), (a0, b0), (a1, b1) = (unpack_pairs(rows[..., i]) for i in range(3))
                 c, sn = int(RING_COS_Q14[k]), int(RING_SIN_Q14[k])
@@ -508,7 +522,7 @@ def block_offsets(packed: np.ndarray, mask: np.ndarray, layout: str) -> np.ndarr
                 lo = np.where(m, v, 1 << 20).min(axis=2)
                 hi = np.where(m, v, -(1 << 20)).max(axis=2)
                 ok = (lo == hi) & (lo > -128) & (lo < 128)
-                out[y0:y1, :, 2 * j + axis] = np.where(ok, lo, -128).astype(np.int8)
+                out[y0:y1, :, 2 * k + axis] = np.where(ok, lo, -128).astype(np.int8)
     return out
 
 
