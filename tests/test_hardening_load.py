@@ -44,9 +44,9 @@ def test_load_all_answered_no_leak_drops_counted(tmp_path):
     assert s["delivered"] == s["received"] - s["dropped_by_service"]
     # Flat memory: after the first 10 % of requests (sessions and buffer pools set up) the
     # service grows by less than a quarter of a frame (or of a reply) per request, plus one
-    # allowance for a step of allocator growth: on a loaded 2-core machine 1 run in 5 shows
-    # a single +33 MB step (a thread's malloc arena touched for the first time; seen with
-    # the code before and after the native CPU kernels) while the slope stays flat. A leak
-    # shows in the slope over the second half, which has no allowance.
+    # allowance for one step of growth: on a loaded 2-core machine 1 run in 5 shows a single
+    # +33 MB step (with the code before and after the native CPU kernels; allocator or
+    # transport buffers, not pinned down) while the slope stays flat. A leak shows in the
+    # slope over the second half, which has no allowance.
     assert report.rss_mb["growth"] * 2**20 < 0.25 * FRAME_BYTES * report.answered + 48 * 2**20
     assert report.rss_slope_bytes_per_request < 0.25 * FRAME_BYTES
