@@ -100,11 +100,11 @@ _SNIPPET = r"""
         r &= r >> 1; r &= r >> 2; r &= r >> 4; r &= r >> (n - 8);
         return (r & 0xFFFF) != 0;
     };
-    // fast.best_arc and the arc mask of fast.corner_test, for a pixel that has a run
     // fast.best_arc and the arc mask of fast.corner_test, for a pixel that has a run: window
     // minima / maxima of widths 2, 4, 8 and 8 + (n - 8) over the ring, in 16-lane vectors
     // rotated in registers (clang vector extensions)
     typedef int v16 __attribute__((ext_vector_type(16)));
+    static_assert(B == 16, "the block code works on 16-lane vectors");
     auto score_of = [&](const int* dp, int bm, int dm, int& arc) -> int {
         v16 d;
         __builtin_memcpy(&d, dp, sizeof(d));
