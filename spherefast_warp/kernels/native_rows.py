@@ -497,32 +497,24 @@ def block_offsets(packed: np.ndarray, mask: np.ndarray, layout: str) -> np.ndarr
     samples of a point with a shared offset read contiguous bytes without comparing the
     lanes' offsets. ``packed``: the table's words (``[H*W, 3]`` affine, ``[H*W, 16]``
     exact)."""
-    from ..ring import RING_COS_Q14, RING_SIN_Q14
-    from ..ring.fixed_point import unpack_pairs
+    from ..ring.fixed_point import affine_offsets, unpack_offsets
 
     h, w = mask.shape
     nb = w // BLOCK
     out = np.full((h, nb, 32), -128, np.int8)
     if nb == 0:
         return out
-    for y0 in range(0, h, 64):  # in row chunks: a few MB at a time
-        y1 = min(h, y0 + 64)
-        rows = packed.reshape(h, w, -1)[y0:y1, : nb * BLOCK]
-        m = mask[y0:y1, : nb * BLOCK].reshape(y1 - y0, nb, BLOCK) != 0
-        for k in range(16):
-            if layout == "affine":
-                (tx, ty), (a0, b0), (a1, b1) = (unpack_pairs(rows[..., i]) for i in range(3))
-                c, sn = int(RING_COS_Q14[k]), int(RING_SIN_Q14[k])
-                dx = tx + ((a0 * c + a1 * sn + 8192) >> 14)
-                dy = ty + ((b0 * c + b1 * sn + 8192) >> 14)
-            else:
-                dx, dy = unpack_pairs(rows[..., k])
-            for axis, v in ((0, dx >> 8), (1, dy >> 8)):
-                v = v.reshape(y1 - y0, nb, BLOCK)
-                lo = np.where(m, v, 1 << 20).min(axis=2)
-                hi = np.where(m, v, -(1 << 20)).max(axis=2)
-                ok = (lo == hi) & (lo > -128) & (lo < 128)
-                out[y0:y1, :, 2 * k + axis] = np.where(ok, lo, -128).astype(np.int8)
+    offsets = affine_offsets if layout == "affine" else unpack_offsets
+    table = packed.reshape(h, w, -1)[:, : nb * BLOCK]
+    for y0 in range(0, h, 16):  # in row chunks: a few MB at a time
+        y1 = min(h, y0 + 16)
+        q = offsets(table[y0:y1].reshape(-1, table.shape[-1])) >> 8  # [P, 16, 2]
+        q = q.reshape(y1 - y0, nb, BLOCK, 32)  # (dx, dy) of point k at 2 k, 2 k + 1
+        m = mask[y0:y1, : nb * BLOCK].reshape(y1 - y0, nb, BLOCK, 1) != 0
+        lo = np.where(m, q, 1 << 20).min(axis=2)
+        hi = np.where(m, q, -(1 << 20)).max(axis=2)
+        ok = (lo == hi) & (lo > -128) & (lo < 128)
+        out[y0:y1] = np.where(ok, lo, -128).astype(np.int8)
     return out
 
 
