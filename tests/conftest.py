@@ -83,3 +83,12 @@ def smooth_noise(shape: tuple[int, int], seed: int, blur: float = 1.5) -> np.nda
     img = cv2.GaussianBlur(img, (0, 0), blur)
     img = (img - img.min()) / max(float(np.ptp(img)), 1e-6) * 255
     return np.rint(img).astype(np.uint8)
+
+
+def assert_same_detections(a, b) -> None:
+    """Two detections are bit-identical: counts, pixels, scores, positions and bearings."""
+    assert (a.total, a.truncated) == (b.total, b.truncated)
+    np.testing.assert_array_equal(a.pixels, b.pixels)
+    np.testing.assert_array_equal(a.scores, b.scores)
+    np.testing.assert_array_equal(a.xy, b.xy)
+    np.testing.assert_array_equal(a.bearings, b.bearings)

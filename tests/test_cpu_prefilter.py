@@ -17,7 +17,7 @@ import cv2
 import numpy as np
 import pytest
 import warp as wp
-from conftest import smooth_noise
+from conftest import assert_same_detections, smooth_noise
 
 from spherefast_warp import EquidistantModel, SphereFast
 from spherefast_warp.camera import load
@@ -98,14 +98,6 @@ def test_real_frame_corners_are_candidates(n, shared_datasets):
         assert np.count_nonzero(cand) < det.lut.mask.sum()
 
 
-def _same(a, b) -> None:
-    assert (a.total, a.truncated) == (b.total, b.truncated)
-    np.testing.assert_array_equal(a.pixels, b.pixels)
-    np.testing.assert_array_equal(a.scores, b.scores)
-    np.testing.assert_array_equal(a.xy, b.xy)
-    np.testing.assert_array_equal(a.bearings, b.bearings)
-
-
 @pytest.mark.parametrize(("ring", "layout"), RINGS)
 @pytest.mark.parametrize("threads", [1, 2, 3])
 def test_detections_identical_with_and_without_prefilter(ring, layout, threads, lens):
@@ -124,7 +116,7 @@ def test_detections_identical_with_and_without_prefilter(ring, layout, threads, 
         det._cpu_prefilter = False
         ref = det.detect(img, mask=mask, **opts)
         det._cpu_prefilter = True
-        _same(det.detect(img, mask=mask, **opts), ref)
+        assert_same_detections(det.detect(img, mask=mask, **opts), ref)
         found += len(ref)
     assert found > 50
 
@@ -137,7 +129,9 @@ def test_frames_do_not_leak_into_each_other(lens):
     calls = [(0, 9, 10), (1, 12, 5), (2, 9, 30), (0, 9, 10), (1, 16, 3), (0, 12, 5)]
     for i, n, t in calls:
         fresh = SphereFast(lens, device="cpu", threads=2)
-        _same(det.detect(frames[i], threshold=t, n=n), fresh.detect(frames[i], threshold=t, n=n))
+        assert_same_detections(
+            det.detect(frames[i], threshold=t, n=n), fresh.detect(frames[i], threshold=t, n=n)
+        )
 
 
 def _longest_run_scan(m: int) -> int:

@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from conftest import smooth_noise
+from conftest import assert_same_detections, smooth_noise
 
 from spherefast_warp import EquidistantModel, SphereFast
 from spherefast_warp.camera import KannalaBrandtModel
@@ -30,13 +30,6 @@ def _pair(det: SphereFast, img, mask=None, **opts):
     return det.detect(img, mask=mask, **opts), ref
 
 
-def _same(a, b) -> None:
-    assert (a.total, a.truncated) == (b.total, b.truncated)
-    np.testing.assert_array_equal(a.pixels, b.pixels)
-    np.testing.assert_array_equal(a.scores, b.scores)
-    np.testing.assert_array_equal(a.xy, b.xy)
-
-
 @pytest.mark.parametrize(("ring", "layout"), RINGS)
 @pytest.mark.parametrize("size_hw", [(90, 131), (64, 21), (40, 160)])
 def test_every_width_layout_and_option_matches_the_per_pixel_kernel(ring, layout, size_hw):
@@ -53,7 +46,7 @@ def test_every_width_layout_and_option_matches_the_per_pixel_kernel(ring, layout
             mask = (rng.random(size_hw) > 0.3).astype(np.uint8) if seed % 2 else None
             opts = {"threshold": int(rng.choice([1, 6, 25, 90])), "n": int(rng.integers(9, 17))}
             new, ref = _pair(det, img, mask, **opts)
-            _same(new, ref)
+            assert_same_detections(new, ref)
             found += len(ref)
         det.close()
     assert found > 100, "the images should hold plenty of corners"
@@ -71,7 +64,7 @@ def test_kept_keypoints_match_on_a_strong_lens(n):
         det = SphereFast(kb, ring=ring, n=n, device="cpu", threads=2)
         for t in (5, 20):
             new, ref = _pair(det, img, threshold=t)
-            _same(new, ref)
+            assert_same_detections(new, ref)
             assert len(ref) > 0
 
 
@@ -83,12 +76,12 @@ def test_extreme_thresholds_and_flat_images():
     for t in (1, 254):  # the byte pre-test saturates at 0 and 255
         img = smooth_noise(lens.size_hw, t, blur=0.7)
         new, ref = _pair(det, img, threshold=t)
-        _same(new, ref)
+        assert_same_detections(new, ref)
     # a black-and-white checkerboard: every sample at the extremes of the range
     yy, xx = np.mgrid[: lens.size_hw[0], : lens.size_hw[1]]
     board = np.where(((yy // 5) + (xx // 5)) % 2 == 0, 0, 255).astype(np.uint8)
     new, ref = _pair(det, board, threshold=100)
-    _same(new, ref)
+    assert_same_detections(new, ref)
     assert len(ref) > 0
 
 
