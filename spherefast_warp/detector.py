@@ -478,9 +478,9 @@ class SphereFast:
     ) -> tuple[RingPrefilter | None, wp.Kernel, wp.Kernel, wp.array | None]:
         """(pre-filter, score kernel, NMS kernel, block table) of the sparse CPU path of ring
         ``stage``, built on first use. The native row kernel (every layout but radial) needs
-        no pre-filter but, for per-pixel rings, the table of its blocks' compass offsets
-        (:func:`~spherefast_warp.kernels.native_rows.block_offsets`); the radial layout has
-        a pre-filter and no block table."""
+        no pre-filter but, for per-pixel rings, the table of its blocks' shared integer
+        offsets (:func:`~spherefast_warp.kernels.native_rows.block_offsets`; a placeholder
+        for uniform rings); the radial layout has a pre-filter and no block table."""
         cache = self.__dict__.setdefault("_cpu_stages", {})
         hit = cache.get(stage)
         if hit is None:
